@@ -1,0 +1,8 @@
+"""jaxrig: on-the-fly, calibration-free 3D Gaussian Splatting from multi-camera rigs, in JAX.
+
+The public API is curated here; submodules are importable directly too.
+"""
+
+from jaxrig import camera as camera
+
+__version__ = "0.1.0"

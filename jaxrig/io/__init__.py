@@ -1,0 +1,1 @@
+"""Readers and writers: rig scenes on disk, trajectories, synthetic scenes."""

@@ -1,0 +1,18 @@
+"""Strict test configuration (in the style of optimistix/equinox).
+
+* Rank promotion raises, so a silent broadcast between e.g. ``[N]`` and ``[N, 1]``
+  is a test failure, not a wrong answer.
+* JAX's persistent compilation cache is on, so repeated runs (and CI reruns on
+  the same machine) skip recompiling the same shapes.
+"""
+
+import os
+
+import jax
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_numpy_dtype_promotion", "standard")
+_cache = os.environ.get("JAXRIG_COMPILATION_CACHE", os.path.expanduser("~/.cache/jaxrig/jax"))
+jax.config.update("jax_compilation_cache_dir", _cache)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
