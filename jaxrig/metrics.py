@@ -338,8 +338,11 @@ def rotation_angle_deg(rot: np.ndarray) -> np.ndarray:
     """
     rot = np.asarray(rot, np.float64)
     w = np.stack(
-        [rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
-         rot[..., 1, 0] - rot[..., 0, 1]],
+        [
+            rot[..., 2, 1] - rot[..., 1, 2],
+            rot[..., 0, 2] - rot[..., 2, 0],
+            rot[..., 1, 0] - rot[..., 0, 1],
+        ],
         axis=-1,
     )
     sin = 0.5 * np.linalg.norm(w, axis=-1)

@@ -169,8 +169,13 @@ def test_ssim_matches_skimage(shape):
     cases[1] = (a[..., : shape[2]], b[..., : shape[2]])
     for a, b in cases:
         want = structural_similarity(
-            a, b, channel_axis=-1, gaussian_weights=True, sigma=1.5,
-            use_sample_covariance=False, data_range=1.0,
+            a,
+            b,
+            channel_axis=-1,
+            gaussian_weights=True,
+            sigma=1.5,
+            use_sample_covariance=False,
+            data_range=1.0,
         )
         got = metrics.ssim(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32))
         np.testing.assert_allclose(float(got), want, atol=1e-4)
@@ -181,8 +186,14 @@ def test_ssim_map_matches_skimage_full_and_data_range():
     a = rng.uniform(0, 255, (15, 19, 3))
     b = np.clip(a + rng.normal(0, 20, a.shape), 0, 255)
     want_mean, want_map = structural_similarity(
-        a, b, channel_axis=-1, gaussian_weights=True, sigma=1.5,
-        use_sample_covariance=False, data_range=255.0, full=True,
+        a,
+        b,
+        channel_axis=-1,
+        gaussian_weights=True,
+        sigma=1.5,
+        use_sample_covariance=False,
+        data_range=255.0,
+        full=True,
     )
     got_map = metrics.ssim_map(jnp.asarray(a), jnp.asarray(b), data_range=255.0)
     np.testing.assert_allclose(np.asarray(got_map), want_map, atol=1e-4)
