@@ -1,0 +1,188 @@
+"""Tests of jaxrig.ba on synthetic problems with known answers."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+import pytest
+
+from jaxrig import ba
+
+W, H, F = 320, 240, 300.0
+PP = jnp.array([W / 2, H / 2], jnp.float32)
+
+
+def _rot(axis_angle):
+    return jaxlie.SO3.exp(jnp.asarray(axis_angle, jnp.float32))
+
+
+def make_problem(T=5, P=60, seed=0, noise=0.0):
+    """Camera moving sideways/forward with small yaw; points in a box 4–12 m ahead."""
+    rng = np.random.default_rng(seed)
+    pts = np.stack(
+        [rng.uniform(-4, 4, P), rng.uniform(-3, 3, P), rng.uniform(4, 12, P)], -1
+    ).astype(np.float32)
+    poses = []
+    for t in range(T):
+        R = _rot([0.0, 0.06 * t, 0.01 * t])
+        centre = jnp.array([0.4 * t, 0.05 * t, 0.3 * t], jnp.float32)
+        world_from_cam = jaxlie.SE3.from_rotation_and_translation(R, centre)
+        poses.append(world_from_cam.inverse().wxyz_xyz)  # unbatched: fine
+    cam_from_world = jaxlie.SE3(jnp.stack(poses))
+    fi, pi = np.meshgrid(np.arange(T), np.arange(P), indexing="ij")
+    fi, pi = fi.ravel().astype(np.int32), pi.ravel().astype(np.int32)
+    pose_o = jaxlie.SE3(cam_from_world.wxyz_xyz[fi])
+    pc = ba.se3_apply(pose_o, jnp.asarray(pts)[pi])
+    uv = F * pc[:, :2] / pc[:, 2:3] + PP[None, :]
+    uv = uv + noise * jnp.asarray(rng.normal(size=uv.shape), jnp.float32)
+    return cam_from_world, jnp.asarray(pts), jnp.asarray(pi), jnp.asarray(fi), uv
+
+
+def perturb(cam_from_world, pts, seed=1, rot=0.01, trans=0.05, pt_noise=0.1):
+    rng = np.random.default_rng(seed)
+    T = cam_from_world.wxyz_xyz.shape[0]
+    d = np.concatenate([rng.normal(size=(T, 3)) * trans, rng.normal(size=(T, 3)) * rot], -1)
+    d[0] = 0.0
+    poses = ba.se3_compose(ba.se3_exp(jnp.asarray(d, jnp.float32)), cam_from_world)
+    return poses, pts + jnp.asarray(rng.normal(size=pts.shape) * pt_noise, jnp.float32)
+
+
+def test_residual_jacobian_matches_finite_differences():
+    cfw, pts, pi, fi, uv = make_problem(T=3, P=8)
+    cams = ba.CentralCams(jnp.log(jnp.float32(F * 1.02)), cfw)
+    obs = {"frame": fi, "uv": uv, "principal": PP}
+    n = 1 + 6 * 3
+    f = lambda d: ba.central_residuals(cams, d, pts[pi], obs)[0].ravel()
+    J = np.asarray(jax.jacfwd(f)(jnp.zeros(n)))
+    eps = 1e-3
+    Jfd = np.stack(
+        [(np.asarray(f(jnp.zeros(n).at[i].set(eps))) - np.asarray(f(jnp.zeros(n).at[i].set(-eps))))
+         / (2 * eps) for i in range(n)], -1)
+    np.testing.assert_allclose(J, Jfd, rtol=2e-2, atol=0.3)
+
+
+def test_schur_step_equals_dense_step():
+    cfw, pts, pi, fi, uv = make_problem(T=3, P=10)
+    cfw_p, pts_p = perturb(cfw, pts)
+    cams = ba.CentralCams(jnp.log(jnp.float32(F * 1.05)), cfw_p)
+    obs = {"frame": fi, "uv": uv, "principal": PP}
+    free = jnp.ones((19,), bool).at[1:7].set(False)
+    mask = jnp.ones(pi.shape, bool)
+    args = (ba.central_residuals, cams, pts_p, pi, obs, mask, free, jnp.float32(1e-2), 1e3)
+    with jax.default_matmul_precision("highest"):
+        dc_s, dp_s, c_s = jax.jit(ba.schur_lm_step, static_argnums=(0,))(*args)
+        dc_d, dp_d, c_d = jax.jit(ba.dense_lm_step, static_argnums=(0,))(*args)
+    np.testing.assert_allclose(c_s, c_d, rtol=1e-5)
+    np.testing.assert_allclose(dc_s, dc_d, rtol=2e-3, atol=2e-5)
+    np.testing.assert_allclose(dp_s, dp_d, rtol=2e-3, atol=2e-4)
+    assert np.all(np.asarray(dc_s[1:7]) == 0.0)  # gauge: first pose fixed
+
+
+def _sim3_centre_error(est_cfw, gt_cfw):
+    """Max camera-centre error after the best similarity (Umeyama) alignment."""
+    a = np.asarray(ba.se3_inverse(est_cfw).translation(), np.float64)
+    b = np.asarray(ba.se3_inverse(gt_cfw).translation(), np.float64)
+    ma, mb = a.mean(0), b.mean(0)
+    A, B = a - ma, b - mb
+    U, S, Vt = np.linalg.svd(B.T @ A)
+    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / np.sum(A**2)
+    return np.max(np.linalg.norm(s * A @ R.T - B, axis=1))
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.3])
+def test_central_ba_recovers_focal_poses_points(noise):
+    cfw, pts, pi, fi, uv = make_problem(T=5, P=60, noise=noise)
+    cfw_p, pts_p = perturb(cfw, pts, rot=0.02, trans=0.1, pt_noise=0.2)
+    cams0 = ba.CentralCams(jnp.log(jnp.float32(F * 1.08)), cfw_p)
+    mask = jnp.ones(pi.shape, bool)
+    cfg = ba.LMConfig(max_iters=60, rounds=2)
+    solve = jax.jit(functools.partial(ba.central_ba, config=cfg))
+    cams, pts_e, info = solve(cams0, pts_p, pi, fi, uv, mask, PP)
+    f_est = float(jnp.exp(cams.log_focal))
+    # Noise-free: exact. With 0.3 px noise the focal is only observable through 14 degrees
+    # of yaw over 5 frames; the GT itself is not the noisy optimum (checked: LM started at
+    # the GT converges to the same 301.65), so allow 1 %.
+    assert abs(f_est - F) / F < (1e-4 if noise == 0 else 1e-2)
+    assert float(info.rmse_px) < (1e-3 if noise == 0 else 0.5)
+    rot_err = ba.so3_angle_deg(cams.cam_from_world.rotation(), cfw.rotation())
+    assert float(jnp.max(rot_err)) < (1e-3 if noise == 0 else 0.1)
+    assert _sim3_centre_error(cams.cam_from_world, cfw) < (1e-3 if noise == 0 else 0.02)
+
+
+def test_central_ba_rejects_outliers():
+    cfw, pts, pi, fi, uv = make_problem(T=4, P=50, noise=0.2)
+    rng = np.random.default_rng(3)
+    bad = rng.choice(uv.shape[0], 15, replace=False)
+    uv_bad = uv.at[bad].add(jnp.asarray(rng.uniform(20, 60, (15, 2)), jnp.float32))
+    cams0 = ba.CentralCams(jnp.log(jnp.float32(F * 1.03)), perturb(cfw, pts, rot=0.005)[0])
+    mask = jnp.ones(pi.shape, bool)
+    cams, _, info = jax.jit(ba.central_ba)(cams0, pts, pi, fi, uv_bad, mask, PP)
+    inl = np.asarray(info.inlier)
+    assert not inl[bad].any()
+    assert inl.sum() >= uv.shape[0] - 15 - 5
+    assert abs(float(jnp.exp(cams.log_focal)) - F) / F < 2e-2
+
+
+def _rig_problem(T=4, P=80, seed=0):
+    cfw, pts, _, _, _ = make_problem(T=T, P=P, seed=seed)
+    # Camera 1: 0.5 m to the right, yawed 20 degrees, focal 250.
+    c1 = jaxlie.SE3.from_rotation_and_translation(_rot([0.0, 0.35, 0.0]), jnp.array(
+        [-0.5, 0.0, 0.05], jnp.float32))
+    return cfw, pts, c1, 250.0
+
+
+def test_mini_ba_recovers_relative_pose_and_focal():
+    cfw, pts, c1, f1 = _rig_problem()
+    T, P = 4, pts.shape[0]
+    fi, pi = np.meshgrid(np.arange(T), np.arange(P), indexing="ij")
+    fi, pi = jnp.asarray(fi.ravel(), jnp.int32), jnp.asarray(pi.ravel(), jnp.int32)
+    pc = ba.se3_apply_one(c1, ba.se3_apply(jaxlie.SE3(cfw.wxyz_xyz[fi]), pts[pi]))
+    uv = f1 * pc[:, :2] / pc[:, 2:3] + PP[None, :]
+    mask = pc[:, 2] > 0
+    c1_init = jaxlie.SE3.exp(jnp.array([0.05, -0.03, 0.02, 0.02, -0.03, 0.01])) @ c1
+    T_est, lf, rmse, inl = jax.jit(ba.mini_ba)(c1_init, jnp.log(jnp.float32(230.0)), cfw,
+                                               pts[pi], fi, uv, mask, PP)
+    assert abs(float(jnp.exp(lf)) - f1) / f1 < 1e-3
+    err = np.asarray((T_est.inverse() @ c1).log())
+    assert np.linalg.norm(err[3:]) < 1e-3 and np.linalg.norm(err[:3]) < 1e-3
+    assert float(rmse) < 1e-2
+
+
+def test_rig_ba_recovers_two_camera_rig():
+    cfw, pts, c1, f1 = _rig_problem(T=4, P=60)
+    T, P = 4, pts.shape[0]
+    cam_from_central = jaxlie.SE3(jnp.stack([jaxlie.SE3.identity().wxyz_xyz, c1.wxyz_xyz]))
+    ci, fi, pi = np.meshgrid(np.arange(2), np.arange(T), np.arange(P), indexing="ij")
+    ci, fi, pi = (jnp.asarray(a.ravel(), jnp.int32) for a in (ci, fi, pi))
+    pose = ba.se3_compose(jaxlie.SE3(cam_from_central.wxyz_xyz[ci]), jaxlie.SE3(cfw.wxyz_xyz[fi]))
+    pc = ba.se3_apply(pose, pts[pi])
+    focal = jnp.array([F, f1], jnp.float32)
+    uv = focal[ci][:, None] * pc[:, :2] / pc[:, 2:3] + PP[None, :]
+    mask = (pc[:, 2] > 0) & jnp.all((uv > 0) & (uv < jnp.array([[W, H]])), -1)
+    cfw_p, pts_p = perturb(cfw, pts, rot=0.01, trans=0.05, pt_noise=0.1)
+    c1_p = jaxlie.SE3.exp(jnp.array([0.03, 0.0, -0.02, 0.01, 0.02, 0.0])) @ c1
+    cams0 = ba.RigCams(jnp.log(jnp.array([F * 1.03, f1 * 0.97])),
+                       jaxlie.SE3(cam_from_central.wxyz_xyz.at[1].set(c1_p.wxyz_xyz)), cfw_p)
+    cfg = ba.LMConfig(max_iters=60, rounds=1)
+    solve = jax.jit(functools.partial(ba.rig_ba, central=0, config=cfg))
+    cams, _, info = solve(cams0, pts_p, pi, ci, fi, uv, mask, PP)
+    np.testing.assert_allclose(np.exp(np.asarray(cams.log_focal)), [F, f1], rtol=3e-3)
+    rot_err = ba.so3_angle_deg(cams.cam_from_central.rotation(), cam_from_central.rotation())
+    assert float(rot_err[1]) < 0.05
+    assert float(info.rmse_px) < 0.05
+
+
+def test_normalize_scale_sets_mean_step():
+    cfw, pts, *_ = make_problem(T=4, P=5)
+    out, pts2, s = ba.normalize_scale(cfw, pts, 0.1)
+    c = np.asarray(ba.se3_inverse(out).translation())
+    assert np.mean(np.linalg.norm(np.diff(c, axis=0), axis=1)) == pytest.approx(0.1, rel=1e-5)
+    # Projections are unchanged by a similarity of poses and points.
+    for t in range(4):
+        p0 = ba.se3_apply_one(jaxlie.SE3(cfw.wxyz_xyz[t]), pts)
+        p1 = ba.se3_apply_one(jaxlie.SE3(out.wxyz_xyz[t]), pts2)
+        np.testing.assert_allclose(p0[:, :2] / p0[:, 2:], p1[:, :2] / p1[:, 2:], atol=1e-5)
