@@ -1,0 +1,287 @@
+"""Host-side feature extraction and matching (OpenCV), and the pairwise match distance.
+
+One small interface so a learned extractor can be added later:
+
+* `extract(image, config) -> Features` — keypoints in jaxrig pixel coordinates (pixel
+  centres at +0.5: OpenCV's keypoint coordinates have centres at integers, so ``+0.5`` is
+  added here, at the boundary) and descriptors (SIFT: float32 ``[N, 128]`` normalised to unit
+  L2 norm; ORB: uint8 ``[N, 32]``).
+* `match(a, b, config) -> [M, 2]` — mutual nearest neighbours that also pass Lowe's ratio
+  test (in both directions).
+* `verify(...)` — geometric verification with USAC (MAGSAC++): the fundamental matrix
+  when the focal length is unknown, the essential matrix when intrinsics are given.
+* `match_pair(a, b, config) -> PairMatch` — all three, plus the *match distance*.
+
+Match distance (the paper's "pixel-wise feature distance" between two images)::
+
+    d(a, b) = mean_desc_dist(verified matches) + (1 - n_verified / min(n_a, n_b))
+
+where ``mean_desc_dist`` is the mean descriptor distance of the verified matches (SIFT:
+L2 distance between unit descriptors, in [0, 2]; ORB: Hamming distance / 256, in [0, 1])
+and the second term is the fraction of the smaller keypoint set that found no verified
+partner (0 = complete overlap). ``d = inf`` when fewer than ``min_matches`` matches
+survive verification (no usable overlap). Small = similar, overlapping views.
+
+All of this is NumPy/OpenCV on the host; nothing here is traced by JAX.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "FeatureConfig",
+    "FeatureError",
+    "Features",
+    "PairMatch",
+    "extract",
+    "match",
+    "match_distance_matrix",
+    "match_pair",
+    "verify",
+]
+
+
+class FeatureError(ValueError):
+    """Feature extraction or matching failed on an input (message names camera/frame)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureConfig:
+    """Settings of extraction, matching and verification.
+
+    Attributes:
+      method: ``"sift"`` (default) or ``"orb"``.
+      max_features: keypoints kept per image (strongest first).
+      ratio: Lowe ratio test threshold (best / second best distance).
+      mutual: keep only mutual nearest neighbours.
+      ransac_px: USAC inlier threshold (pixels, Sampson/epipolar distance).
+      confidence: USAC confidence.
+      max_iters: USAC iterations.
+      min_matches: fewer verified matches than this → no overlap (distance inf).
+      contrast_threshold: SIFT contrast threshold (lower finds more on weak texture).
+    """
+
+    method: str = "sift"
+    max_features: int = 2000
+    ratio: float = 0.8
+    mutual: bool = True
+    ransac_px: float = 1.0
+    confidence: float = 0.999
+    max_iters: int = 2000
+    min_matches: int = 30
+    contrast_threshold: float = 0.02
+
+
+@dataclasses.dataclass(frozen=True)
+class Features:
+    """Keypoints and descriptors of one image (host arrays).
+
+    Attributes:
+      uv: ``[N, 2]`` float32 keypoint positions, jaxrig pixel coordinates (centres +0.5).
+      desc: ``[N, D]`` descriptors (float32 unit-norm for SIFT, uint8 for ORB).
+      method: extractor name.
+      image_size: ``(width, height)``.
+    """
+
+    uv: np.ndarray
+    desc: np.ndarray
+    method: str
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.uv.shape[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class PairMatch:
+    """Verified matches between two images.
+
+    Attributes:
+      idx: ``[M, 2]`` int32 indices into (a, b) keypoints, verified inliers only.
+      num_putative: matches before geometric verification.
+      model: ``[3, 3]`` fundamental (or essential) matrix in jaxrig pixel coordinates,
+        or ``None`` when verification failed.
+      distance: the match distance (see module docstring); ``inf`` below ``min_matches``.
+      desc_dist: mean descriptor distance of the verified matches (``nan`` if none).
+    """
+
+    idx: np.ndarray
+    num_putative: int
+    model: np.ndarray | None
+    distance: float
+    desc_dist: float
+
+    @property
+    def num_verified(self) -> int:
+        return int(self.idx.shape[0])
+
+
+def _to_gray(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = np.clip(img * (255.0 if img.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY if img.shape[2] == 3 else cv2.COLOR_RGBA2GRAY)
+    return img
+
+
+def extract(image: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Features:
+    """Detect keypoints and compute descriptors on one image.
+
+    Args:
+      image: ``[H, W]`` or ``[H, W, 3]`` (RGB) uint8, or float in [0, 1].
+      config: `FeatureConfig`.
+
+    Returns:
+      `Features` (possibly empty: callers decide whether that is an error).
+    """
+    gray = _to_gray(image)
+    h, w = gray.shape[:2]
+    if config.method == "sift":
+        det = cv2.SIFT_create(nfeatures=config.max_features,
+                              contrastThreshold=config.contrast_threshold)
+    elif config.method == "orb":
+        det = cv2.ORB_create(nfeatures=config.max_features, fastThreshold=10, edgeThreshold=15,
+                             patchSize=15)
+    else:
+        raise ValueError(f"unknown feature method {config.method!r} (use 'sift' or 'orb')")
+    kps, desc = det.detectAndCompute(gray, None)
+    if desc is None or len(kps) == 0:
+        d = 128 if config.method == "sift" else 32
+        dt = np.float32 if config.method == "sift" else np.uint8
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, d), dt), config.method, (w, h))
+    order = np.argsort([-k.response for k in kps], kind="stable")[: config.max_features]
+    uv = np.array([kps[i].pt for i in order], np.float32) + 0.5
+    desc = desc[order]
+    if config.method == "sift":
+        desc = desc.astype(np.float32)
+        desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+    return Features(uv, desc, config.method, (w, h))
+
+
+def _norm(method: str) -> int:
+    return cv2.NORM_L2 if method == "sift" else cv2.NORM_HAMMING
+
+
+def _knn2(d1: np.ndarray, d2: np.ndarray, norm: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Best index, best distance, second-best distance for every row of d1."""
+    bf = cv2.BFMatcher(norm)
+    knn = bf.knnMatch(d1, d2, k=2)
+    n = len(knn)
+    best = np.full(n, -1, np.int64)
+    d_best = np.full(n, np.inf, np.float32)
+    d_second = np.full(n, np.inf, np.float32)
+    for i, m in enumerate(knn):
+        if len(m) >= 1:
+            best[i], d_best[i] = m[0].trainIdx, m[0].distance
+        if len(m) >= 2:
+            d_second[i] = m[1].distance
+    return best, d_best, d_second
+
+
+def match(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) -> np.ndarray:
+    """Putative matches: mutual nearest neighbours passing the ratio test both ways.
+
+    Returns:
+      ``[M, 2]`` int32 indices into ``(a, b)``.
+    """
+    if len(a) < 2 or len(b) < 2:
+        return np.zeros((0, 2), np.int32)
+    norm = _norm(a.method)
+    ab, dab, dab2 = _knn2(a.desc, b.desc, norm)
+    keep = dab < config.ratio * dab2
+    if config.mutual:
+        ba_, dba, dba2 = _knn2(b.desc, a.desc, norm)
+        ok_b = dba < config.ratio * dba2
+        ia = np.nonzero(keep)[0]
+        back = ba_[ab[ia]]
+        mutual = (back == ia) & ok_b[ab[ia]]
+        ia = ia[mutual]
+    else:
+        ia = np.nonzero(keep)[0]
+    return np.stack([ia, ab[ia]], -1).astype(np.int32)
+
+
+def verify(
+    uv_a: np.ndarray,
+    uv_b: np.ndarray,
+    config: FeatureConfig = FeatureConfig(),
+    intrinsics: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Geometric verification of putative correspondences with USAC MAGSAC++.
+
+    Args:
+      uv_a, uv_b: ``[M, 2]`` matched pixels (jaxrig coordinates).
+      intrinsics: ``(fx, fy, cx, cy)`` shared by both images, or ``None`` (unknown focal:
+        fundamental matrix). The essential-matrix path needs ``fx == fy``.
+
+    Returns:
+      ``(inlier [M] bool, model [3, 3] or None)``.
+    """
+    m = uv_a.shape[0]
+    if m < 8:
+        return np.zeros(m, bool), None
+    p1 = np.ascontiguousarray(uv_a, np.float64)
+    p2 = np.ascontiguousarray(uv_b, np.float64)
+    if intrinsics is None:
+        F, mask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC, config.ransac_px,
+                                         config.confidence, config.max_iters)
+    else:
+        fx, _, cx, cy = (float(v) for v in intrinsics)
+        F, mask = cv2.findEssentialMat(p1, p2, fx, (cx, cy), cv2.USAC_MAGSAC,
+                                       config.confidence, config.ransac_px)
+    if F is None or mask is None or F.shape[0] < 3:
+        return np.zeros(m, bool), None
+    return mask.ravel().astype(bool), F[:3].astype(np.float64)
+
+
+def _desc_dist(a: Features, b: Features, idx: np.ndarray) -> np.ndarray:
+    if a.method == "sift":
+        return np.linalg.norm(a.desc[idx[:, 0]] - b.desc[idx[:, 1]], axis=1)
+    x = np.bitwise_xor(a.desc[idx[:, 0]], b.desc[idx[:, 1]])
+    return np.unpackbits(x, axis=1).sum(1) / (8.0 * a.desc.shape[1])
+
+
+def match_pair(
+    a: Features,
+    b: Features,
+    config: FeatureConfig = FeatureConfig(),
+    intrinsics: np.ndarray | None = None,
+) -> PairMatch:
+    """Match, verify and score one image pair; see the module docstring for ``distance``."""
+    if a.method != b.method:
+        raise ValueError(f"cannot match {a.method} features against {b.method} features")
+    put = match(a, b, config)
+    inl, model = verify(a.uv[put[:, 0]], b.uv[put[:, 1]], config, intrinsics)
+    idx = put[inl]
+    if idx.shape[0] == 0:
+        return PairMatch(idx, int(put.shape[0]), model, float("inf"), float("nan"))
+    dd = float(np.mean(_desc_dist(a, b, idx)))
+    if idx.shape[0] < config.min_matches:
+        dist = float("inf")
+    else:
+        dist = dd + (1.0 - idx.shape[0] / max(min(len(a), len(b)), 1))
+    return PairMatch(idx, int(put.shape[0]), model, dist, dd)
+
+
+def match_distance_matrix(
+    feats: list[Features], config: FeatureConfig = FeatureConfig()
+) -> tuple[np.ndarray, dict[tuple[int, int], PairMatch]]:
+    """Symmetric pairwise match distances ``[K, K]`` (0 on the diagonal) and the matches.
+
+    Returns:
+      ``(dist [K, K] float64, {(i, j): PairMatch for i < j})``.
+    """
+    k = len(feats)
+    dist = np.zeros((k, k))
+    pairs = {}
+    for i in range(k):
+        for j in range(i + 1, k):
+            pm = match_pair(feats[i], feats[j], config)
+            pairs[(i, j)] = pm
+            dist[i, j] = dist[j, i] = pm.distance
+    return dist, pairs

@@ -1,0 +1,114 @@
+"""Feature extraction, matching, verification and the match distance."""
+
+import cv2
+import numpy as np
+import pytest
+import skimage.data
+
+from jaxrig import features as ft
+
+W, H, FOC = 320, 240, 260.0
+K = np.array([[FOC, 0, W / 2], [0, FOC, H / 2], [0, 0, 1.0]])
+
+
+def _two_view(seed=0, n=300, outliers=60):
+    rng = np.random.default_rng(seed)
+    X = np.stack([rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), rng.uniform(5, 15, n)], -1)
+    R = cv2.Rodrigues(np.array([0.02, 0.15, -0.01]))[0]
+    t = np.array([-1.0, 0.05, 0.2])
+    xa = X @ K.T
+    xb = (X @ R.T + t) @ K.T
+    ua, ub = xa[:, :2] / xa[:, 2:], xb[:, :2] / xb[:, 2:]
+    ua += rng.normal(size=ua.shape) * 0.3
+    ub += rng.normal(size=ub.shape) * 0.3
+    ub[:outliers] = rng.uniform([0, 0], [W, H], (outliers, 2))
+    desc = rng.normal(size=(n, 128)).astype(np.float32)
+    da = desc / np.linalg.norm(desc, axis=1, keepdims=True)
+    db = desc + 0.05 * rng.normal(size=desc.shape).astype(np.float32)
+    db /= np.linalg.norm(db, axis=1, keepdims=True)
+    fa = ft.Features(ua.astype(np.float32), da, "sift", (W, H))
+    fb = ft.Features(ub.astype(np.float32), db, "sift", (W, H))
+    return fa, fb, R, t, outliers
+
+
+def test_two_view_geometry_from_projected_points():
+    fa, fb, R, t, n_out = _two_view()
+    cfg = ft.FeatureConfig(ransac_px=1.0)
+    pm = ft.match_pair(fa, fb, cfg)
+    assert pm.num_putative == len(fa)  # identical descriptors: every point matches itself
+    assert np.all(pm.idx[:, 0] == pm.idx[:, 1])
+    kept = set(pm.idx[:, 0].tolist())
+    assert len(kept & set(range(n_out))) <= 3  # outliers rejected
+    assert len(kept) >= 0.95 * (len(fa) - n_out)
+    # Essential matrix with the true intrinsics gives back the relative pose.
+    pe = ft.match_pair(fa, fb, cfg, intrinsics=np.array([FOC, FOC, W / 2, H / 2]))
+    ia, ib = pe.idx[:, 0], pe.idx[:, 1]
+    _, R_e, t_e, _ = cv2.recoverPose(pe.model, fa.uv[ia].astype(np.float64),
+                                     fb.uv[ib].astype(np.float64), K)
+    ang = np.degrees(np.arccos(np.clip((np.trace(R_e.T @ R) - 1) / 2, -1, 1)))
+    assert ang < 0.2
+    cosang = float(t_e.ravel() @ t / np.linalg.norm(t))
+    assert cosang > np.cos(np.radians(2.0))
+    # Fundamental matrix: epipolar residual of the true inliers is small.
+    Fm = pm.model
+    inl = np.arange(n_out, len(fa))
+    xa = np.c_[fa.uv[inl], np.ones(len(inl))]
+    xb = np.c_[fb.uv[inl], np.ones(len(inl))]
+    lines = xa @ Fm.T
+    d = np.abs(np.sum(lines * xb, 1)) / np.linalg.norm(lines[:, :2], axis=1)
+    assert np.median(d) < 0.5
+
+
+def _photo():
+    return skimage.data.astronaut()
+
+
+def test_keypoints_are_shifted_to_half_pixel_centres():
+    """A keypoint OpenCV reports at integer (x, y) is the pixel centre (x + 0.5, y + 0.5)."""
+    img = _photo()
+    cfg = ft.FeatureConfig(max_features=50)
+    f = ft.extract(img, cfg)
+    kps = cv2.SIFT_create(nfeatures=50, contrastThreshold=cfg.contrast_threshold).detect(
+        cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), None)
+    raw = np.array(sorted(k.pt for k in kps))
+    ours = np.array(sorted(map(tuple, f.uv - 0.5)))
+    np.testing.assert_allclose(ours[: len(raw)], raw[: len(ours)], atol=1e-4)
+
+
+@pytest.mark.parametrize("method", ["sift", "orb"])
+def test_homography_pair_matches_and_distance(method):
+    img = _photo()
+    Hm = np.array([[0.9, 0.05, 10.0], [-0.04, 0.95, 20.0], [1e-4, -5e-5, 1.0]])
+    warped = cv2.warpPerspective(img, Hm, (512, 512))
+    cfg = ft.FeatureConfig(method=method, ransac_px=2.0)
+    a, b = ft.extract(img, cfg), ft.extract(warped, cfg)
+    pm = ft.match_pair(a, b, cfg)
+    assert pm.num_verified >= 100
+    # The homography in jaxrig coordinates: shift by 0.5 around OpenCV's.
+    Sh = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    Hj = Sh @ Hm @ np.linalg.inv(Sh)
+    pa = np.c_[a.uv[pm.idx[:, 0]], np.ones(pm.num_verified)] @ Hj.T
+    err = np.linalg.norm(pa[:, :2] / pa[:, 2:] - b.uv[pm.idx[:, 1]], axis=1)
+    assert np.median(err) < 1.0
+    assert np.isfinite(pm.distance) and pm.distance < 1.5
+
+
+def test_black_image_has_no_features_and_infinite_distance():
+    cfg = ft.FeatureConfig()
+    black = np.zeros((240, 320, 3), np.uint8)
+    fb = ft.extract(black, cfg)
+    assert len(fb) == 0
+    fa = ft.extract(_photo(), cfg)
+    pm = ft.match_pair(fa, fb, cfg)
+    assert pm.num_verified == 0 and pm.distance == float("inf")
+
+
+def test_distance_matrix_orders_overlap():
+    img = _photo()
+    views = [img[0:300, 0:300], img[0:300, 60:360], img[212:512, 212:512]]
+    feats = [ft.extract(v) for v in views]
+    dist, pairs = ft.match_distance_matrix(feats)
+    assert dist.shape == (3, 3) and np.all(np.diag(dist) == 0)
+    assert np.isfinite(dist[0, 1])
+    assert dist[0, 1] < dist[0, 2]
+    assert pairs[(0, 1)].num_verified > 100
