@@ -64,8 +64,21 @@ def scale_intrinsics(intrinsics: Array, factor) -> Array:
 
 
 def transform_points(a_from_b: jaxlie.SE3, points_b: Array) -> Array:
-    """Apply ``a_from_b`` to points ``[..., 3]`` given in frame b; returns frame a."""
-    return a_from_b @ points_b
+    """Apply ``a_from_b`` (batch ``[...]``) to frame-b points ``[..., 3]``; returns frame a.
+
+    The pose batch and the points' leading dims broadcast explicitly (numpy
+    rules, right-aligned), so an unbatched pose applies to ``[N, 3]`` points and
+    a ``[K, 1]`` pose batch to ``[K, N, 3]``. (jaxlie's own ``a_from_b @ points``
+    relies on implicit rank promotion and fails under
+    ``jax_numpy_rank_promotion="raise"`` whenever the ranks differ.)
+    """
+    rot = a_from_b.rotation().as_matrix()
+    trans = a_from_b.translation()
+    batch = jnp.broadcast_shapes(rot.shape[:-2], points_b.shape[:-1])
+    rot = jnp.broadcast_to(rot, (*batch, 3, 3))
+    trans = jnp.broadcast_to(trans, (*batch, 3))
+    points_b = jnp.broadcast_to(points_b, (*batch, 3))
+    return jnp.einsum("...ij,...j->...i", rot, points_b) + trans
 
 
 def project(points_cam: Array, intrinsics: Array, eps: float = 1e-9) -> tuple[Array, Array]:
@@ -81,9 +94,10 @@ def project(points_cam: Array, intrinsics: Array, eps: float = 1e-9) -> tuple[Ar
       ``(uv [..., 2], z [...])``: continuous pixel coordinates and camera-frame
       depth. Points behind the camera (``z <= 0``) still get a finite ``uv``.
     """
-    x, y, z = points_cam[..., 0], points_cam[..., 1], points_cam[..., 2]
+    x, y, z, fx, fy, cx, cy = jnp.broadcast_arrays(
+        *(points_cam[..., i] for i in range(3)), *(intrinsics[..., i] for i in range(4))
+    )
     z_safe = jnp.where(jnp.abs(z) < eps, jnp.where(z < 0, -eps, eps), z)
-    fx, fy, cx, cy = (intrinsics[..., i] for i in range(4))
     uv = jnp.stack([fx * x / z_safe + cx, fy * y / z_safe + cy], axis=-1)
     return uv, z
 
@@ -92,7 +106,7 @@ def project_world(
     cam_from_world: jaxlie.SE3, points_world: Array, intrinsics: Array
 ) -> tuple[Array, Array]:
     """Project world points ``[..., 3]`` through ``cam_from_world``; see `project`."""
-    return project(cam_from_world @ points_world, intrinsics)
+    return project(transform_points(cam_from_world, points_world), intrinsics)
 
 
 def unproject(uv: Array, depth: Array, intrinsics: Array) -> Array:
@@ -100,9 +114,11 @@ def unproject(uv: Array, depth: Array, intrinsics: Array) -> Array:
 
     ``depth`` is the camera-frame z (not the distance along the ray).
     """
-    fx, fy, cx, cy = (intrinsics[..., i] for i in range(4))
-    x = (uv[..., 0] - cx) / fx * depth
-    y = (uv[..., 1] - cy) / fy * depth
+    u, v, depth, fx, fy, cx, cy = jnp.broadcast_arrays(
+        uv[..., 0], uv[..., 1], depth, *(intrinsics[..., i] for i in range(4))
+    )
+    x = (u - cx) / fx * depth
+    y = (v - cy) / fy * depth
     return jnp.stack([x, y, depth], axis=-1)
 
 
@@ -110,7 +126,7 @@ def unproject_to_world(
     world_from_cam: jaxlie.SE3, uv: Array, depth: Array, intrinsics: Array
 ) -> Array:
     """World points ``[..., 3]`` for pixels ``uv [..., 2]`` at z-depth ``[...]``."""
-    return world_from_cam @ unproject(uv, depth, intrinsics)
+    return transform_points(world_from_cam, unproject(uv, depth, intrinsics))
 
 
 def pixel_centres(width: int, height: int) -> Array:
