@@ -110,7 +110,7 @@ def read_tum(path: str | os.PathLike) -> TumTrajectory:
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"trajectory file not found: {path}")
-    rows = []
+    rows, linenos = [], []
     with open(path) as f:
         for lineno, line in enumerate(f, start=1):
             s = line.strip()
@@ -132,6 +132,7 @@ def read_tum(path: str | os.PathLike) -> TumTrajectory:
             if qn < 1e-6:
                 raise TrajectoryFormatError(f"{path}:{lineno}: zero quaternion: {s!r}")
             rows.append(vals)
+            linenos.append(lineno)
     if not rows:
         raise TrajectoryFormatError(f"{path}: no poses in file")
     data = np.asarray(rows, np.float64)
@@ -139,7 +140,10 @@ def read_tum(path: str | os.PathLike) -> TumTrajectory:
     data = data[order]
     dup = np.nonzero(np.diff(data[:, 0]) == 0)[0]
     if dup.size:
-        raise TrajectoryFormatError(f"{path}: duplicate timestamp {data[dup[0], 0]!r}")
+        a, b = sorted((linenos[order[dup[0]]], linenos[order[dup[0] + 1]]))
+        raise TrajectoryFormatError(
+            f"{path}:{b}: duplicate timestamp {float(data[dup[0], 0])!r} (also on line {a})"
+        )
     quats = data[:, 4:8] / np.linalg.norm(data[:, 4:8], axis=1, keepdims=True)
     return TumTrajectory(data[:, 0].copy(), data[:, 1:4].copy(), quats)
 
