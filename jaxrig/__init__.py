@@ -4,5 +4,6 @@ The public API is curated here; submodules are importable directly too.
 """
 
 from jaxrig import camera as camera
+from jaxrig import metrics as metrics
 
 __version__ = "0.1.0"

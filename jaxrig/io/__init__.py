@@ -1,1 +1,5 @@
 """Readers and writers: rig scenes on disk, trajectories, synthetic scenes."""
+
+from jaxrig.io.scene import RigScene as RigScene
+from jaxrig.io.scene import open_scene as open_scene
+from jaxrig.io.scene import read_ground_truth as read_ground_truth
