@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from jaxrig.io.tum import TumTrajectory, write_tum
 
+pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -11,6 +11,9 @@ import pytest
 from jaxrig.io import scene as sc
 from jaxrig.io.tum import TumTrajectory, write_tum
 
+# imageio-ffmpeg and cv2 spawn ffmpeg; the fork+exec is harmless despite JAX's threads.
+pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
+
 
 def _frame(i, w, h, k=0):
     """A deterministic uint8 RGB frame: colour encodes camera k and frame i."""
@@ -264,3 +267,28 @@ def test_short_timestamps_file(tmp_path):
     )
     with pytest.raises(sc.SceneError, match=r"camera cam0: .*t\.txt has 2 timestamps for 4"):
         sc.open_scene(tmp_path)
+
+
+def test_truncated_video_raises_or_skips(tmp_path):
+    rng = np.random.default_rng(0)
+    vw = cv2.VideoWriter(str(tmp_path / "cam0.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 24))
+    for _ in range(8):
+        vw.write(rng.integers(0, 255, (24, 32, 3), dtype=np.uint8))
+    vw.release()
+    data = (tmp_path / "cam0.avi").read_bytes()
+    (tmp_path / "cam0.avi").write_bytes(data[: int(len(data) * 0.6)])
+    s = sc.open_scene(tmp_path)
+    assert s.cameras[0].num_frames == 8  # the header still claims 8
+    with pytest.raises(sc.FrameReadError, match=r"camera cam0, frame \d: .*cam0\.avi"):
+        list(s)
+    with pytest.warns(UserWarning, match=r"skipping timestep \d+: .*cam0\.avi"):
+        got = [f.index for f in sc.open_scene(tmp_path, skip_bad_frames=True)]
+    assert 0 < len(got) < 8 and got == list(range(len(got)))
+
+
+def test_relative_scene_path(tmp_path, monkeypatch):
+    _write_images(tmp_path / "scene" / "cam0", 2, 16, 12)
+    _write_video(tmp_path / "scene" / "cam1.avi", 2, 16, 12)
+    monkeypatch.chdir(tmp_path)
+    s = sc.open_scene("scene")
+    assert s.names == ("cam0", "cam1") and len(list(s)) == 2

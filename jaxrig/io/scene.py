@@ -179,7 +179,8 @@ def _camera_source(root: str, name: str, path: str | None) -> str | None:
 
 
 def _discover(root: str) -> list[tuple[str, str]]:
-    """``(name, source)`` of every ``cam*`` folder / video in ``root``, natural order."""
+    """``(name, source)`` of every ``cam*`` folder / video in ``root`` (source relative to
+    ``root``), in natural order."""
     found: dict[str, str] = {}
     for entry in sorted(os.listdir(root), key=natural_key):
         full = os.path.join(root, entry)
@@ -191,8 +192,9 @@ def _discover(root: str) -> list[tuple[str, str]]:
         else:
             continue
         if name in found:
-            raise SceneError(f"{root}: camera {name} has both {found[name]} and {full}")
-        found[name] = full
+            other = os.path.join(root, found[name])
+            raise SceneError(f"{root}: camera {name} has both {other} and {full}")
+        found[name] = entry
     return sorted(found.items(), key=lambda kv: natural_key(kv[0]))
 
 
