@@ -62,9 +62,15 @@ def psnr(img_a: Array, img_b: Array, data_range: float = 1.0) -> Array:
     Returns:
       ``[...]`` PSNR per image (``inf`` for identical images).
     """
-    diff = jnp.asarray(img_a) - jnp.asarray(img_b)
+    diff = _as_float(img_a) - _as_float(img_b)
     mse = jnp.mean(diff * diff, axis=(-3, -2, -1))
     return 10.0 * jnp.log10(jnp.asarray(data_range, mse.dtype) ** 2 / mse)
+
+
+def _as_float(img) -> Array:
+    """The image as a JAX float array (integer images become float32, values unchanged)."""
+    img = jnp.asarray(img)
+    return img if jnp.issubdtype(img.dtype, jnp.floating) else img.astype(jnp.float32)
 
 
 def gaussian_kernel_1d(sigma: float = 1.5, truncate: float = 3.5) -> np.ndarray:
@@ -122,10 +128,11 @@ def ssim_map(
     For a D-SSIM loss use ``(1 - ssim_map(...)) / 2`` or ``1 - ssim(...)``.
 
     Args:
-      img_a, img_b: ``[..., H, W, C]`` float images of the same shape.
+      img_a, img_b: ``[..., H, W, C]`` images of the same shape (integer
+        images are converted to float32; pass ``data_range=255`` for 8-bit).
     """
-    x = jnp.asarray(img_a)
-    y = jnp.asarray(img_b)
+    x = _as_float(img_a)
+    y = _as_float(img_b)
     if x.shape != y.shape:
         raise ValueError(f"ssim: image shapes differ: {x.shape} vs {y.shape}")
     if x.ndim < 3:

@@ -9,6 +9,7 @@ import pytest
 from evo.core import metrics as evo_metrics
 from evo.core import sync as evo_sync
 from evo.core.trajectory import PoseTrajectory3D
+from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 from skimage.metrics import structural_similarity
 
@@ -218,6 +219,27 @@ def test_ssim_batched_jit_grad():
     e[6, 6, 1] = 1e-2
     fd = (f(a64 + e) - f(a64 - e)) / 2e-2
     np.testing.assert_allclose(float(g[0, 0, 6, 6, 1]), -fd, rtol=2e-2, atol=1e-4)
+
+
+def test_ssim_check_grads():
+    rng = np.random.default_rng(4)
+    a = jnp.asarray(rng.uniform(0, 1, (11, 12, 2)), jnp.float32)
+    b = jnp.asarray(rng.uniform(0, 1, (11, 12, 2)), jnp.float32)
+    check_grads(lambda x: metrics.ssim(x, b), (a,), order=1, modes=["rev"], eps=1e-2, atol=1e-2)
+
+
+def test_uint8_inputs():
+    rng = np.random.default_rng(6)
+    a = rng.integers(0, 256, (13, 14, 3), dtype=np.uint8)
+    b = rng.integers(0, 256, (13, 14, 3), dtype=np.uint8)
+    want = structural_similarity(
+        a, b, channel_axis=-1, gaussian_weights=True, sigma=1.5, use_sample_covariance=False
+    )
+    got = metrics.ssim(jnp.asarray(a), jnp.asarray(b), data_range=255.0)
+    np.testing.assert_allclose(float(got), want, atol=1e-4)
+    want_psnr = 10 * np.log10(255.0**2 / np.mean((a.astype(float) - b) ** 2))
+    got_psnr = metrics.psnr(jnp.asarray(a), jnp.asarray(b), data_range=255.0)
+    np.testing.assert_allclose(float(got_psnr), want_psnr, rtol=1e-5)
 
 
 def test_ssim_rejects_small_images():

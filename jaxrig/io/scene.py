@@ -384,7 +384,10 @@ class RigScene:
                     f"camera {e['name']}{where} not found in {root}: no {tried}"
                 )
             fps = e.get("fps", rig_fps)
-            ts_file = e.get("timestamps") or (rig.get("timestamps") or {}).get(e["name"])
+            ts_map = rig.get("timestamps")
+            ts_file = e.get("timestamps") or (
+                ts_map.get(e["name"]) if isinstance(ts_map, dict) else None
+            )
             infos.append(_camera_info(root, e["name"], src, fps, ts_file))
         self.cameras: tuple[CameraInfo, ...] = tuple(infos)
         self.num_source_frames = self._common_length(infos)
