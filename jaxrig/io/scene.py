@@ -352,7 +352,13 @@ class RigScene:
         from the first camera's frame rate (at least 1).
       start: first source frame. max_frames: at most this many timesteps.
       skip_bad_frames: when an image cannot be decoded, warn (naming the file)
-        and skip that timestep for all cameras instead of raising.
+        and skip that timestep for all cameras instead of raising. A frame
+        whose size differs from its camera's first frame always raises.
+
+    Raises (all `SceneError`): `SceneNotFoundError`, `MissingCameraError`,
+    `EmptyVideoError` when opening; `FrameReadError`, `ResolutionMismatchError`
+    while iterating. Different frame counts across cameras only warn: the
+    common (shortest) length is used.
     """
 
     def __init__(
