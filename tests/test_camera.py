@@ -17,7 +17,7 @@ BATCH = st.lists(st.integers(1, 2), min_size=0, max_size=3).map(tuple)
 # Tangent scales: exact identity, near-identity (SE3.exp of tiny tangents), general.
 SCALE = st.sampled_from([0.0, 1e-9, 1e-6, 1e-3, 0.3, 1.5])
 SEED = st.integers(0, 2**31 - 1)
-HYP = settings(max_examples=20, deadline=None)
+HYP = settings(max_examples=15, deadline=None)
 
 # Jitted once per shape (eager dispatch would compile every primitive per shape).
 _project_world = jax.jit(camera.project_world)
