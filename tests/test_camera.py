@@ -233,6 +233,7 @@ def test_gradients_and_jit():
     )
 
     # Gradient w.r.t. a pose tangent (retraction), against central differences.
+    @jax.jit
     def loss(delta):
         return jnp.sum(f(jaxlie.manifold.rplus(pose, delta), pts) ** 2)
 
