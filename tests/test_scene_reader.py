@@ -292,3 +292,18 @@ def test_relative_scene_path(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     s = sc.open_scene("scene")
     assert s.names == ("cam0", "cam1") and len(list(s)) == 2
+
+
+def test_rig_json_shared_timestamp_list(tmp_path):
+    """The synthetic writer's form: one list of nominal times for every camera."""
+    _write_images(tmp_path / "cam0", 3, 16, 12)
+    _write_images(tmp_path / "cam1", 3, 16, 12)
+    rig = {"cameras": ["cam0", "cam1"], "fps": 4.0, "timestamps": [5.0, 5.25, 5.5]}
+    (tmp_path / "rig.json").write_text(json.dumps(rig))
+    np.testing.assert_array_equal(
+        sc.open_scene(tmp_path).timestamps(), [[5.0] * 2, [5.25] * 2, [5.5] * 2]
+    )
+    rig["timestamps"] = [5.0, "x", 6.0]
+    (tmp_path / "rig.json").write_text(json.dumps(rig))
+    with pytest.raises(sc.SceneError, match="timestamps must be numbers"):
+        sc.open_scene(tmp_path)

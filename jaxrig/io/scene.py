@@ -17,8 +17,10 @@ Layout (the same for real captures and synthetic scenes)::
 
 Without ``rig.json`` (or without its ``cameras`` key) the cameras are the
 ``cam*`` folders and ``cam*`` videos of SCENE, in natural order (cam2 < cam10).
-A timestamps file holds one time in seconds per frame (first column of each
-non-comment line); otherwise camera k's frame i is at ``i / fps`` with fps from
+Timestamps (seconds) come from a camera entry's ``timestamps``, else rig.json's
+top-level ``timestamps`` (a list shared by all cameras, or a mapping camera ->
+file or list); a file holds one time per frame (first column of each
+non-comment line). Otherwise camera k's frame i is at ``i / fps`` with fps from
 the camera entry, then rig.json, then the video header, then 30.
 
 `RigScene` yields one synchronized rig timestep (`RigFrame`) at a time, decoding
@@ -246,8 +248,9 @@ def _video_header(path: str, camera: str) -> tuple[int, int, int, float | None]:
 
 
 def _camera_info(
-    root: str, name: str, source: str, fps: float | None, ts_file: str | None
+    root: str, name: str, source: str, fps: float | None, ts_spec: str | list | None
 ) -> CameraInfo:
+    """Header-only facts of one camera; ``ts_spec`` is a timestamps file or a list of times."""
     if os.path.isdir(source):
         files = tuple(
             os.path.join(source, f)
@@ -262,13 +265,18 @@ def _camera_info(
         files = ()
         w, h, n, header_fps = _video_header(source, name)
         kind = "video"
-    if ts_file is not None:
-        ts_path = ts_file if os.path.isabs(ts_file) else os.path.join(root, ts_file)
-        ts = _read_timestamps(ts_path, name)
+    if ts_spec is not None:
+        if isinstance(ts_spec, str):
+            where = ts_spec if os.path.isabs(ts_spec) else os.path.join(root, ts_spec)
+            ts = _read_timestamps(where, name)
+        else:
+            where = os.path.join(root, "rig.json")
+            try:
+                ts = np.asarray(ts_spec, np.float64).reshape(-1)
+            except (TypeError, ValueError) as e:
+                raise SceneError(f"{where}: camera {name}: timestamps must be numbers") from e
         if ts.shape[0] < n:
-            raise SceneError(
-                f"camera {name}: {ts_path} has {ts.shape[0]} timestamps for {n} frames"
-            )
+            raise SceneError(f"camera {name}: {where} has {ts.shape[0]} timestamps for {n} frames")
         ts = ts[:n]
     else:
         rate = fps or header_fps or DEFAULT_FPS
@@ -390,11 +398,11 @@ class RigScene:
                     f"camera {e['name']}{where} not found in {root}: no {tried}"
                 )
             fps = e.get("fps", rig_fps)
-            ts_map = rig.get("timestamps")
-            ts_file = e.get("timestamps") or (
-                ts_map.get(e["name"]) if isinstance(ts_map, dict) else None
-            )
-            infos.append(_camera_info(root, e["name"], src, fps, ts_file))
+            shared = rig.get("timestamps")
+            if isinstance(shared, dict):
+                shared = shared.get(e["name"])
+            ts_spec = e.get("timestamps", shared)
+            infos.append(_camera_info(root, e["name"], src, fps, ts_spec))
         self.cameras: tuple[CameraInfo, ...] = tuple(infos)
         self.num_source_frames = self._common_length(infos)
         if target_fps is not None:
