@@ -28,6 +28,7 @@ _BLUR = flags.DEFINE_integer("motion_blur_samples", 1, "sub-frames averaged per 
 _EXPOSURE = flags.DEFINE_float("exposure_time", 0.1, "seconds spanned by the motion blur")
 _NOISE = flags.DEFINE_float("noise_sigma", 0.0, "Gaussian sensor noise std on [0, 1] values")
 _SS = flags.DEFINE_integer("supersample", 3, "odd samples per pixel side (anti-aliasing)")
+_WORKERS = flags.DEFINE_integer("workers", 2, "rendering processes")
 
 
 def _gains(spec: str, k: int, seed: int):
@@ -61,7 +62,7 @@ def main(argv):
         seed=_SEED.value,
     )
     meta = {"scene": _SCENE.value, "rig": _RIG.value, "seed": _SEED.value}
-    summary = synthetic.write_scene(_OUT.value, scene, rig, traj, options, meta)
+    summary = synthetic.write_scene(_OUT.value, scene, rig, traj, options, meta, _WORKERS.value)
     print(json.dumps(summary))
 
 

@@ -20,7 +20,6 @@ Cylinders are vertical: side ``u = r * (atan2(p_y, p_x) + pi)``, ``v = z - z0``;
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -134,17 +133,3 @@ class Scene:
     atlas: TextureAtlas
     sky: Sky
     layout: dict = field(default_factory=dict)
-
-    @functools.cached_property
-    def device_textures(self):
-        """The atlas as JAX arrays (converted once per scene)."""
-        import jax.numpy as jnp
-
-        a = self.atlas
-        return {
-            "texels": jnp.asarray(a.texels),
-            "level_offset": jnp.asarray(a.level_offset),
-            "level_size": jnp.asarray(a.level_size),
-            "num_levels": jnp.asarray(a.num_levels),
-            "wrap": jnp.asarray(a.wrap),
-        }

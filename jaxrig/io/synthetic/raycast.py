@@ -36,6 +36,13 @@ __all__ = ["AMBIENT", "DIFFUSE", "render_image", "render_view", "visible_primiti
 AMBIENT = 0.55
 DIFFUSE = 0.45
 _EPS_T = 1e-4  # minimal ray parameter (m): hits closer than this are ignored
+_MIN_COS = 0.02  # incidence cosine floor for the texture footprint
+
+# Columns of the per-face table (one row per box face group, cylinder part, ground).
+_F_MAT, _F_SU, _F_SV, _F_OU, _F_OV, _F_TEXEL, _F_TOP, _F_WRAP = range(8)
+
+# The kernels below work on separate ``[N]`` arrays per coordinate ("structure of
+# arrays"): stacking ``[N, 3]`` intermediates made XLA's CPU loops ~20x slower.
 
 
 def _safe_inv(x: Array) -> Array:
@@ -47,73 +54,66 @@ def _rotate_to_box(cos_yaw, sin_yaw, x, y):
     return cos_yaw * x + sin_yaw * y, -sin_yaw * x + cos_yaw * y
 
 
-def _box_slabs(rel, half, cos_yaw, sin_yaw, dirs):
-    """Per-axis entry/exit ray parameters against one box per ray (or broadcast).
+def _box_slabs(g, origin, dirs):
+    """Slab test of rays against boxes.
 
     Args:
-      rel: ``[..., 3]`` ray origin minus box centre, world frame.
-      half: ``[..., 3]`` half size; cos_yaw, sin_yaw: ``[...]``.
-      dirs: ``[..., 3]`` unit ray directions, world frame.
+      g: box parameters, each ``[]`` or ``[N]``: ``(cx, cy, cz, hx, hy, hz, cos, sin)``.
+      origin: ``[3]`` ray origin (world).
+      dirs: ``(dx, dy, dz)`` each ``[N]``, unit directions (world).
 
-    Returns: ``(near [..., 3], far [..., 3], o_local [..., 3], d_local [..., 3])``.
+    Returns: ``(near (3 x [N]), far (3 x [N]), o_local (3), d_local (3))`` in the box frame.
     """
-    ox, oy = _rotate_to_box(cos_yaw, sin_yaw, rel[..., 0], rel[..., 1])
-    dx, dy = _rotate_to_box(cos_yaw, sin_yaw, dirs[..., 0], dirs[..., 1])
-    o_l = jnp.stack([ox, oy, rel[..., 2]], -1)
-    d_l = jnp.stack([dx, dy, dirs[..., 2]], -1)
-    inv = _safe_inv(d_l)
-    mid = -o_l * inv
-    spread = half * jnp.abs(inv)
-    return mid - spread, mid + spread, o_l, d_l
+    cx, cy, cz, hx, hy, hz, cos_yaw, sin_yaw = g
+    dx, dy, dz = dirs
+    lox, loy = _rotate_to_box(cos_yaw, sin_yaw, origin[0] - cx, origin[1] - cy)
+    loz = origin[2] - cz
+    ldx, ldy = _rotate_to_box(cos_yaw, sin_yaw, dx, dy)
+    o_l, d_l = (lox, loy, loz), (ldx, ldy, dz)
+    near, far = [], []
+    for o, d, h in zip(o_l, d_l, (hx, hy, hz), strict=True):
+        inv = _safe_inv(d)
+        mid, spread = -o * inv, h * jnp.abs(inv)
+        near.append(mid - spread)
+        far.append(mid + spread)
+    return near, far, o_l, d_l
 
 
-def _cast_boxes(boxes, count, origin, dirs):
-    """Nearest hit among the first ``count`` boxes, per ray.
-
-    Works on separate coordinate arrays (``dirs``: a tuple of three ``[N]`` arrays,
-    world frame) so XLA fuses each box test into one loop over the rays; stacking
-    ``[N, 3]`` intermediates here was 20x slower.
+def _cast_boxes(box_geom, count, origin, dirs):
+    """Nearest hit among the first ``count`` rows of ``box_geom [B, 8]``, per ray.
 
     Returns ``(t [N], index [N] int32)``, ``t = inf`` where no box is hit.
     """
-    dx, dy, dz = dirs
-    inv_dz = _safe_inv(dz)
 
     def body(i, carry):
         t_best, i_best = carry
-        rel = origin - boxes["centre"][i]
-        h = boxes["half_size"][i]
-        cy, sy = boxes["cos_yaw"][i], boxes["sin_yaw"][i]
-        lx, ly = _rotate_to_box(cy, sy, rel[0], rel[1])
-        ldx, ldy = _rotate_to_box(cy, sy, dx, dy)
-        idx, idy = _safe_inv(ldx), _safe_inv(ldy)
-        mx, my, mz = -lx * idx, -ly * idy, -rel[2] * inv_dz
-        sx, sy_, sz = h[0] * jnp.abs(idx), h[1] * jnp.abs(idy), h[2] * jnp.abs(inv_dz)
-        t_near = jnp.maximum(jnp.maximum(mx - sx, my - sy_), mz - sz)
-        t_far = jnp.minimum(jnp.minimum(mx + sx, my + sy_), mz + sz)
+        g = box_geom[i]
+        near, far, _, _ = _box_slabs(tuple(g[k] for k in range(8)), origin, dirs)
+        t_near = jnp.maximum(jnp.maximum(near[0], near[1]), near[2])
+        t_far = jnp.minimum(jnp.minimum(far[0], far[1]), far[2])
         t = jnp.where((t_near <= t_far) & (t_near > _EPS_T), t_near, jnp.inf)
         better = t < t_best
         return jnp.where(better, t, t_best), jnp.where(better, i, i_best)
 
-    n = dx.shape[0]
+    n = dirs[0].shape[0]
     init = (jnp.full((n,), jnp.inf, jnp.float32), jnp.zeros((n,), jnp.int32))
     return jax.lax.fori_loop(0, count, body, init)
 
 
-def _cylinder_t(rel, radius, height, dirs, inv_dz):
-    """Ray parameters of the side (outer root) and of the two caps of a vertical cylinder.
+def _cylinder_t(g, origin, dirs, inv_a, inv_dz):
+    """Ray parameters ``(t_side, t_top, t_bottom)`` ``[N]`` of vertical cylinders.
 
-    Args: rel ``[..., 3]`` origin minus base centre; radius, height ``[...]``;
-      dirs ``[..., 3]``; inv_dz ``[...]``.
-    Returns: ``(t_side, t_top, t_bottom)``, each ``[...]``, inf where not hit.
+    ``g = (bx, by, bz, radius, height)`` (scalars or ``[N]``); ``inv_a = 1 / (dx^2 +
+    dy^2)`` and ``inv_dz = 1 / dz`` per ray. inf where not hit (outer root only: the
+    camera is never inside a cylinder).
     """
-    ox, oy, oz = rel[..., 0], rel[..., 1], rel[..., 2]
-    dx, dy, dz = dirs[..., 0], dirs[..., 1], dirs[..., 2]
-    a = jnp.maximum(dx * dx + dy * dy, 1e-12)
+    bx, by, bz, radius, height = g
+    dx, dy, dz = dirs
+    ox, oy, oz = origin[0] - bx, origin[1] - by, origin[2] - bz
     b = ox * dx + oy * dy
     c = ox * ox + oy * oy - radius * radius
-    disc = b * b - a * c
-    t_side = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / a
+    disc = b * b - c / inv_a
+    t_side = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) * inv_a
     z_side = oz + t_side * dz
     side_ok = (disc > 0) & (t_side > _EPS_T) & (z_side >= 0) & (z_side <= height)
     t_side = jnp.where(side_ok, t_side, jnp.inf)
@@ -124,123 +124,128 @@ def _cylinder_t(rel, radius, height, dirs, inv_dz):
         ok = (t > _EPS_T) & (px * px + py * py <= radius * radius)
         return jnp.where(ok, t, jnp.inf)
 
-    return t_side, cap(height), cap(jnp.zeros_like(height))
+    return t_side, cap(height), cap(0.0)
 
 
-def _cast_cylinders(cyl, count, origin, dirs, inv_dz):
-    """Nearest cylinder hit per ray: ``(t [N], index [N] int32)``."""
-    n = dirs.shape[0]
+def _cast_cylinders(cyl_geom, count, origin, dirs, inv_a, inv_dz):
+    """Nearest hit among the first ``count`` rows of ``cyl_geom [C, 5]``: ``(t, index)``."""
 
     def body(i, carry):
         t_best, i_best = carry
-        rel = (origin - cyl["base"][i])[None, :]
-        ts = _cylinder_t(rel, cyl["radius"][i], cyl["height"][i], dirs, inv_dz)
+        g = cyl_geom[i]
+        ts = _cylinder_t(tuple(g[k] for k in range(5)), origin, dirs, inv_a, inv_dz)
         t = jnp.minimum(jnp.minimum(ts[0], ts[1]), ts[2])
         better = t < t_best
         return jnp.where(better, t, t_best), jnp.where(better, i, i_best)
 
+    n = dirs[0].shape[0]
     init = (jnp.full((n,), jnp.inf, jnp.float32), jnp.zeros((n,), jnp.int32))
     return jax.lax.fori_loop(0, count, body, init)
 
 
+def _box_surface(box_geom, idx, origin, dirs, t):
+    """Hit coordinates on the winning boxes ``idx [N]``.
+
+    Returns ``(u, v, axis, normal (3 x [N]))``: face coordinates in metres (see
+    `geometry`), the local axis of the face normal (0, 1, 2) and the world normal.
+    """
+    g = box_geom[idx]  # [N, 8]
+    cols = tuple(g[:, k] for k in range(8))
+    near, _, o_l, d_l = _box_slabs(cols, origin, dirs)
+    is_x = (near[0] >= near[1]) & (near[0] >= near[2])
+    is_y = ~is_x & (near[1] >= near[2])
+    is_z = ~is_x & ~is_y
+    d_axis = jnp.where(is_x, d_l[0], jnp.where(is_y, d_l[1], d_l[2]))
+    sign = jnp.where(d_axis > 0, -1.0, 1.0)
+    px, py, pz = (o + t * d for o, d in zip(o_l, d_l, strict=True))
+    hx, hy, hz, cos_yaw, sin_yaw = cols[3], cols[4], cols[5], cols[6], cols[7]
+    pos = sign > 0
+    u = jnp.where(is_x, jnp.where(pos, hy + py, hy - py),
+                  jnp.where(is_y, jnp.where(pos, hx - px, hx + px), hx + px))
+    v = jnp.where(is_z, hy + py, hz + pz)
+    nlx, nly = jnp.where(is_x, sign, 0.0), jnp.where(is_y, sign, 0.0)
+    normal = (cos_yaw * nlx - sin_yaw * nly, sin_yaw * nlx + cos_yaw * nly,
+              jnp.where(is_z, sign, 0.0))
+    axis = jnp.where(is_x, 0, jnp.where(is_y, 1, 2))
+    return u, v, axis, normal
+
+
+def _cylinder_surface(cyl_geom, idx, origin, dirs, t, inv_a, inv_dz):
+    """Hit coordinates on the winning cylinders: ``(u, v, is_cap, normal (3 x [N]))``."""
+    g = cyl_geom[idx]
+    bx, by, bz, radius, height = (g[:, k] for k in range(5))
+    t_side, _, _ = _cylinder_t((bx, by, bz, radius, height), origin, dirs, inv_a, inv_dz)
+    is_side = t_side <= t * (1 + 1e-6)
+    px, py, pz = (origin[k] - b + t * d for k, b, d in zip(range(3), (bx, by, bz), dirs,
+                                                          strict=True))
+    u = jnp.where(is_side, radius * (jnp.arctan2(py, px) + jnp.pi), px + radius)
+    v = jnp.where(is_side, pz, py + radius)
+    inv_r = 1.0 / jnp.maximum(radius, 1e-6)
+    normal = (jnp.where(is_side, px * inv_r, 0.0), jnp.where(is_side, py * inv_r, 0.0),
+              jnp.where(is_side, 0.0, jnp.where(pz > 0.5 * height, 1.0, -1.0)))
+    return u, v, ~is_side, normal
+
+
 def _unpack(texel: Array) -> Array:
+    """``[N]`` packed uint32 texels to ``[N, 3]`` float32 in [0, 1]."""
     chans = [(texel >> s) & jnp.uint32(255) for s in (0, 8, 16)]
-    return jnp.stack(chans, -1).astype(jnp.float32) / 255.0
+    return jnp.stack(chans, -1).astype(jnp.float32) * (1.0 / 255.0)
 
 
-def _bilinear(tex, mat, level, s, t):
+def _bilinear(tex, mat, level, s, t, wrap):
     """Bilinear lookup ``[N, 3]`` of material ``mat [N]`` at integer ``level [N]``.
 
-    ``s, t [N]`` are texture coordinates (``[0, 1)`` spans the image; t = 0 is row 0).
+    ``s, t [N]``: texture coordinates, already reduced to ``[0, 1)`` where ``wrap``.
     """
-    off = tex["level_offset"][mat, level]
-    size = tex["level_size"][mat, level]
-    w, h = size[..., 0], size[..., 1]
-    wrap = tex["wrap"][mat]
+    row = tex["levels"][mat, level]  # [N, 3]: offset, width, height
+    off, w, h = row[:, 0], row[:, 1], row[:, 2]
     x = s * w.astype(jnp.float32) - 0.5
     y = t * h.astype(jnp.float32) - 0.5
-    x0, y0 = jnp.floor(x), jnp.floor(y)
-    fx, fy = x - x0, y - y0
-    x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
-    # Clamped materials: left of / above the first texel centre use that texel alone.
+    x0f, y0f = jnp.floor(x), jnp.floor(y)
+    fx, fy = x - x0f, y - y0f
+    x0, y0 = x0f.astype(jnp.int32), y0f.astype(jnp.int32)
+    # Wrapping: texel -1 is the last one. Clamping: before the first texel centre,
+    # use that texel alone; the quads already repeat the edge texel past the end.
     fx = jnp.where(~wrap & (x0 < 0), 0.0, fx)
     fy = jnp.where(~wrap & (y0 < 0), 0.0, fy)
-    xi = jnp.where(wrap, jnp.mod(x0, w), jnp.clip(x0, 0, w - 1))
-    yi = jnp.where(wrap, jnp.mod(y0, h), jnp.clip(y0, 0, h - 1))
+    xi = jnp.where(x0 < 0, jnp.where(wrap, w - 1, 0), jnp.minimum(x0, w - 1))
+    yi = jnp.where(y0 < 0, jnp.where(wrap, h - 1, 0), jnp.minimum(y0, h - 1))
     quad = tex["texels"][off + yi * w + xi]  # [N, 4]
-    c = [_unpack(quad[:, k]) for k in range(4)]
     fx, fy = fx[:, None], fy[:, None]
-    top = c[0] * (1 - fx) + c[1] * fx
-    bottom = c[2] * (1 - fx) + c[3] * fx
+    top = _unpack(quad[:, 0]) * (1 - fx) + _unpack(quad[:, 1]) * fx
+    bottom = _unpack(quad[:, 2]) * (1 - fx) + _unpack(quad[:, 3]) * fx
     return top * (1 - fy) + bottom * fy
 
 
-def _trilinear(tex, mat, s, t, lod):
+def _trilinear(tex, mat, s, t, lod, top_level, wrap):
     """Mip-mapped lookup ``[N, 3]``; ``lod [N]`` in levels (0 = full resolution)."""
-    top_level = (tex["num_levels"][mat] - 1).astype(jnp.float32)
     lod = jnp.clip(lod, 0.0, top_level)
-    l0 = jnp.floor(lod)
-    frac = (lod - l0)[:, None]
-    l0 = l0.astype(jnp.int32)
+    l0f = jnp.floor(lod)
+    frac = (lod - l0f)[:, None]
+    l0 = l0f.astype(jnp.int32)
     l1 = jnp.minimum(l0 + 1, top_level.astype(jnp.int32))
-    return _bilinear(tex, mat, l0, s, t) * (1 - frac) + _bilinear(tex, mat, l1, s, t) * frac
-
-
-def _box_surface(boxes, idx, origin, dirs, t):
-    """Face coordinates of box hits. Returns ``(u, v, group, is_side, normal_world)``."""
-    take = lambda a: a[idx]
-    rel = origin[None, :] - take(boxes["centre"])
-    half = take(boxes["half_size"])
-    cy, sy = take(boxes["cos_yaw"]), take(boxes["sin_yaw"])
-    near, _, o_l, d_l = _box_slabs(rel, half, cy, sy, dirs)
-    axis = jnp.argmax(near, axis=-1)
-    p = o_l + t[:, None] * d_l
-    sign = -jnp.sign(jnp.take_along_axis(d_l, axis[:, None], -1)[:, 0])
-    sign = jnp.where(sign == 0, 1.0, sign)
-    hx, hy, hz = half[:, 0], half[:, 1], half[:, 2]
-    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
-    u = jnp.where(axis == 0, jnp.where(sign > 0, hy + py, hy - py),
-                  jnp.where(axis == 1, jnp.where(sign > 0, hx - px, hx + px), hx + px))
-    v = jnp.where(axis == 2, hy + py, hz + pz)
-    n_local = jax.nn.one_hot(axis, 3, dtype=jnp.float32) * sign[:, None]
-    nx = cy * n_local[:, 0] - sy * n_local[:, 1]
-    ny = sy * n_local[:, 0] + cy * n_local[:, 1]
-    normal = jnp.stack([nx, ny, n_local[:, 2]], -1)
-    return u, v, axis.astype(jnp.int32), axis != 2, normal
-
-
-def _cylinder_surface(cyl, idx, origin, dirs, t, inv_dz):
-    """Coordinates of cylinder hits: ``(u, v, part (0 side, 1 cap), is_side, normal)``."""
-    base, radius, height = cyl["base"][idx], cyl["radius"][idx], cyl["height"][idx]
-    rel = origin[None, :] - base
-    t_side, _, _ = _cylinder_t(rel, radius, height, dirs, inv_dz)
-    is_side = t_side <= t * (1 + 1e-6)
-    p = rel + t[:, None] * dirs
-    ang = jnp.arctan2(p[:, 1], p[:, 0]) + jnp.pi
-    u = jnp.where(is_side, radius * ang, p[:, 0] + radius)
-    v = jnp.where(is_side, p[:, 2], p[:, 1] + radius)
-    r_safe = jnp.maximum(radius, 1e-6)
-    side_n = jnp.stack([p[:, 0] / r_safe, p[:, 1] / r_safe, jnp.zeros_like(u)], -1)
-    cap_n = jnp.stack([jnp.zeros_like(u), jnp.zeros_like(u), jnp.sign(p[:, 2] - 0.5 * height)], -1)
-    normal = jnp.where(is_side[:, None], side_n, cap_n)
-    return u, v, jnp.where(is_side, 0, 1).astype(jnp.int32), is_side, normal
+    c0 = _bilinear(tex, mat, l0, s, t, wrap)
+    c1 = _bilinear(tex, mat, l1, s, t, wrap)
+    return c0 * (1 - frac) + c1 * frac
 
 
 def _sky(sky, dirs):
-    """Sky colour ``[N, 3]`` for unit directions ``[N, 3]`` (world frame)."""
-    elev = jnp.clip(dirs[:, 2], 0.0, 1.0)[:, None]
+    """Sky colour ``[N, 3]`` for unit directions (3 x ``[N]``, world frame)."""
+    dx, dy, dz = dirs
+    elev = jnp.clip(dz, 0.0, 1.0)[:, None]
     grad = sky["horizon"][None, :] + (sky["zenith"] - sky["horizon"])[None, :] * elev**0.6
-    glow = jnp.maximum(dirs @ sky["sun_direction"], 0.0)[:, None]
+    sun = sky["sun_direction"]
+    glow = jnp.maximum(dx * sun[0] + dy * sun[1] + dz * sun[2], 0.0)[:, None]
     return jnp.clip(grad + 0.25 * glow**32, 0.0, 1.0)
 
 
 def render_image(
     tex: dict,
-    boxes: dict,
+    box_geom: Array,
     box_count: Array,
-    cylinders: dict,
-    cylinder_count: Array,
-    ground: dict,
+    cyl_geom: Array,
+    cyl_count: Array,
+    faces: Array,
     sky: dict,
     world_from_cam: jaxlie.SE3,
     intrinsics: Array,
@@ -252,14 +257,15 @@ def render_image(
     """Ray-cast one pinhole image. Pure JAX; jit with static ``width/height/supersample``.
 
     Args:
-      tex: `Scene.device_textures`.
-      boxes: dict of ``centre [B, 3]``, ``half_size [B, 3]``, ``cos_yaw [B]``, ``sin_yaw
-        [B]``, ``material [B, 3]``, ``tex_scale [B, 3, 2]``, ``tex_offset [B, 3, 2]``.
-      box_count: int32 scalar; only the first ``box_count`` boxes are cast against.
-      cylinders: dict of ``base [C, 3]``, ``radius [C]``, ``height [C]``, ``material [C,
-        2]``, ``tex_scale [C, 2, 2]``, ``tex_offset [C, 2, 2]``; first ``cylinder_count``.
-      ground: dict of ``material []``, ``tex_scale [2]``, ``tex_offset [2]``.
-      sky: dict of ``horizon [3]``, ``zenith [3]``, ``sun_direction [3]``.
+      tex: ``{"texels": [T, 4] uint32, "levels": [M, L, 3] int32}`` (see `atlas`).
+      box_geom: ``[B, 8]`` float32 rows ``(cx, cy, cz, hx, hy, hz, cos(yaw), sin(yaw))``;
+        only the first ``box_count`` (int32 scalar) rows are cast against.
+      cyl_geom: ``[C, 5]`` float32 rows ``(base x, y, z, radius, height)``; first
+        ``cyl_count``.
+      faces: ``[3 B + 2 C + 1, 8]`` float32 rows ``(material, su, sv, ou, ov, texel
+        metres, top mip level, wrap)``: box i's faces normal to local axis a at row
+        ``3 i + a``, cylinder j's side / cap at ``3 B + 2 j + (0 | 1)``, ground last.
+      sky: ``{"horizon": [3], "zenith": [3], "sun_direction": [3]}``.
       world_from_cam: camera pose, OpenCV camera axes, world z up.
       intrinsics: ``[4]`` ``(fx, fy, cx, cy)`` pixels.
 
@@ -269,71 +275,97 @@ def render_image(
     """
     if supersample < 1 or supersample % 2 == 0:
         raise ValueError(f"supersample must be odd and >= 1, got {supersample}")
-    ss = supersample
+    rows = min(_ROWS_PER_CHUNK, height)
+    n_chunks = -(-height // rows)
+
+    def chunk(row0):
+        return _render_rows(tex, box_geom, box_count, cyl_geom, cyl_count, faces, sky,
+                            world_from_cam, intrinsics, row0, rows, width, supersample)
+
+    rgb, depth = jax.lax.map(chunk, jnp.arange(n_chunks, dtype=jnp.int32) * rows)
+    rgb = rgb.reshape(n_chunks * rows, width, 3)[:height]
+    depth = depth.reshape(n_chunks * rows, width)[:height]
+    return rgb, depth
+
+
+# Rays are cast in blocks of this many pixel rows (all their sub-samples), so every
+# per-primitive pass over the rays stays in cache.
+_ROWS_PER_CHUNK = 4
+
+
+def _render_rows(tex, box_geom, box_count, cyl_geom, cyl_count, faces, sky, world_from_cam,
+                 intrinsics, row0, rows, width, ss):
+    """`render_image` for pixel rows ``row0 .. row0 + rows - 1``.
+
+    Returns ``rgb [rows, W, 3]`` and ``depth [rows, W]``.
+    """
+    n_box, n_cyl = box_geom.shape[0], cyl_geom.shape[0]
     offs = (jnp.arange(ss, dtype=jnp.float32) + 0.5) / ss
     u = (jnp.arange(width, dtype=jnp.float32)[:, None] + offs[None, :]).reshape(-1)
-    v = (jnp.arange(height, dtype=jnp.float32)[:, None] + offs[None, :]).reshape(-1)
-    uu, vv = jnp.meshgrid(u, v, indexing="xy")  # [H*ss, W*ss]
+    v = (jnp.arange(rows, dtype=jnp.float32)[:, None] + offs[None, :]).reshape(-1)
+    v = v + row0.astype(jnp.float32)
+    uu, vv = jnp.meshgrid(u, v, indexing="xy")  # [rows*ss, W*ss]
+    height = rows
     fx, fy, cx, cy = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3]
-    d_cam = jnp.stack([(uu - cx) / fx, (vv - cy) / fy, jnp.ones_like(uu)], -1).reshape(-1, 3)
+    xc, yc = ((uu - cx) / fx).reshape(-1), ((vv - cy) / fy).reshape(-1)
     rot = world_from_cam.rotation().as_matrix()
-    dirs = d_cam @ rot.T
-    dirs = dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
+    raw = [rot[k, 0] * xc + rot[k, 1] * yc + rot[k, 2] for k in range(3)]
+    inv_len = jax.lax.rsqrt(raw[0] * raw[0] + raw[1] * raw[1] + raw[2] * raw[2])
+    dirs = tuple(r * inv_len for r in raw)
     origin = world_from_cam.translation()
-    inv_dz = _safe_inv(dirs[:, 2])
+    inv_dz = _safe_inv(dirs[2])
+    inv_a = 1.0 / jnp.maximum(dirs[0] * dirs[0] + dirs[1] * dirs[1], 1e-12)
 
-    t_box, i_box = _cast_boxes(boxes, box_count, origin, (dirs[:, 0], dirs[:, 1], dirs[:, 2]))
-    t_cyl, i_cyl = _cast_cylinders(cylinders, cylinder_count, origin, dirs, inv_dz)
-    t_gnd = jnp.where(dirs[:, 2] < -1e-9, -origin[2] * inv_dz, jnp.inf)
+    t_box, i_box = _cast_boxes(box_geom, box_count, origin, dirs)
+    t_cyl, i_cyl = _cast_cylinders(cyl_geom, cyl_count, origin, dirs, inv_a, inv_dz)
+    t_gnd = jnp.where(dirs[2] < -1e-9, -origin[2] * inv_dz, jnp.inf)
     t_gnd = jnp.where(t_gnd > _EPS_T, t_gnd, jnp.inf)
     t = jnp.minimum(jnp.minimum(t_box, t_cyl), t_gnd)
-    kind = jnp.where(t_box <= t, 0, jnp.where(t_cyl <= t, 1, 2))  # 0 box, 1 cyl, 2 ground
     hit = jnp.isfinite(t)
+    is_box = hit & (t_box <= t)
+    is_cyl = hit & ~is_box & (t_cyl <= t)
     t_safe = jnp.where(hit, t, 1.0)
 
-    bu, bv, bgroup, bside, bn = _box_surface(boxes, i_box, origin, dirs, t_safe)
-    cu, cv, cpart, cside, cn = _cylinder_surface(cylinders, i_cyl, origin, dirs, t_safe, inv_dz)
-    p_world = origin[None, :] + t_safe[:, None] * dirs
-    is_box, is_cyl = kind == 0, kind == 1
-    u_m = jnp.where(is_box, bu, jnp.where(is_cyl, cu, p_world[:, 0]))
-    v_m = jnp.where(is_box, bv, jnp.where(is_cyl, cv, p_world[:, 1]))
-    side = jnp.where(is_box, bside, jnp.where(is_cyl, cside, False))
-    normal = jnp.where(is_box[:, None], bn, jnp.where(is_cyl[:, None], cn,
-                                                      jnp.array([0.0, 0.0, 1.0])[None, :]))
-    mat = jnp.where(is_box, boxes["material"][i_box, bgroup],
-                    jnp.where(is_cyl, cylinders["material"][i_cyl, cpart], ground["material"]))
-    scale = jnp.where(is_box[:, None], boxes["tex_scale"][i_box, bgroup],
-                      jnp.where(is_cyl[:, None], cylinders["tex_scale"][i_cyl, cpart],
-                                ground["tex_scale"][None, :]))
-    offset = jnp.where(is_box[:, None], boxes["tex_offset"][i_box, bgroup],
-                       jnp.where(is_cyl[:, None], cylinders["tex_offset"][i_cyl, cpart],
-                                 ground["tex_offset"][None, :]))
-    s_tex = u_m * scale[:, 0] + offset[:, 0]
-    t_tex = v_m * scale[:, 1] + offset[:, 1]
+    bu, bv, b_axis, bn = _box_surface(box_geom, i_box, origin, dirs, t_safe)
+    cu, cv, c_cap, cn = _cylinder_surface(cyl_geom, i_cyl, origin, dirs, t_safe, inv_a, inv_dz)
+    gx, gy = (origin[k] + t_safe * dirs[k] for k in range(2))
+    pick = lambda b, c, g: jnp.where(is_box, b, jnp.where(is_cyl, c, g))
+    u_m, v_m = pick(bu, cu, gx), pick(bv, cv, gy)
+    normal = tuple(pick(bn[k], cn[k], float(k == 2)) for k in range(3))
+    side = pick(b_axis != 2, ~c_cap, False)
+    face = pick(3 * i_box + b_axis, 3 * n_box + 2 * i_cyl + c_cap.astype(jnp.int32),
+                3 * n_box + 2 * n_cyl)
+    row = faces[face]  # [N, 8]
+    mat = row[:, _F_MAT].astype(jnp.int32)
+    wrap = row[:, _F_WRAP] > 0.5
+    s_tex = u_m * row[:, _F_SU] + row[:, _F_OU]
+    t_tex = v_m * row[:, _F_SV] + row[:, _F_OV]
     t_tex = jnp.where(side, 1.0 - t_tex, t_tex)
+    s_tex = jnp.where(wrap, s_tex - jnp.floor(s_tex), s_tex)
+    t_tex = jnp.where(wrap, t_tex - jnp.floor(t_tex), t_tex)
 
-    base = tex["level_size"][mat, 0].astype(jnp.float32)
-    texel_m = jnp.maximum(1.0 / jnp.maximum(jnp.abs(scale[:, 0]) * base[:, 0], 1e-9),
-                          1.0 / jnp.maximum(jnp.abs(scale[:, 1]) * base[:, 1], 1e-9))
-    cos_inc = jnp.maximum(jnp.abs(jnp.sum(normal * dirs, -1)), 0.02)
-    footprint = t_safe / (ss * jnp.minimum(fx, fy)) / cos_inc
-    lod = jnp.log2(jnp.maximum(footprint / texel_m, 1e-6))
-    albedo = _trilinear(tex, mat, s_tex, t_tex, lod)
-    light = AMBIENT + DIFFUSE * jnp.maximum(normal @ sky["sun_direction"], 0.0)
+    cos_inc = jnp.abs(normal[0] * dirs[0] + normal[1] * dirs[1] + normal[2] * dirs[2])
+    footprint = t_safe / (ss * jnp.minimum(fx, fy) * jnp.maximum(cos_inc, _MIN_COS))
+    lod = jnp.log2(jnp.maximum(footprint / row[:, _F_TEXEL], 1e-6))
+    albedo = _trilinear(tex, mat, s_tex, t_tex, lod, row[:, _F_TOP], wrap)
+    sun = sky["sun_direction"]
+    lambert = jnp.maximum(normal[0] * sun[0] + normal[1] * sun[1] + normal[2] * sun[2], 0.0)
+    light = AMBIENT + DIFFUSE * lambert
     colour = jnp.where(hit[:, None], albedo * light[:, None], _sky(sky, dirs))
 
     rgb = colour.reshape(height, ss, width, ss, 3).mean(axis=(1, 3))
-    z_cam = t * (dirs @ rot[:, 2])
-    z_cam = jnp.where(hit, z_cam, jnp.inf).reshape(height, ss, width, ss)
+    z_cam = jnp.where(hit, t * inv_len, jnp.inf).reshape(height, ss, width, ss)
     depth = z_cam[:, ss // 2, :, ss // 2]
     return rgb.astype(jnp.float32), depth.astype(jnp.float32)
 
 
+
+
 @functools.partial(jax.jit, static_argnames=("width", "height", "supersample"))
-def _render_image_jit(tex, boxes, nb, cyl, nc, ground, sky, world_from_cam_matrix, intr,
+def _render_image_jit(tex, box_geom, nb, cyl_geom, nc, faces, sky, world_from_cam_matrix, intr,
                       *, width, height, supersample):
     world_from_cam = jaxlie.SE3.from_matrix(world_from_cam_matrix)
-    return render_image(tex, boxes, nb, cyl, nc, ground, sky, world_from_cam, intr,
+    return render_image(tex, box_geom, nb, cyl_geom, nc, faces, sky, world_from_cam, intr,
                         width=width, height=height, supersample=supersample)
 
 
@@ -376,40 +408,40 @@ def _as_matrix(pose) -> np.ndarray:
     return m
 
 
-def _select(arrays: dict, keep: np.ndarray) -> dict:
-    """Visible primitives first; the array sizes stay fixed (one compile per scene)."""
-    order = np.concatenate([np.nonzero(keep)[0], np.nonzero(~keep)[0]])
-    return {k: jnp.asarray(v[order]) for k, v in arrays.items()}
+def _visible_first(keep: np.ndarray) -> np.ndarray:
+    """Permutation putting the visible primitives first (array sizes stay fixed, so one
+    compile serves every view of a scene)."""
+    return np.concatenate([np.nonzero(keep)[0], np.nonzero(~keep)[0]])
+
+
+def _face_rows(atlas, material, scale, offset) -> np.ndarray:
+    """``[..., 8]`` face-table rows (see `render_image`) for materials ``[...]``."""
+    base = atlas.level_size[material, 0].astype(np.float64)  # [..., 2] (w, h)
+    texel = np.maximum(1.0 / np.maximum(np.abs(scale[..., 0]) * base[..., 0], 1e-9),
+                       1.0 / np.maximum(np.abs(scale[..., 1]) * base[..., 1], 1e-9))
+    top = atlas.num_levels[material] - 1
+    return np.stack([material, scale[..., 0], scale[..., 1], offset[..., 0], offset[..., 1],
+                     texel, top, atlas.wrap[material]], -1).astype(np.float32)
 
 
 @functools.lru_cache(maxsize=8)
-def _primitive_tables(scene: Scene):
-    b, c = scene.boxes, scene.cylinders
-    boxes = {
-        "centre": b.centre.astype(np.float32),
-        "half_size": b.half_size.astype(np.float32),
-        "cos_yaw": np.cos(b.yaw).astype(np.float32),
-        "sin_yaw": np.sin(b.yaw).astype(np.float32),
-        "material": b.material.astype(np.int32),
-        "tex_scale": b.tex_scale.astype(np.float32),
-        "tex_offset": b.tex_offset.astype(np.float32),
-    }
-    cyl = {
-        "base": c.base.astype(np.float32),
-        "radius": c.radius.astype(np.float32),
-        "height": c.height.astype(np.float32),
-        "material": c.material.astype(np.int32),
-        "tex_scale": c.tex_scale.astype(np.float32),
-        "tex_offset": c.tex_offset.astype(np.float32),
-    }
-    ground = {
-        "material": jnp.asarray(scene.ground_material, jnp.int32),
-        "tex_scale": jnp.asarray(scene.ground_tex_scale, jnp.float32),
-        "tex_offset": jnp.asarray(scene.ground_tex_offset, jnp.float32),
-    }
+def _scene_tables(scene: Scene):
+    """Host-side tables of ``scene``: geometry rows, face rows, corners, device textures."""
+    b, c, a = scene.boxes, scene.cylinders, scene.atlas
+    box_geom = np.concatenate([b.centre, b.half_size, np.cos(b.yaw)[:, None],
+                               np.sin(b.yaw)[:, None]], 1).astype(np.float32)
+    cyl_geom = np.concatenate([c.base, c.radius[:, None], c.height[:, None]], 1).astype(np.float32)
+    box_faces = _face_rows(a, b.material, b.tex_scale, b.tex_offset)  # [B, 3, 8]
+    cyl_faces = _face_rows(a, c.material, c.tex_scale, c.tex_offset)  # [C, 2, 8]
+    ground = _face_rows(a, np.asarray(scene.ground_material), scene.ground_tex_scale,
+                        scene.ground_tex_offset)  # [8]
+    levels = np.concatenate([a.level_offset[..., None], a.level_size], -1).astype(np.int32)
+    tex = {"texels": jnp.asarray(a.texels), "levels": jnp.asarray(levels)}
     sky = {k: jnp.asarray(getattr(scene.sky, k), jnp.float32)
            for k in ("horizon", "zenith", "sun_direction")}
-    return boxes, cyl, ground, sky, b.corners(), c.corners()
+    return dict(box_geom=box_geom, cyl_geom=cyl_geom, box_faces=box_faces, cyl_faces=cyl_faces,
+                ground=ground, tex=tex, sky=sky, box_corners=b.corners(),
+                cyl_corners=c.corners())
 
 
 def render_view(
@@ -438,19 +470,21 @@ def render_view(
         raise ValueError(f"image size must be positive, got {width}x{height}")
     cam_from_world = _as_matrix(cam_from_world)
     intr = np.asarray(intrinsics, np.float64).reshape(4)
-    boxes, cyl, ground, sky, box_corners, cyl_corners = _primitive_tables(scene)
-    keep_b = visible_primitives(box_corners, cam_from_world, intr, width, height)
-    keep_c = visible_primitives(cyl_corners, cam_from_world, intr, width, height)
-    world_from_cam = jnp.asarray(np.linalg.inv(cam_from_world), jnp.float32)
+    tables = _scene_tables(scene)
+    keep_b = visible_primitives(tables["box_corners"], cam_from_world, intr, width, height)
+    keep_c = visible_primitives(tables["cyl_corners"], cam_from_world, intr, width, height)
+    perm_b, perm_c = _visible_first(keep_b), _visible_first(keep_c)
+    faces = np.concatenate([tables["box_faces"][perm_b].reshape(-1, 8),
+                            tables["cyl_faces"][perm_c].reshape(-1, 8), tables["ground"][None]])
     rgb, depth = _render_image_jit(
-        scene.device_textures,
-        _select(boxes, keep_b),
+        tables["tex"],
+        jnp.asarray(tables["box_geom"][perm_b]),
         jnp.asarray(int(keep_b.sum()), jnp.int32),
-        _select(cyl, keep_c),
+        jnp.asarray(tables["cyl_geom"][perm_c]),
         jnp.asarray(int(keep_c.sum()), jnp.int32),
-        ground,
-        sky,
-        world_from_cam,
+        jnp.asarray(faces),
+        tables["sky"],
+        jnp.asarray(np.linalg.inv(cam_from_world), jnp.float32),
         jnp.asarray(intr, jnp.float32),
         width=int(width),
         height=int(height),

@@ -135,7 +135,7 @@ def _street_ground(rng, x0: float, length: float, y_half: float, texel: float) -
     marks = edge | dash
     for xc in rng.uniform(x0 + 30, x0 + length - 30, 2):  # zebra crossings
         stripes = (ay < 3.1) & ((ys % 1.0) < 0.5)
-        marks |= stripes[:, None] & (np.abs(xs[None, :] - xc) < 2.0)[None, :].reshape(1, -1)
+        marks |= stripes[:, None] & (np.abs(xs - xc) < 2.0)[None, :]
     wear = tx.fractal_noise(rng, H, W, 40, 3)[..., None]
     img = np.where(marks[..., None], white * (0.75 + 0.25 * wear), img)
     for xc in rng.uniform(x0, x0 + length, int(length / 25)):  # manhole covers

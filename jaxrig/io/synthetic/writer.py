@@ -22,6 +22,7 @@ same pose. Exposure gain and noise apply to the PNGs only, never to depth.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -124,6 +125,23 @@ def capture_frame(
     return img8, depth.astype(np.float32), world_from_cam
 
 
+_WORKER: dict = {}
+
+
+def _worker_init(scene, rig, traj, options, out_dir) -> None:
+    _WORKER.update(scene=scene, rig=rig, traj=traj, options=options, out_dir=out_dir)
+
+
+def _worker_task(task: tuple[int, int]) -> None:
+    """Render and write image + depth of ``(frame, camera)``."""
+    i, c = task
+    w = _WORKER
+    img, depth, _ = capture_frame(w["scene"], w["rig"], w["traj"], i, c, w["options"])
+    name = w["rig"].camera_names[c]
+    cv2.imwrite(os.path.join(w["out_dir"], name, f"{i:06d}.png"), img[..., ::-1])
+    np.save(os.path.join(w["out_dir"], "gt", "depth", name, f"{i:06d}.npy"), depth)
+
+
 def _json(path: str, obj) -> None:
     with open(path, "w") as f:
         json.dump(obj, f, indent=1)
@@ -136,8 +154,12 @@ def write_scene(
     traj: RigTrajectory,
     options: CaptureOptions = CaptureOptions(),
     meta: dict | None = None,
+    workers: int = 1,
 ) -> dict:
     """Render every frame of every camera and write the layout above.
+
+    ``workers > 1`` renders in that many spawned processes (each gets a copy of the
+    scene and compiles the renderer once); the output is identical.
 
     Returns a summary dict (frames, cameras, seconds, output folder).
     """
@@ -147,13 +169,20 @@ def write_scene(
     for name in rig.camera_names:
         os.makedirs(os.path.join(out_dir, name), exist_ok=True)
         os.makedirs(os.path.join(out_dir, "gt", "depth", name), exist_ok=True)
-    poses = np.zeros((n, k, 4, 4))
-    for i in range(n):
-        for c, name in enumerate(rig.camera_names):
-            img, depth, poses[i, c] = capture_frame(scene, rig, traj, i, c, options)
-            cv2.imwrite(os.path.join(out_dir, name, f"{i:06d}.png"), img[..., ::-1])
-            np.save(os.path.join(out_dir, "gt", "depth", name, f"{i:06d}.npy"), depth)
+    tasks = [(i, c) for i in range(n) for c in range(k)]
+    if workers > 1 and len(tasks) > 1:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(workers, _worker_init, (scene, rig, traj, options, out_dir)) as pool:
+            for _ in pool.imap_unordered(_worker_task, tasks, chunksize=2):
+                pass
+    else:
+        _worker_init(scene, rig, traj, options, out_dir)
+        for task in tasks:
+            _worker_task(task)
     times = traj.frame_times()
+    poses = camera_poses(traj, rig, times + 0.0)
+    for c in range(k):  # the capture time of camera c is t + offset_c
+        poses[:, c] = camera_poses(traj, rig, times + options.offset(c))[:, c]
     for c, name in enumerate(rig.camera_names):
         write_tum(os.path.join(out_dir, "gt", f"{name}.txt"),
                   TumTrajectory.from_matrices(times, poses[:, c]),
