@@ -307,3 +307,27 @@ def test_rig_json_shared_timestamp_list(tmp_path):
     (tmp_path / "rig.json").write_text(json.dumps(rig))
     with pytest.raises(sc.SceneError, match="timestamps must be numbers"):
         sc.open_scene(tmp_path)
+
+
+@pytest.mark.slow
+def test_reads_synthetic_scene(tmp_path):
+    """The synthetic generator's output reads back with the layout's conventions."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "scene"
+    cmd = [sys.executable, "-m", "experiments.make_scene", "--frames", "3", "--width", "64"]
+    cmd += ["--height", "48", "--supersample", "1", "--workers", "1", "--out", str(out)]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    subprocess.run(cmd, cwd=root, env=env, check=True, capture_output=True, timeout=300)
+    s = sc.open_scene(out)
+    g = sc.read_ground_truth(out)
+    assert len(s) == 3 and set(g.intrinsics) == set(s.names)
+    for f in s:
+        for name, im in zip(f.names, f.images, strict=True):
+            assert (im.shape[1], im.shape[0]) == g.image_sizes[name]
+            assert g.depth(name, f.index).shape == im.shape[:2]
+        np.testing.assert_allclose(
+            f.timestamps, [g.trajectories[n].timestamps[f.index] for n in f.names]
+        )
