@@ -5,5 +5,8 @@ The public API is curated here; submodules are importable directly too.
 
 from jaxrig import camera as camera
 from jaxrig import metrics as metrics
+from jaxrig.gaussians import Gaussians as Gaussians
+from jaxrig.render import render as render
+from jaxrig.render import render_rig as render_rig
 
 __version__ = "0.1.0"

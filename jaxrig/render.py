@@ -1,0 +1,335 @@
+"""Public differentiable 3D Gaussian Splatting renderer: `render` and `render_rig`.
+
+Semantics are gsplat's (``rasterization`` with ``packed=False``, ``eps2d=0.3``,
+``near_plane=0.01``, ``far_plane=1e10``, ``radius_clip=0``), applied exactly:
+
+* camera coordinates ``t = R μ + t_w`` (``cam_from_world``, OpenCV axes); a Gaussian
+  is culled when ``z <= 0.01`` (or ``z >= 1e10``);
+* EWA projection ``Σ₂ = J R Σ Rᵀ Jᵀ + 0.3 I`` with the Jacobian evaluated at the
+  mean clamped to 1.3× the field of view (the mean itself is not clamped);
+  ``antialiased=True`` multiplies the opacity by Mip-Splatting's compensation
+  ``sqrt(det(Σ₂ − 0.3 I) / det(Σ₂))``;
+* screen radius per axis ``ceil(e √Σ₂_ii)``, ``e = min(3.33, √(2 ln(255 o)))``;
+  culled when ``o < 1/255``, ``det Σ₂ <= 0`` or the box misses the image;
+* per pixel (centre at +0.5), front to back in depth order,
+  ``σ = ½(a dx² + c dy²) + b dx dy``, ``α = min(0.99, o e^{−σ})``, skipped when
+  ``σ < 0`` or ``α < 1/255``; compositing stops before the Gaussian that would
+  bring the transmittance to ``<= 1e-4``;
+* ``rgb = Σ c_i α_i T_i + T_final · background``; colours from SH of degree d
+  (`jaxrig.gaussians.eval_sh`) plus 0.5, clamped at 0.
+
+Nothing is truncated: every Gaussian that should reach a pixel does, unless the
+intersection capacity ``max_intersections`` overflows, which is reported in
+`RenderResult.overflow` / `RenderResult.truncated_pixels` (never silent).
+
+Differentiation: every `Gaussians` field, ``intrinsics`` (focal and principal
+point) and the pose. For the pose, pass ``pose_delta [6]`` (a jaxlie SE(3) tangent,
+translation first): the camera used is ``SE3.exp(pose_delta) @ cam_from_world``,
+so ``grad`` with respect to ``pose_delta`` at zero is the left-tangent gradient that
+both Adam (apply ``jaxlie.manifold.rplus``-style updates) and LM (Jacobians of the
+residuals w.r.t. the delta) need.
+
+Not jitted here: callers ``jax.jit`` with ``width``, ``height`` and the keyword
+sizes static (e.g. ``functools.partial`` or ``static_argnames``).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+from jax import Array
+
+from jaxrig import tiles
+from jaxrig.gaussians import Gaussians, eval_sh, quat_to_rotmat
+
+__all__ = ["RenderResult", "render", "render_rig", "project_gaussians"]
+
+NEAR_PLANE = 0.01
+FAR_PLANE = 1e10
+EPS2D = 0.3
+
+
+class RenderResult(eqx.Module):
+    """What `render` returns (add a leading ``[K]`` for `render_rig`)."""
+
+    rgb: Array
+    """``[H, W, 3]`` float colour, background blended in."""
+    depth: Array
+    """``[H, W]`` float expected camera z, ``Σ w_i z_i / alpha`` (0 where ``alpha = 0``)."""
+    alpha: Array
+    """``[H, W]`` float accumulated opacity ``1 − T_final``."""
+    visible: Array
+    """``[N]`` bool, the Gaussian passed every cull and was binned into some tile."""
+    radius: Array
+    """``[N]`` int32 screen radius in pixels, ``max(rx, ry)`` (0 when not visible)."""
+    means2d: Array
+    """``[N, 2]`` float projected centres in pixels (0 when not visible)."""
+    num_intersections: Array
+    """``[]`` int32 (tile, Gaussian) pairs needed for an exact render."""
+    overflow: Array
+    """``[]`` int32 pairs dropped because ``max_intersections`` was too small."""
+    truncated_pixels: Array
+    """``[]`` int32 pixels of tiles that lost Gaussians to the overflow (0 = exact)."""
+    num_invalid: Array
+    """``[]`` int32 live Gaussians dropped because a field was NaN/inf (or a zero quat)."""
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_inputs(cam_from_world: jaxlie.SE3, intrinsics: Array, width, height):
+    if not (isinstance(width, int | np.integer) and isinstance(height, int | np.integer)):
+        raise TypeError(f"render: width and height must be Python ints, got {width!r}, {height!r}")
+    if width <= 0 or height <= 0:
+        raise ValueError(f"render: image size must be positive, got {width}x{height}")
+    intrinsics = jnp.asarray(intrinsics)
+    if intrinsics.shape != (4,):
+        raise ValueError(
+            f"render: intrinsics must be [4] (fx, fy, cx, cy), got {intrinsics.shape}"
+        )
+    pose = cam_from_world.wxyz_xyz
+    if pose.shape != (7,):
+        raise ValueError(f"render: cam_from_world must be one SE3, got batch {pose.shape[:-1]}")
+    if _is_concrete(intrinsics):
+        k = np.asarray(intrinsics)
+        if not np.all(np.isfinite(k)) or k[0] <= 0 or k[1] <= 0:
+            raise ValueError(f"render: focal lengths must be finite and positive, got {k}")
+    else:
+        bad = ~jnp.all(jnp.isfinite(intrinsics)) | (intrinsics[0] <= 0) | (intrinsics[1] <= 0)
+        intrinsics = eqx.error_if(intrinsics, bad, "render: non-positive or non-finite focal")
+    if _is_concrete(pose):
+        if not np.all(np.isfinite(np.asarray(pose))):
+            raise ValueError(f"render: cam_from_world is not finite: {np.asarray(pose)}")
+    else:
+        pose = eqx.error_if(pose, ~jnp.all(jnp.isfinite(pose)), "render: non-finite pose")
+        cam_from_world = jaxlie.SE3(pose)
+    return cam_from_world, intrinsics
+
+
+def project_gaussians(
+    gaussians: Gaussians,
+    cam_from_world: jaxlie.SE3,
+    intrinsics: Array,
+    width: int,
+    height: int,
+    antialiased: bool = False,
+):
+    """Project Gaussians to the image: the per-Gaussian half of `render`.
+
+    Returns ``(params [N, 10], radii [N, 2] int32, visible [N] bool, valid [N] bool)``
+    with ``params`` packed as `jaxrig.tiles` expects (zero rows where not visible)
+    and ``valid`` = alive and finite. Every intermediate is finite whatever dead
+    slots hold, so their cotangents are exactly zero.
+    """
+    g = gaussians
+    f = g.means.dtype
+    valid = g.alive & g.finite_mask()
+    v1 = valid[:, None]
+    means = jnp.where(v1, g.means, 0.0)
+    log_scales = jnp.where(v1, g.log_scales, 0.0)
+    quats = jnp.where(v1, g.quats, jnp.array([1.0, 0.0, 0.0, 0.0], f))
+    logits = jnp.where(valid, g.opacity_logits, 0.0)
+    sh = jnp.where(valid[:, None, None], g.sh, 0.0)
+
+    rot = cam_from_world.rotation().as_matrix().astype(f)
+    trans = cam_from_world.translation().astype(f)
+    p = means @ rot.T + trans[None, :]
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    in_front = valid & (z > NEAR_PLANE) & (z < FAR_PLANE)
+    zs = jnp.where(in_front, z, 1.0)
+    xs = jnp.where(in_front, x, 0.0)
+    ys = jnp.where(in_front, y, 0.0)
+    fx, fy, cx, cy = (intrinsics[i].astype(f) for i in range(4))
+    tan_x = 0.5 * width / fx
+    tan_y = 0.5 * height / fy
+    tx = zs * jnp.clip(xs / zs, -(cx / fx + 0.3 * tan_x), (width - cx) / fx + 0.3 * tan_x)
+    ty = zs * jnp.clip(ys / zs, -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y)
+    zero = jnp.zeros_like(zs)
+    jac = jnp.stack(
+        [
+            jnp.stack([fx / zs, zero, -fx * tx / (zs * zs)], -1),
+            jnp.stack([zero, fy / zs, -fy * ty / (zs * zs)], -1),
+        ],
+        -2,
+    )  # [N, 2, 3]
+    rs = rot[None] @ quat_to_rotmat(quats) * jnp.exp(log_scales)[:, None, :]  # R_cw R_q S
+    m = jac @ rs  # [N, 2, 3]
+    cov = m @ jnp.swapaxes(m, -1, -2)  # [N, 2, 2], before the low-pass
+    a = cov[:, 0, 0] + EPS2D
+    b = cov[:, 0, 1]
+    c = cov[:, 1, 1] + EPS2D
+    det = a * c - b * b
+    ok_det = det > 0
+    det_s = jnp.where(ok_det, det, 1.0)
+    opac = jax.nn.sigmoid(logits)
+    if antialiased:
+        det0 = cov[:, 0, 0] * cov[:, 1, 1] - b * b
+        ratio_ok = ok_det & (det0 > 0)
+        ratio = jnp.where(ratio_ok, det0 / det_s, 1.0)
+        opac = opac * jnp.where(ratio_ok, jnp.sqrt(ratio), 0.0)
+    u = fx * xs / zs + cx
+    v = fy * ys / zs + cy
+
+    o_sg = jax.lax.stop_gradient(opac)
+    o_ok = o_sg >= tiles.ALPHA_MIN
+    extend = jnp.minimum(3.33, jnp.sqrt(2.0 * jnp.log(jnp.where(o_ok, o_sg * 255.0, 1.0))))
+    a_sg, c_sg = jax.lax.stop_gradient(a), jax.lax.stop_gradient(c)
+    rx = jnp.ceil(extend * jnp.sqrt(jnp.where(ok_det, a_sg, 0.0)))
+    ry = jnp.ceil(extend * jnp.sqrt(jnp.where(ok_det, c_sg, 0.0)))
+    u_sg, v_sg = jax.lax.stop_gradient(u), jax.lax.stop_gradient(v)
+    on_screen = (u_sg + rx > 0) & (u_sg - rx < width) & (v_sg + ry > 0) & (v_sg - ry < height)
+    visible = in_front & ok_det & o_ok & ((rx > 0) | (ry > 0)) & on_screen
+    visible &= jnp.isfinite(u_sg) & jnp.isfinite(v_sg) & jnp.isfinite(rx) & jnp.isfinite(ry)
+
+    if g.sh_degree > 0:
+        campos = -(rot.T @ trans)
+        d = means - campos[None, :]
+        n2 = jnp.sum(d * d, axis=-1, keepdims=True)
+        d = d / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0))
+        rgb = eval_sh(sh, d)
+    else:
+        rgb = eval_sh(sh, jnp.zeros_like(means))
+    rgb = jnp.maximum(rgb + 0.5, 0.0)
+
+    params = jnp.concatenate(
+        [
+            jnp.stack([u, v, c / det_s, -b / det_s, a / det_s, opac], -1),
+            rgb,
+            zs[:, None],
+        ],
+        axis=-1,
+    )
+    params = jnp.where(visible[:, None], params, 0.0)
+    radii = jnp.where(visible[:, None], jnp.stack([rx, ry], -1), 0.0).astype(jnp.int32)
+    return params, radii, visible, valid
+
+
+def render(
+    gaussians: Gaussians,
+    cam_from_world: jaxlie.SE3,
+    intrinsics: Array,
+    width: int,
+    height: int,
+    background: Array | None = None,
+    *,
+    antialiased: bool = False,
+    pose_delta: Array | None = None,
+    tile_size: int = 16,
+    chunk: int = 64,
+    batch: int = 16,
+    max_intersections: int | None = None,
+) -> RenderResult:
+    """Render one camera exactly (gsplat semantics, see the module docstring).
+
+    Args:
+      gaussians: N capacity-padded Gaussians (world frame).
+      cam_from_world: a single `jaxlie.SE3` (OpenCV camera axes).
+      intrinsics: ``[4]`` float ``(fx, fy, cx, cy)`` in pixels (pixel centres at +0.5).
+      width, height: image size, static Python ints (> 0).
+      background: ``[3]`` float colour behind everything (default black).
+      antialiased: Mip-Splatting opacity compensation.
+      pose_delta: optional ``[6]`` SE(3) tangent; the camera is
+        ``SE3.exp(pose_delta) @ cam_from_world``. Differentiate w.r.t. it at zero.
+      tile_size, chunk, batch: static work-decomposition sizes (results do not depend
+        on them beyond float rounding).
+      max_intersections: static capacity of the (tile, Gaussian) list; default
+        ``max(8 N, 4 × tiles)`` capped at ``N × tiles``. Overflow is reported.
+
+    Returns:
+      A `RenderResult`. Bad input (non-positive size or focal, non-finite pose)
+      raises ``ValueError`` when concrete, or an `eqx.error_if` error under jit.
+    """
+    cam_from_world, intrinsics = _check_inputs(cam_from_world, intrinsics, width, height)
+    f = gaussians.means.dtype
+    if pose_delta is not None:
+        cam_from_world = jaxlie.SE3.exp(jnp.asarray(pose_delta)) @ cam_from_world
+    bg = jnp.zeros((3,), f) if background is None else jnp.asarray(background, f)
+    n = gaussians.capacity
+    nt = (-(-width // tile_size)) * (-(-height // tile_size))
+    if max_intersections is None:
+        max_intersections = min(max(8 * n, 4 * nt), max(n * nt, 1))
+    cfg = tiles.RasterConfig(
+        width=width,
+        height=height,
+        tile=tile_size,
+        chunk=chunk,
+        batch=batch,
+        max_intersections=int(max_intersections),
+        num_gaussians=n,
+    )
+    return _render_cfg(gaussians, cam_from_world, intrinsics, bg, cfg, antialiased)
+
+
+def _render_cfg(gaussians, cam_from_world, intrinsics, bg, cfg, antialiased) -> RenderResult:
+    params, radii, visible, valid = project_gaussians(
+        gaussians, cam_from_world, intrinsics, cfg.width, cfg.height, antialiased
+    )
+    binning = tiles.bin_gaussians(
+        cfg, jax.lax.stop_gradient(params[:, :2]), radii, jax.lax.stop_gradient(params[:, 9]),
+        visible,
+    )
+    rgbd, trans = tiles.composite(cfg, binning, params)
+    alpha = 1.0 - trans
+    a_ok = alpha > 0
+    depth = jnp.where(a_ok, rgbd[..., 3] / jnp.where(a_ok, alpha, 1.0), 0.0)
+    rgb = rgbd[..., :3] + trans[..., None] * bg[None, None, :]
+    return RenderResult(
+        rgb=rgb,
+        depth=depth,
+        alpha=alpha,
+        visible=visible,
+        radius=jnp.max(radii, axis=-1),
+        means2d=params[:, :2],
+        num_intersections=binning.num_intersections,
+        overflow=binning.overflow,
+        truncated_pixels=binning.truncated_pixels,
+        num_invalid=jnp.sum(gaussians.alive & ~valid).astype(jnp.int32),
+    )
+
+
+def render_rig(
+    gaussians: Gaussians,
+    cam_from_world: jaxlie.SE3,
+    intrinsics: Array,
+    width: int,
+    height: int,
+    background: Array | None = None,
+    *,
+    antialiased: bool = False,
+    pose_delta: Array | None = None,
+    **sizes,
+) -> RenderResult:
+    """`render` vmapped over the K cameras of one rig timestep.
+
+    All K cameras share the Gaussians and one image size (``width``, ``height``):
+    inside a vmap every image has the same static shape; render cameras of
+    different sizes with separate calls.
+
+    Args:
+      gaussians: shared by all cameras.
+      cam_from_world: `jaxlie.SE3` of batch shape ``[K]``.
+      intrinsics: ``[K, 4]``.
+      background: ``[3]`` (shared) or ``[K, 3]``.
+      pose_delta: optional ``[K, 6]`` per-camera tangent deltas.
+      **sizes: ``tile_size``, ``chunk``, ``batch``, ``max_intersections`` as in `render`.
+
+    Returns:
+      A `RenderResult` whose every field has a leading ``[K]``.
+    """
+    k = cam_from_world.wxyz_xyz.shape[0]
+    f = gaussians.means.dtype
+    bg = jnp.zeros((3,), f) if background is None else jnp.asarray(background, f)
+    bg = jnp.broadcast_to(bg, (k, 3))
+    delta = jnp.zeros((k, 6), f) if pose_delta is None else jnp.asarray(pose_delta)
+
+    def one(pose, intr, b, d):
+        return render(
+            gaussians, jaxlie.SE3(pose), intr, width, height, b,
+            antialiased=antialiased, pose_delta=d, **sizes,
+        )
+
+    return jax.vmap(one)(cam_from_world.wxyz_xyz, jnp.asarray(intrinsics), bg, delta)

@@ -1,0 +1,502 @@
+"""Tile binning and exact, work-balanced alpha compositing with a hand-written VJP.
+
+This is the core of `jaxrig.render`; it works on already-projected 2D Gaussians.
+
+Binning
+  Gaussians are ranked by camera depth. Each visible Gaussian is expanded, in rank
+  order, into the tiles its screen-space bounding box ``mean ± radius`` touches (the
+  box is exact for the 1/255 alpha threshold: outside it every pixel has
+  ``α < 1/255``). The (tile, rank) intersections, at most ``max_intersections`` of
+  them, are sorted by one packed int32 key ``tile << b | rank`` when
+  ``bits(tiles) + b <= 31`` and by a two-key sort otherwise, so every tile gets a
+  front-to-back list. Intersections past the capacity are dropped, counted, and
+  the pixels of the tiles that lost any are reported as truncated.
+
+Work balancing
+  Each tile's list is cut into *units* of at most ``chunk`` consecutive entries. A
+  crowded tile simply owns many units. Units are processed in batches of ``batch``
+  units (a ``while_loop`` whose trip count is the number of *occupied* batches, so
+  work follows the real intersection count, not the capacity), each batch looping
+  over its slots with ``batch × tile × tile`` pixels vectorised.
+
+  Compositing is exact (gsplat semantics, stop rule included) in two passes:
+
+  1. every unit computes its transmittance product ``P_u = Π (1 − α)`` over the
+     Gaussians that pass the 1/255 test;
+  2. a segmented exclusive product over each tile's units gives the transmittance
+     ``T_in`` in front of every unit, and each unit composites its slots starting
+     from ``T_in``. Because transmittance only decreases, gsplat's stop rule
+     ("stop before the Gaussian that would bring T to ≤ 1e-4") is the same as
+     "include a Gaussian iff the un-stopped product through it is > 1e-4", which
+     each unit can decide locally from ``T_in``. Unit results are then summed
+     per tile (the associative "over" of pre-multiplied colours).
+
+Backward (custom VJP)
+  Per pixel, ``dL/dα_i = T_i (g_c·c_i + g_d z_i) − A_i / (1 − α_i)`` with ``A_i`` the
+  cotangent-weighted sum of everything behind Gaussian ``i`` (later contributions and
+  the final transmittance). ``A`` at the start of every unit comes from a
+  segmented suffix sum of the units' saved contributions, so each unit walks its
+  slots front to back (recomputing ``T`` exactly as the forward did) independently
+  of the others. Per-slot gradients are summed over the tile's pixels and
+  scattered to the Gaussians. Residual memory is O(units × tile²), no per-slot
+  state is stored.
+
+Packed per-Gaussian parameters (``params [N, 10]``, columns): ``mean_x, mean_y``
+(pixels, centres at +0.5), conic ``a, b, c`` (``Σ₂⁻¹ = [[a, b], [b, c]]``), opacity,
+``r, g, b``, camera depth ``z``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array, lax
+
+__all__ = ["Binning", "RasterConfig", "bin_gaussians", "composite", "NUM_PARAMS"]
+
+NUM_PARAMS = 10
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.99
+T_MIN = 1e-4
+_INT32_MAX = 2**31 - 1
+
+
+@dataclasses.dataclass(frozen=True)
+class RasterConfig:
+    """Static rasterizer sizes (hashable; part of the compiled shape).
+
+    Attributes:
+      width, height: image size in pixels.
+      tile: tile side in pixels.
+      chunk: maximum intersections per work unit.
+      batch: work units composited together (vectorised) per loop step.
+      max_intersections: capacity of the (tile, Gaussian) intersection list.
+      num_gaussians: N, the Gaussian capacity.
+      force_two_key_sort: use the two-key sort even when a packed key fits (tests).
+    """
+
+    width: int
+    height: int
+    tile: int
+    chunk: int
+    batch: int
+    max_intersections: int
+    num_gaussians: int
+    force_two_key_sort: bool = False
+
+    @property
+    def tiles_x(self) -> int:
+        return -(-self.width // self.tile)
+
+    @property
+    def tiles_y(self) -> int:
+        return -(-self.height // self.tile)
+
+    @property
+    def num_tiles(self) -> int:
+        return self.tiles_x * self.tiles_y
+
+    @property
+    def max_units(self) -> int:
+        """Static unit capacity: enough for ``max_intersections`` in any tile layout."""
+        u = -(-self.max_intersections // self.chunk) + self.num_tiles
+        return -(-u // self.batch) * self.batch
+
+    @property
+    def rank_bits(self) -> int:
+        return max(1, (self.num_gaussians - 1).bit_length())
+
+    @property
+    def packed_key(self) -> bool:
+        """Whether ``tile << rank_bits | rank`` fits a non-negative int32 (with a sentinel)."""
+        return (not self.force_two_key_sort) and (
+            self.num_tiles + 1 <= 2 ** (31 - self.rank_bits) - 1
+        )
+
+
+class Binning(eqx.Module):
+    """Work units of the tile lists (all integer, non-differentiable).
+
+    ``U = config.max_units``, ``C = config.chunk``, ``N`` the Gaussian capacity.
+    """
+
+    unit_tile: Array
+    """``[U]`` int32 tile id of each unit (``num_tiles`` for unused units)."""
+    unit_first: Array
+    """``[U]`` bool, unit is the first (front-most) of its tile."""
+    unit_last: Array
+    """``[U]`` bool, unit is the last (back-most) of its tile."""
+    unit_count: Array
+    """``[U]`` int32 number of valid slots in the unit (0..C)."""
+    unit_gid: Array
+    """``[U, C]`` int32 Gaussian index per slot, front to back (``N`` for empty slots)."""
+    num_units: Array
+    """``[]`` int32 number of used units."""
+    num_intersections: Array
+    """``[]`` int32 number of (tile, Gaussian) intersections before any capacity cut."""
+    overflow: Array
+    """``[]`` int32 intersections dropped because ``max_intersections`` was too small."""
+    truncated_pixels: Array
+    """``[]`` int32 image pixels in tiles that lost intersections to the overflow."""
+
+
+def bin_gaussians(
+    cfg: RasterConfig, means2d: Array, radii: Array, depths: Array, visible: Array
+) -> Binning:
+    """Build the front-to-back work units of every tile.
+
+    Args:
+      cfg: static sizes.
+      means2d: ``[N, 2]`` float pixel coordinates (finite for visible Gaussians).
+      radii: ``[N, 2]`` int32 screen radii ``(rx, ry)`` in pixels.
+      depths: ``[N]`` float camera depth, the sort key (ties keep index order).
+      visible: ``[N]`` bool; invisible Gaussians are not binned.
+    """
+    n = means2d.shape[0]
+    ts, tx, ty, nt = cfg.tile, cfg.tiles_x, cfg.tiles_y, cfg.num_tiles
+    m_cap, c, u_cap = cfg.max_intersections, cfg.chunk, cfg.max_units
+    f = means2d.dtype
+
+    order = jnp.argsort(jnp.where(visible, depths, jnp.inf), stable=True).astype(jnp.int32)
+    mxy = jnp.where(visible[:, None], means2d, 0.0)[order]
+    rad = radii[order].astype(f)
+    vis = visible[order]
+    lo = jnp.floor((mxy - rad) / ts)
+    hi = jnp.ceil((mxy + rad) / ts)
+    x0 = jnp.clip(lo[:, 0], 0, tx).astype(jnp.int32)
+    x1 = jnp.clip(hi[:, 0], 0, tx).astype(jnp.int32)
+    y0 = jnp.clip(lo[:, 1], 0, ty).astype(jnp.int32)
+    y1 = jnp.clip(hi[:, 1], 0, ty).astype(jnp.int32)
+    w = jnp.maximum(x1 - x0, 0)
+    h = jnp.maximum(y1 - y0, 0)
+    cnt = jnp.where(vis, w * h, 0)
+    vis = cnt > 0
+    csum = jnp.cumsum(cnt)
+    gstart = csum - cnt
+    total = csum[-1]
+
+    # Exact per-tile counts (before any capacity cut) from a 2D difference array.
+    one = vis.astype(jnp.int32)
+    diff = jnp.zeros((ty + 1, tx + 1), jnp.int32)
+    diff = diff.at[y0, x0].add(one).at[y0, x1].add(-one).at[y1, x0].add(-one).at[y1, x1].add(one)
+    true_count = jnp.cumsum(jnp.cumsum(diff, axis=0), axis=1)[:ty, :tx].reshape(nt)
+
+    # Expand: slot m belongs to the (rank-ordered) Gaussian whose range holds m.
+    slots = jnp.arange(m_cap, dtype=jnp.int32)
+    rank = jnp.zeros((m_cap,), jnp.int32).at[jnp.where(vis, gstart, m_cap)].max(
+        jnp.arange(n, dtype=jnp.int32), mode="drop"
+    )
+    rank = lax.cummax(rank)
+    local = slots - gstart[rank]
+    wr = jnp.maximum(w[rank], 1)
+    tile = (y0[rank] + local // wr) * tx + x0[rank] + local % wr
+    slot_ok = slots < total
+    if cfg.packed_key:
+        rb = cfg.rank_bits
+        key = jnp.where(slot_ok, (tile << rb) | rank, _INT32_MAX)
+        key = lax.sort(key)
+        tile_s = key >> rb
+        rank_s = key & ((1 << rb) - 1)
+    else:
+        tile_s, rank_s = lax.sort(
+            (jnp.where(slot_ok, tile, nt), jnp.where(slot_ok, rank, 0)), num_keys=2
+        )
+    bounds = jnp.searchsorted(tile_s, jnp.arange(nt + 1, dtype=jnp.int32), side="left")
+    bounds = bounds.astype(jnp.int32)
+    tstart = bounds[:-1]
+    tcount = bounds[1:] - bounds[:-1]
+
+    # Truncation report.
+    tid = jnp.arange(nt, dtype=jnp.int32)
+    pw = jnp.minimum(ts, cfg.width - (tid % tx) * ts)
+    ph = jnp.minimum(ts, cfg.height - (tid // tx) * ts)
+    truncated = jnp.sum(jnp.where(true_count > tcount, pw * ph, 0)).astype(jnp.int32)
+
+    # Work units.
+    tunits = (tcount + c - 1) // c
+    ucsum = jnp.cumsum(tunits)
+    ustart = ucsum - tunits
+    n_units = ucsum[-1]
+    uid = jnp.arange(u_cap, dtype=jnp.int32)
+    utile = jnp.zeros((u_cap,), jnp.int32).at[jnp.where(tunits > 0, ustart, u_cap)].max(
+        tid, mode="drop"
+    )
+    utile = lax.cummax(utile)
+    uok = uid < n_units
+    chunk = uid - ustart[utile]
+    ucount = jnp.where(uok, jnp.clip(tcount[utile] - chunk * c, 0, c), 0)
+    idx = (tstart[utile] + chunk * c)[:, None] + jnp.arange(c, dtype=jnp.int32)[None, :]
+    sok = jnp.arange(c, dtype=jnp.int32)[None, :] < ucount[:, None]
+    gid = jnp.where(sok, order[rank_s[jnp.clip(idx, 0, m_cap - 1)]], n)
+    return Binning(
+        unit_tile=jnp.where(uok, utile, nt),
+        unit_first=uok & (chunk == 0),
+        unit_last=uok & ((chunk + 1) * c >= tcount[utile]),
+        unit_count=ucount,
+        unit_gid=gid.astype(jnp.int32),
+        num_units=n_units.astype(jnp.int32),
+        num_intersections=total.astype(jnp.int32),
+        overflow=jnp.maximum(total - m_cap, 0).astype(jnp.int32),
+        truncated_pixels=truncated,
+    )
+
+
+# ----------------------------------------------------------------------------- core
+
+
+def _unit_pixels(cfg: RasterConfig, unit_tile: Array, dtype) -> tuple[Array, Array]:
+    """Pixel-centre coordinates of each unit's tile: ``px [U, 1, ts]``, ``py [U, ts, 1]``."""
+    ts = cfg.tile
+    t = jnp.minimum(unit_tile, cfg.num_tiles - 1)
+    lx = jnp.arange(ts, dtype=dtype) + 0.5
+    ox = ((t % cfg.tiles_x) * ts).astype(dtype)
+    oy = ((t // cfg.tiles_x) * ts).astype(dtype)
+    return (ox[:, None, None] + lx[None, None, :]), (oy[:, None, None] + lx[None, :, None])
+
+
+def _eval_alpha(p: Array, px: Array, py: Array):
+    """Alpha of one slot for ``B`` units: ``p [10, B]``, ``px [B,1,ts]``, ``py [B,ts,1]``."""
+    mx, my, ca, cb, cc, op = (p[i][:, None, None] for i in range(6))
+    dx = mx - px
+    dy = my - py
+    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+    e = jnp.exp(-sigma)
+    g = op * e
+    alpha = jnp.minimum(ALPHA_MAX, g)
+    ok = (sigma >= 0) & (alpha >= ALPHA_MIN)
+    return dx, dy, e, g, alpha, ok
+
+
+def _gather_table(cfg: RasterConfig, binning: Binning, params: Array) -> Array:
+    """Per-slot parameters ``[nb, C, 10, B]`` (empty slots get opacity 0)."""
+    b, c = cfg.batch, cfg.chunk
+    nb = cfg.max_units // b
+    ext = jnp.concatenate([params, jnp.zeros((1, NUM_PARAMS), params.dtype)], axis=0)
+    gid = binning.unit_gid.reshape(nb, b, c).transpose(0, 2, 1)  # [nb, C, B]
+    return ext[gid].transpose(0, 1, 3, 2)
+
+
+def _batched(cfg: RasterConfig, num_units: Array, body, init):
+    """``while`` over occupied unit batches: ``body(i, carry) -> carry``."""
+    nb_used = (num_units + cfg.batch - 1) // cfg.batch
+
+    def cond(st):
+        return st[0] < nb_used
+
+    def step(st):
+        return st[0] + 1, body(st[0], st[1])
+
+    return lax.while_loop(cond, step, (jnp.int32(0), init))[1]
+
+
+def _segmented_scan(op, values: Array, flags: Array, reverse: bool = False) -> Array:
+    """Inclusive segmented scan over axis 0; a segment starts where ``flags`` (in scan order)."""
+    fl = flags.reshape(flags.shape + (1,) * (values.ndim - 1))
+
+    def combine(a, b):
+        fa, va = a
+        fb, vb = b
+        return fa | fb, jnp.where(fb, vb, op(va, vb))
+
+    return lax.associative_scan(combine, (fl, values), reverse=reverse)[1]
+
+
+def _forward(cfg: RasterConfig, binning: Binning, params: Array):
+    ts, b = cfg.tile, cfg.batch
+    u = cfg.max_units
+    nb = u // b
+    f = params.dtype
+    table = _gather_table(cfg, binning, params)
+    px, py = _unit_pixels(cfg, binning.unit_tile, f)
+    px = px.reshape(nb, b, 1, ts)
+    py = py.reshape(nb, b, ts, 1)
+    kmax = binning.unit_count.reshape(nb, b).max(axis=1)
+
+    # Pass 1: transmittance product of each unit (no stop rule).
+    def body1(i, prod):
+        tab, pxi, pyi = table[i], px[i], py[i]
+
+        def slot(k, pr):
+            _, _, _, _, alpha, ok = _eval_alpha(tab[k], pxi, pyi)
+            return pr * jnp.where(ok, 1.0 - alpha, 1.0)
+
+        pr = lax.fori_loop(0, kmax[i], slot, jnp.ones((b, ts, ts), f))
+        return lax.dynamic_update_index_in_dim(prod, pr, i, 0)
+
+    prod = _batched(cfg, binning.num_units, body1, jnp.ones((nb, b, ts, ts), f))
+    prod = prod.reshape(u, ts, ts)
+    incl = _segmented_scan(jnp.multiply, prod, binning.unit_first)
+    shifted = jnp.concatenate([jnp.ones((1, ts, ts), f), incl[:-1]])
+    t_in = jnp.where(binning.unit_first[:, None, None], 1.0, shifted)
+
+    # Pass 2: composite each unit from its incoming transmittance.
+    t_in_b = t_in.reshape(nb, b, ts, ts)
+
+    def body2(i, acc):
+        contrib, t_end = acc
+        tab, pxi, pyi, t0 = table[i], px[i], py[i], t_in_b[i]
+
+        def slot(k, st):
+            t, done, cr, cg, cb_, cd = st
+            p = tab[k]
+            _, _, _, _, alpha, ok = _eval_alpha(p, pxi, pyi)
+            tn = t * (1.0 - alpha)
+            keep = tn > T_MIN
+            inc = ok & ~done & keep
+            done = done | (ok & ~keep)
+            wgt = jnp.where(inc, alpha * t, 0.0)
+            cr = cr + wgt * p[6][:, None, None]
+            cg = cg + wgt * p[7][:, None, None]
+            cb_ = cb_ + wgt * p[8][:, None, None]
+            cd = cd + wgt * p[9][:, None, None]
+            t = jnp.where(inc, tn, t)
+            return t, done, cr, cg, cb_, cd
+
+        z = jnp.zeros((b, ts, ts), f)
+        st = (t0, t0 <= T_MIN, z, z, z, z)
+        t, _, cr, cg, cb_, cd = lax.fori_loop(0, kmax[i], slot, st)
+        contrib = lax.dynamic_update_index_in_dim(contrib, jnp.stack([cr, cg, cb_, cd], 1), i, 0)
+        t_end = lax.dynamic_update_index_in_dim(t_end, t, i, 0)
+        return contrib, t_end
+
+    contrib, t_end = _batched(
+        cfg,
+        binning.num_units,
+        body2,
+        (jnp.zeros((nb, b, 4, ts, ts), f), jnp.ones((nb, b, ts, ts), f)),
+    )
+    contrib = contrib.reshape(u, 4, ts, ts)
+    t_end = t_end.reshape(u, ts, ts)
+    nt = cfg.num_tiles
+    tile_rgbd = jnp.zeros((nt, 4, ts, ts), f).at[binning.unit_tile].add(contrib, mode="drop")
+    t_fin_u = jnp.where(t_in > T_MIN, t_end, 1.0)
+    tile_t = jnp.ones((nt, ts, ts), f).at[binning.unit_tile].min(t_fin_u, mode="drop")
+    return tile_rgbd, tile_t, (t_in, contrib)
+
+
+def _tiles_to_image(cfg: RasterConfig, x: Array) -> Array:
+    """``[nt, ..., ts, ts]`` → ``[H, W, ...]``."""
+    ts, tx, ty = cfg.tile, cfg.tiles_x, cfg.tiles_y
+    extra = x.shape[1:-2]
+    x = x.reshape((ty, tx) + extra + (ts, ts))
+    nd = len(extra)
+    perm = (0, nd + 2, 1, nd + 3) + tuple(range(2, 2 + nd))
+    x = x.transpose(perm).reshape((ty * ts, tx * ts) + extra)
+    return x[: cfg.height, : cfg.width]
+
+
+def _image_to_tiles(cfg: RasterConfig, x: Array) -> Array:
+    """``[H, W, ...]`` → ``[nt, ..., ts, ts]`` (zero padded); inverse of `_tiles_to_image`."""
+    ts, tx, ty = cfg.tile, cfg.tiles_x, cfg.tiles_y
+    extra = x.shape[2:]
+    pad = [(0, ty * ts - cfg.height), (0, tx * ts - cfg.width)] + [(0, 0)] * len(extra)
+    x = jnp.pad(x, pad).reshape((ty, ts, tx, ts) + extra)
+    nd = len(extra)
+    perm = (0, 2) + tuple(range(4, 4 + nd)) + (1, 3)
+    return x.transpose(perm).reshape((ty * tx,) + extra + (ts, ts))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def composite(cfg: RasterConfig, binning: Binning, params: Array) -> tuple[Array, Array]:
+    """Exact front-to-back compositing of binned 2D Gaussians.
+
+    Args:
+      cfg: static sizes.
+      binning: from `bin_gaussians` (not differentiated).
+      params: ``[N, 10]`` packed per-Gaussian parameters (see the module docstring).
+
+    Returns:
+      ``(rgbd [H, W, 4], transmittance [H, W])``: ``Σ w_i (r, g, b, z)_i`` with
+      ``w_i = α_i T_i`` and the final transmittance (``alpha = 1 − T``).
+    """
+    tile_rgbd, tile_t, _ = _forward(cfg, binning, params)
+    return _tiles_to_image(cfg, tile_rgbd), _tiles_to_image(cfg, tile_t)
+
+
+def _composite_fwd(cfg, binning, params):
+    tile_rgbd, tile_t, (t_in, contrib) = _forward(cfg, binning, params)
+    out = (_tiles_to_image(cfg, tile_rgbd), _tiles_to_image(cfg, tile_t))
+    return out, (binning, params, t_in, contrib, tile_t)
+
+
+def _composite_bwd(cfg, res, cts):
+    binning, params, t_in, contrib, tile_t = res
+    g_rgbd, g_t = cts
+    ts, b, u = cfg.tile, cfg.batch, cfg.max_units
+    nb = u // b
+    f = params.dtype
+    g_rgbd = _image_to_tiles(cfg, g_rgbd.astype(f))  # [nt, 4, ts, ts]
+    g_t = _image_to_tiles(cfg, g_t.astype(f))  # [nt, ts, ts]
+    ut = jnp.minimum(binning.unit_tile, cfg.num_tiles - 1)
+    g_u = g_rgbd[ut]  # [U, 4, ts, ts]
+    q = jnp.sum(g_u * contrib, axis=1)  # [U, ts, ts]
+    suffix = _segmented_scan(jnp.add, q, binning.unit_last, reverse=True)
+    a_start = suffix + (g_t * tile_t)[ut]
+
+    table = _gather_table(cfg, binning, params)
+    px, py = _unit_pixels(cfg, binning.unit_tile, f)
+    px = px.reshape(nb, b, 1, ts)
+    py = py.reshape(nb, b, ts, 1)
+    kmax = binning.unit_count.reshape(nb, b).max(axis=1)
+    t_in_b = t_in.reshape(nb, b, ts, ts)
+    a_b = a_start.reshape(nb, b, ts, ts)
+    g_b = g_u.reshape(nb, b, 4, ts, ts)
+
+    def body(i, grads):
+        tab, pxi, pyi = table[i], px[i], py[i]
+        gr, gg, gb, gd = (g_b[i][:, j] for j in range(4))
+        t0 = t_in_b[i]
+
+        def slot(k, st):
+            t, done, acc, gk = st
+            p = tab[k]
+            dx, dy, e, g, alpha, ok = _eval_alpha(p, pxi, pyi)
+            tn = t * (1.0 - alpha)
+            keep = tn > T_MIN
+            inc = ok & ~done & keep
+            done = done | (ok & ~keep)
+            col = [p[j][:, None, None] for j in (6, 7, 8, 9)]
+            gdot = gr * col[0] + gg * col[1] + gb * col[2] + gd * col[3]
+            wgt = jnp.where(inc, alpha * t, 0.0)
+            acc = acc - gdot * wgt
+            d_alpha = jnp.where(inc, t * gdot - acc / (1.0 - alpha), 0.0)
+            d_g = jnp.where(g < ALPHA_MAX, d_alpha, 0.0)
+            d_sigma = -d_g * g
+            ca, cb, cc = (p[j][:, None, None] for j in (2, 3, 4))
+            s = (1, 2)
+            out = jnp.stack(
+                [
+                    jnp.sum(d_sigma * (ca * dx + cb * dy), s),
+                    jnp.sum(d_sigma * (cc * dy + cb * dx), s),
+                    jnp.sum(d_sigma * (0.5 * dx * dx), s),
+                    jnp.sum(d_sigma * (dx * dy), s),
+                    jnp.sum(d_sigma * (0.5 * dy * dy), s),
+                    jnp.sum(d_g * e, s),
+                    jnp.sum(wgt * gr, s),
+                    jnp.sum(wgt * gg, s),
+                    jnp.sum(wgt * gb, s),
+                    jnp.sum(wgt * gd, s),
+                ]
+            )
+            gk = lax.dynamic_update_index_in_dim(gk, out, k, 0)
+            t = jnp.where(inc, tn, t)
+            return t, done, acc, gk
+
+        st = (t0, t0 <= T_MIN, a_b[i], jnp.zeros((cfg.chunk, NUM_PARAMS, b), f))
+        gk = lax.fori_loop(0, kmax[i], slot, st)[3]
+        return lax.dynamic_update_index_in_dim(grads, gk, i, 0)
+
+    grads = _batched(
+        cfg, binning.num_units, body, jnp.zeros((nb, cfg.chunk, NUM_PARAMS, b), f)
+    )
+    gid = binning.unit_gid.reshape(nb, b, cfg.chunk).transpose(0, 2, 1).reshape(-1)
+    grads = grads.transpose(0, 1, 3, 2).reshape(-1, NUM_PARAMS)
+    d_params = jnp.zeros_like(params).at[gid].add(grads, mode="drop")
+    return None, d_params
+
+
+composite.defvjp(_composite_fwd, _composite_bwd)
