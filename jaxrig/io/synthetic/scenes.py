@@ -19,13 +19,21 @@ from jaxrig.io.synthetic import textures as tx
 from jaxrig.io.synthetic.atlas import build_atlas
 from jaxrig.io.synthetic.geometry import Boxes, Cylinders, Scene, Sky
 
-__all__ = ["SCENE_NAMES", "build_scene"]
+__all__ = ["SCENE_NAMES", "SceneBuilder", "build_scene"]
 
 SCENE_NAMES = ("street", "aerial")
 
 
-class _Builder:
-    """Collects materials and primitives, then freezes them into a `Scene`."""
+class SceneBuilder:
+    """Collects materials and primitives, then freezes them into a `Scene`.
+
+    Also the way to make small custom scenes (tests, experiments)::
+
+        b = SceneBuilder()
+        m = b.material(image, wrap=True)          # [H, W, 3] float in [0, 1], row 0 = top
+        b.box(centre, half_size, [(m, (su, sv), (ou, ov))] * 3, yaw=0.0)
+        scene = b.build("custom", 0, ground=(m, (su, sv), (ou, ov)), sky=sky, layout={})
+    """
 
     def __init__(self):
         self.images, self.wraps = [], []
@@ -101,7 +109,7 @@ def _default_sky(rng) -> Sky:
     )
 
 
-def _generic_walls(b: _Builder, rng, texel: float, n: int = 3) -> list[int]:
+def _generic_walls(b: SceneBuilder, rng, texel: float, n: int = 3) -> list[int]:
     """A few repeating 4 m x 4 m wall materials for the sides of buildings."""
     px = int(4.0 / texel)
     mats = []
@@ -138,15 +146,19 @@ def _street_ground(rng, x0: float, length: float, y_half: float, texel: float) -
         marks |= stripes[:, None] & (np.abs(xs - xc) < 2.0)[None, :]
     wear = tx.fractal_noise(rng, H, W, 40, 3)[..., None]
     img = np.where(marks[..., None], white * (0.75 + 0.25 * wear), img)
-    for xc in rng.uniform(x0, x0 + length, int(length / 25)):  # manhole covers
+    r = int(0.4 / texel)
+    for xc in rng.uniform(x0 + 1, x0 + length - 1, int(length / 25)):  # manhole covers
         yc = rng.uniform(-2.5, 2.5)
-        d = np.hypot(xs[None, :] - xc, ys[:, None] - yc)
-        img[d < 0.35] = 0.18
-        img[(d < 0.3) & ((xs[None, :] * 10).astype(int) % 2 == 0)] = 0.28
+        i0, j0 = int((yc + y_half) / texel) - r, int((xc - x0) / texel) - r
+        win = img[i0 : i0 + 2 * r, j0 : j0 + 2 * r]
+        wx, wy = xs[j0 : j0 + 2 * r], ys[i0 : i0 + 2 * r]
+        d = np.hypot(wx[None, :] - xc, wy[:, None] - yc)
+        win[d < 0.35] = 0.18
+        win[(d < 0.3) & ((wx[None, :] * 10).astype(int) % 2 == 0)] = 0.28
     return np.clip(img, 0, 0.95).astype(np.float32)
 
 
-def _car(b: _Builder, rng, x: float, y: float, yaw: float) -> None:
+def _car(b: SceneBuilder, rng, x: float, y: float, yaw: float) -> None:
     colour = np.clip(rng.uniform(0.1, 0.9, 3), 0, 0.9)
     length, width, height = rng.uniform(3.9, 4.8), rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.7)
     side = b.material(tx.car_side(rng, 64, int(64 * length / height), colour), wrap=False)
@@ -164,7 +176,7 @@ def _car(b: _Builder, rng, x: float, y: float, yaw: float) -> None:
 
 def _street(seed: int) -> Scene:
     rng = np.random.default_rng([seed, 1])
-    b = _Builder()
+    b = SceneBuilder()
     texel = 0.03
     x_start, x_end = -45.0, 165.0
     walls = _generic_walls(b, rng, texel)
@@ -251,7 +263,7 @@ def _aerial_ground(rng, half: float, pitch: float, road: float, texel: float, pa
 
 def _aerial(seed: int) -> Scene:
     rng = np.random.default_rng([seed, 2])
-    b = _Builder()
+    b = SceneBuilder()
     pitch, road, n_blocks = 40.0, 10.0, 7
     half = pitch * n_blocks / 2
     facades = [b.material(tx.facade(rng, 20.0, 36.0, 0.08, poster_prob=0.3), wrap=True)
