@@ -115,11 +115,12 @@ def test_gt_depth_and_colour_agree_across_cameras(written, cam_i, cam_j):
         assert vis.sum() > 0.1 * W * H, f"frame {f}: too little overlap ({vis.sum()} px)"
         assert seen_through[cand].mean() < 0.02
         rel = np.abs(z - d_look)[vis] / d_look[vis]
-        assert np.median(rel) < 1e-3 and np.percentile(rel, 95) < 0.01
+        assert np.median(rel) < 1e-4 and np.percentile(rel, 95) < 5e-3
         c_j = _bilinear(img_j, u_j, v_j)
         unsat = (img_i.max(-1) < 0.85) & (c_j.max(-1) < 0.85)
         diff = np.abs(img_i - c_j).mean(-1)[vis & unsat]
-        assert np.median(diff) < 0.04, f"frame {f}: colour median diff {np.median(diff):.3f}"
+        assert np.median(diff) < 0.02, f"frame {f}: colour median diff {np.median(diff):.3f}"
+        assert np.percentile(diff, 90) < 0.06
 
 
 # ---------------------------------------------------------------- layout on disk

@@ -170,6 +170,24 @@ def _box_surface(box_geom, idx, origin, dirs, t):
     return u, v, axis, normal
 
 
+def _fast_atan2(y: Array, x: Array) -> Array:
+    """``atan2(y, x)`` to ~1e-5 rad (odd minimax polynomial after octant reduction).
+
+    A few times cheaper than ``jnp.arctan2`` on XLA:CPU; it only parametrises the
+    texture around a cylinder, and it is a fixed function of the 3D point, so the
+    tiny error is identical in every view.
+    """
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    swap = ay > ax
+    a = jnp.where(swap, ax, ay) / jnp.maximum(jnp.maximum(ax, ay), 1e-30)
+    a2 = a * a
+    r = a * (0.99997726 + a2 * (-0.33262347 + a2 * (0.19354346 + a2 * (-0.11643287
+             + a2 * (0.05265332 - a2 * 0.01172120)))))
+    r = jnp.where(swap, 0.5 * jnp.pi - r, r)
+    r = jnp.where(x < 0, jnp.pi - r, r)
+    return jnp.where(y < 0, -r, r)
+
+
 def _cylinder_surface(cyl_geom, idx, origin, dirs, t, inv_a, inv_dz):
     """Hit coordinates on the winning cylinders: ``(u, v, is_cap, normal (3 x [N]))``."""
     g = cyl_geom[idx]
@@ -178,7 +196,7 @@ def _cylinder_surface(cyl_geom, idx, origin, dirs, t, inv_a, inv_dz):
     is_side = t_side <= t * (1 + 1e-6)
     px, py, pz = (origin[k] - b + t * d for k, b, d in zip(range(3), (bx, by, bz), dirs,
                                                           strict=True))
-    u = jnp.where(is_side, radius * (jnp.arctan2(py, px) + jnp.pi), px + radius)
+    u = jnp.where(is_side, radius * (_fast_atan2(py, px) + jnp.pi), px + radius)
     v = jnp.where(is_side, pz, py + radius)
     inv_r = 1.0 / jnp.maximum(radius, 1e-6)
     normal = (jnp.where(is_side, px * inv_r, 0.0), jnp.where(is_side, py * inv_r, 0.0),
@@ -186,14 +204,14 @@ def _cylinder_surface(cyl_geom, idx, origin, dirs, t, inv_a, inv_dz):
     return u, v, ~is_side, normal
 
 
-def _unpack(texel: Array) -> Array:
-    """``[N]`` packed uint32 texels to ``[N, 3]`` float32 in [0, 1]."""
-    chans = [(texel >> s) & jnp.uint32(255) for s in (0, 8, 16)]
-    return jnp.stack(chans, -1).astype(jnp.float32) * (1.0 / 255.0)
+def _unpack(texel: Array) -> tuple[Array, Array, Array]:
+    """``[N]`` packed uint32 texels to ``(r, g, b)``, each ``[N]`` float32 in [0, 1]."""
+    return tuple(((texel >> s) & jnp.uint32(255)).astype(jnp.float32) * (1.0 / 255.0)
+                 for s in (0, 8, 16))
 
 
 def _bilinear(tex, mat, level, s, t, wrap):
-    """Bilinear lookup ``[N, 3]`` of material ``mat [N]`` at integer ``level [N]``.
+    """Bilinear lookup ``(r, g, b)`` ``[N]`` of material ``mat [N]`` at ``level [N]``.
 
     ``s, t [N]``: texture coordinates, already reduced to ``[0, 1)`` where ``wrap``.
     """
@@ -211,32 +229,32 @@ def _bilinear(tex, mat, level, s, t, wrap):
     xi = jnp.where(x0 < 0, jnp.where(wrap, w - 1, 0), jnp.minimum(x0, w - 1))
     yi = jnp.where(y0 < 0, jnp.where(wrap, h - 1, 0), jnp.minimum(y0, h - 1))
     quad = tex["texels"][off + yi * w + xi]  # [N, 4]
-    fx, fy = fx[:, None], fy[:, None]
-    top = _unpack(quad[:, 0]) * (1 - fx) + _unpack(quad[:, 1]) * fx
-    bottom = _unpack(quad[:, 2]) * (1 - fx) + _unpack(quad[:, 3]) * fx
-    return top * (1 - fy) + bottom * fy
+    c00, c10, c01, c11 = (_unpack(quad[:, k]) for k in range(4))
+    w00, w10, w01, w11 = (1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy
+    return tuple(w00 * c00[k] + w10 * c10[k] + w01 * c01[k] + w11 * c11[k] for k in range(3))
 
 
 def _trilinear(tex, mat, s, t, lod, top_level, wrap):
-    """Mip-mapped lookup ``[N, 3]``; ``lod [N]`` in levels (0 = full resolution)."""
+    """Mip-mapped lookup ``(r, g, b)`` ``[N]``; ``lod [N]`` in levels (0 = full size)."""
     lod = jnp.clip(lod, 0.0, top_level)
     l0f = jnp.floor(lod)
-    frac = (lod - l0f)[:, None]
+    frac = lod - l0f
     l0 = l0f.astype(jnp.int32)
     l1 = jnp.minimum(l0 + 1, top_level.astype(jnp.int32))
     c0 = _bilinear(tex, mat, l0, s, t, wrap)
     c1 = _bilinear(tex, mat, l1, s, t, wrap)
-    return c0 * (1 - frac) + c1 * frac
+    return tuple(a + (b - a) * frac for a, b in zip(c0, c1, strict=True))
 
 
 def _sky(sky, dirs):
-    """Sky colour ``[N, 3]`` for unit directions (3 x ``[N]``, world frame)."""
+    """Sky colour ``(r, g, b)`` ``[N]`` for unit directions (3 x ``[N]``, world frame)."""
     dx, dy, dz = dirs
-    elev = jnp.clip(dz, 0.0, 1.0)[:, None]
-    grad = sky["horizon"][None, :] + (sky["zenith"] - sky["horizon"])[None, :] * elev**0.6
+    elev = jnp.sqrt(jnp.clip(dz, 0.0, 1.0))  # a gentle gradient, steepest at the horizon
     sun = sky["sun_direction"]
-    glow = jnp.maximum(dx * sun[0] + dy * sun[1] + dz * sun[2], 0.0)[:, None]
-    return jnp.clip(grad + 0.25 * glow**32, 0.0, 1.0)
+    glow = jnp.maximum(dx * sun[0] + dy * sun[1] + dz * sun[2], 0.0)
+    glow = 0.25 * (glow * glow) ** 16
+    return tuple(jnp.clip(sky["horizon"][k] + (sky["zenith"][k] - sky["horizon"][k]) * elev
+                          + glow, 0.0, 1.0) for k in range(3))
 
 
 def render_image(
@@ -351,9 +369,9 @@ def _render_rows(tex, box_geom, box_count, cyl_geom, cyl_count, faces, sky, worl
     sun = sky["sun_direction"]
     lambert = jnp.maximum(normal[0] * sun[0] + normal[1] * sun[1] + normal[2] * sun[2], 0.0)
     light = AMBIENT + DIFFUSE * lambert
-    colour = jnp.where(hit[:, None], albedo * light[:, None], _sky(sky, dirs))
-
-    rgb = colour.reshape(height, ss, width, ss, 3).mean(axis=(1, 3))
+    sky_rgb = _sky(sky, dirs)
+    colour = [jnp.where(hit, a * light, c) for a, c in zip(albedo, sky_rgb, strict=True)]
+    rgb = jnp.stack([c.reshape(height, ss, width, ss).mean(axis=(1, 3)) for c in colour], -1)
     z_cam = jnp.where(hit, t * inv_len, jnp.inf).reshape(height, ss, width, ss)
     depth = z_cam[:, ss // 2, :, ss // 2]
     return rgb.astype(jnp.float32), depth.astype(jnp.float32)
