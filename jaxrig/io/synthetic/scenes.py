@@ -228,7 +228,8 @@ def _street(seed: int) -> Scene:
             b.cylinder((x, side * 5.2 + dy, 0.0), 0.08, 3.0, metal_face, metal_face)
         b.box((x, side * 5.2, 4.1), (0.08, 1.65, 1.1), [(poster, *_fit(3.3, 2.2)), metal_face,
                                                          metal_face])
-    ground_len, ground_half = x_end - x_start + 30.0, 12.0
+    # The ground texture spans the road and sidewalks (|y| < 8 m); it repeats beyond.
+    ground_len, ground_half = x_end - x_start + 30.0, 8.0
     ground = b.material(_street_ground(rng, x_start - 15, ground_len, ground_half, 0.04), True)
     g_scale, _ = _fit(ground_len, 2 * ground_half)
     g_off = (-(x_start - 15) / ground_len, ground_half / (2 * ground_half))
@@ -309,7 +310,7 @@ def _aerial(seed: int) -> Scene:
                         b.box((cx, cy, h + 1.5), (sx, sy, 1.5),
                               [fc, fc, (roofs[0], *_fit(2 * sx, 2 * sy))], yaw)
     g_half = half + 20.0
-    texel = 0.1
+    texel = 0.125
     ground = b.material(_aerial_ground(rng, g_half, pitch, road, texel, parks), wrap=True)
     g_scale, _ = _fit(2 * g_half, 2 * g_half)
     layout = {"half_extent": half, "altitude": 55.0, "block_pitch": pitch}
