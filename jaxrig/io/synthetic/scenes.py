@@ -237,12 +237,12 @@ def _street(seed: int) -> Scene:
     return b.build("street", seed, (ground, g_scale, g_off), _default_sky(rng), layout)
 
 
-def _aerial_ground(rng, half: float, pitch: float, road: float, texel: float, parks) -> np.ndarray:
+def _aerial_ground(rng, half, pitch, road, texel, centres, parks) -> np.ndarray:
     """Ground of the city grid: roads with markings, sidewalks, plazas and parks."""
     n = int(2 * half / texel)
     c = -half + (np.arange(n) + 0.5) * texel
-    # Position inside the block pattern; roads are centred on multiples of `pitch`.
-    local = lambda a: (a + pitch / 2) % pitch - pitch / 2  # 0 on a road centre line
+    # Blocks are centred on multiples of `pitch`, roads half-way between them.
+    local = lambda a: a % pitch - pitch / 2  # 0 on a road centre line
     lx, ly = np.abs(local(c))[None, :], np.abs(local(c))[:, None]
     img = tx.asphalt(rng, n, n, 0.3)
     plaza = tx.plaster(rng, n, n, np.array([0.62, 0.6, 0.55]))
@@ -254,11 +254,27 @@ def _aerial_ground(rng, half: float, pitch: float, road: float, texel: float, pa
     centre_x = (lx < 0.08) & (ly > road / 2 + 1) & ((c[:, None] % 6.0) < 3.0)
     centre_y = (ly < 0.08) & (lx > road / 2 + 1) & ((c[None, :] % 6.0) < 3.0)
     img[centre_x | centre_y] = white
-    grass = tx.leaves(rng, n, n) * 1.2
-    for bx, by in parks:
-        m = (np.abs(c[None, :] - bx) < pitch / 2 - road / 2 - 1.5) & (
-            np.abs(c[:, None] - by) < pitch / 2 - road / 2 - 1.5)
-        img[m] = grass[m]
+    # Block interiors: plaza (default), parking lot, gravel courtyard, or park.
+    inner = pitch / 2 - road / 2 - 1.5
+    park_set = {(round(x, 3), round(y, 3)) for x, y in parks}
+    for bx in centres:
+        for by in centres:
+            i0, i1 = (int((by - inner + half) / texel), int((by + inner + half) / texel))
+            j0, j1 = (int((bx - inner + half) / texel), int((bx + inner + half) / texel))
+            if i0 < 0 or j0 < 0 or i1 > n or j1 > n:
+                continue
+            h, w = i1 - i0, j1 - j0
+            kind = 3 if (round(bx, 3), round(by, 3)) in park_set else rng.integers(3)
+            if kind == 1:  # parking: asphalt with stall lines every 2.5 m
+                lot = tx.asphalt(rng, h, w, 0.38)
+                stalls = (np.arange(w) * texel % 2.5) < 0.12
+                rows = (np.abs(np.arange(h) * texel - inner) % (2 * inner / 3)) < 5.0
+                lot[np.ix_(rows, stalls)] = white
+                img[i0:i1, j0:j1] = lot
+            elif kind == 2:  # gravel courtyard
+                img[i0:i1, j0:j1] = tx.roof(rng, h, w)
+            elif kind == 3:
+                img[i0:i1, j0:j1] = tx.leaves(rng, h, w) * 1.2
     return np.clip(img, 0, 0.95).astype(np.float32)
 
 
@@ -311,7 +327,7 @@ def _aerial(seed: int) -> Scene:
                               [fc, fc, (roofs[0], *_fit(2 * sx, 2 * sy))], yaw)
     g_half = half + 20.0
     texel = 0.125
-    ground = b.material(_aerial_ground(rng, g_half, pitch, road, texel, parks), wrap=True)
+    ground = b.material(_aerial_ground(rng, g_half, pitch, road, texel, centres, parks), wrap=True)
     g_scale, _ = _fit(2 * g_half, 2 * g_half)
     layout = {"half_extent": half, "altitude": 55.0, "block_pitch": pitch}
     return b.build("aerial", seed, (ground, g_scale, (0.5, 0.5)), _default_sky(rng), layout)
