@@ -80,20 +80,20 @@ def _planar(depth, tol=0.01):
 # ---------------------------------------------------------------- GT consistency
 
 
-@pytest.mark.parametrize("cam_i, cam_j", [(1, 0), (1, 2), (0, 1)])
-def test_gt_depth_and_colour_agree_across_cameras(written, cam_i, cam_j):
-    out, rig, _ = written
+def _check_pair(out, rig, gains, cam_i, cam_j, frames, min_overlap=0.1):
+    """GT of camera i, unprojected and projected into camera j, agrees with j's GT."""
+    h, w = rig.height, rig.width
     intr = json.load(open(os.path.join(out, "gt", "intrinsics.json")))
     names = rig.camera_names
     ki = np.array([intr[names[cam_i]][k] for k in ("fx", "fy", "cx", "cy")])
     kj = np.array([intr[names[cam_j]][k] for k in ("fx", "fy", "cx", "cy")])
     world_from_i = read_tum(os.path.join(out, "gt", f"{names[cam_i]}.txt")).matrices()
     world_from_j = read_tum(os.path.join(out, "gt", f"{names[cam_j]}.txt")).matrices()
-    for f in range(3):
+    for f in range(frames):
         d_i, d_j = _depth(out, names[cam_i], f), _depth(out, names[cam_j], f)
-        img_i = _image(out, names[cam_i], f) / GAINS[cam_i]
-        img_j = _image(out, names[cam_j], f) / GAINS[cam_j]
-        vv, uu = np.mgrid[0:H, 0:W] + 0.5
+        img_i = _image(out, names[cam_i], f) / gains[cam_i]
+        img_j = _image(out, names[cam_j], f) / gains[cam_j]
+        vv, uu = np.mgrid[0:h, 0:w] + 0.5
         # Unproject camera i's pixel centres at their GT z-depth (plain NumPy pinhole).
         p_i = np.stack([(uu - ki[2]) / ki[0] * d_i, (vv - ki[3]) / ki[1] * d_i, d_i], -1)
         ok = _planar(d_i)
@@ -103,16 +103,16 @@ def test_gt_depth_and_colour_agree_across_cameras(written, cam_i, cam_j):
         z = p_j[..., 2]
         u_j = kj[0] * p_j[..., 0] / np.maximum(z, 1e-6) + kj[2]
         v_j = kj[1] * p_j[..., 1] / np.maximum(z, 1e-6) + kj[3]
-        inside = ok & (z > 0.5) & (u_j > 1) & (u_j < W - 1) & (v_j > 1) & (v_j < H - 1)
-        col = np.clip(np.floor(u_j).astype(int), 0, W - 1)
-        row = np.clip(np.floor(v_j).astype(int), 0, H - 1)
+        inside = ok & (z > 0.5) & (u_j > 1) & (u_j < w - 1) & (v_j > 1) & (v_j < h - 1)
+        col = np.clip(np.floor(u_j).astype(int), 0, w - 1)
+        row = np.clip(np.floor(v_j).astype(int), 0, h - 1)
         cand = inside & _planar(d_j)[row, col]
         # Bilinear in inverse depth: exact on a plane.
         d_look = 1.0 / _bilinear(np.where(np.isfinite(d_j), 1.0 / d_j, 1e-9), u_j, v_j)
         occluded = z > d_look * 1.02  # something nearer in camera j
         seen_through = z < d_look * 0.98  # camera j sees past a surface camera i saw
         vis = cand & ~occluded
-        assert vis.sum() > 0.1 * W * H, f"frame {f}: too little overlap ({vis.sum()} px)"
+        assert vis.sum() > min_overlap * w * h, f"frame {f}: too little overlap ({vis.sum()} px)"
         assert seen_through[cand].mean() < 0.02
         rel = np.abs(z - d_look)[vis] / d_look[vis]
         assert np.median(rel) < 1e-4 and np.percentile(rel, 95) < 5e-3
@@ -121,6 +121,24 @@ def test_gt_depth_and_colour_agree_across_cameras(written, cam_i, cam_j):
         diff = np.abs(img_i - c_j).mean(-1)[vis & unsat]
         assert np.median(diff) < 0.02, f"frame {f}: colour median diff {np.median(diff):.3f}"
         assert np.percentile(diff, 90) < 0.06
+
+
+@pytest.mark.parametrize("cam_i, cam_j", [(1, 0), (1, 2), (0, 1)])
+def test_gt_depth_and_colour_agree_across_cameras(written, cam_i, cam_j):
+    out, rig, _ = written
+    _check_pair(out, rig, GAINS, cam_i, cam_j, 3)
+
+
+@pytest.mark.parametrize("scene, rig_name, pairs", [("aerial", "drone2", [(0, 1), (1, 0)]),
+                                                    ("street", "helmet5", [(0, 1), (0, 4)])])
+def test_gt_consistency_other_scenes_and_rigs(tmp_path, scene, rig_name, pairs):
+    world = syn.build_scene(scene, 3)
+    rig = syn.make_rig(rig_name, 3, 96, 72)
+    gains = tuple(np.linspace(0.85, 1.1, len(rig)).tolist())
+    syn.write_scene(str(tmp_path), world, rig, syn.trajectory(world, 2, 4.0, 3),
+                    syn.CaptureOptions(exposure_gains=gains))
+    for cam_i, cam_j in pairs:
+        _check_pair(str(tmp_path), rig, gains, cam_i, cam_j, 2, min_overlap=0.05)
 
 
 # ---------------------------------------------------------------- layout on disk

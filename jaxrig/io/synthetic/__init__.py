@@ -15,7 +15,7 @@ forward); rig body frame OpenCV-like (z = direction of travel). See the modules:
 
 from jaxrig.io.synthetic.geometry import Boxes, Cylinders, Scene, Sky
 from jaxrig.io.synthetic.raycast import render_image, render_view, visible_primitives
-from jaxrig.io.synthetic.rigs import RIG_NAMES, Rig, make_rig
+from jaxrig.io.synthetic.rigs import RIG_NAMES, SyntheticRig, make_rig
 from jaxrig.io.synthetic.scenes import SCENE_NAMES, SceneBuilder, build_scene
 from jaxrig.io.synthetic.trajectory import RigTrajectory, trajectory, world_from_body
 from jaxrig.io.synthetic.writer import CaptureOptions, camera_poses, capture_frame, write_scene
@@ -26,7 +26,7 @@ __all__ = [
     "Boxes",
     "CaptureOptions",
     "Cylinders",
-    "Rig",
+    "SyntheticRig",
     "RigTrajectory",
     "Scene",
     "SceneBuilder",

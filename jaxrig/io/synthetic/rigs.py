@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RIG_NAMES", "Rig", "make_rig"]
+__all__ = ["RIG_NAMES", "SyntheticRig", "make_rig"]
 
 RIG_NAMES = ("front3", "helmet5", "drone2")
 
@@ -39,7 +39,7 @@ _PRESETS = {
 
 
 @dataclass(frozen=True)
-class Rig:
+class SyntheticRig:
     """A camera rig.
 
     Attributes:
@@ -84,7 +84,7 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def make_rig(name: str, seed: int = 0, width: int = 320, height: int = 240) -> Rig:
+def make_rig(name: str, seed: int = 0, width: int = 320, height: int = 240) -> SyntheticRig:
     """The rig preset ``name`` (one of `RIG_NAMES`) for images of ``width x height``.
 
     The seed varies the focal lengths (their order and a +-1 % jitter) and a small
@@ -112,7 +112,7 @@ def make_rig(name: str, seed: int = 0, width: int = 320, height: int = 240) -> R
         body_from_cam[i, :3, 3] = centre
     focal = nominal * factors
     intrinsics = np.stack([focal, focal, np.full(k, width / 2.0), np.full(k, height / 2.0)], -1)
-    return Rig(
+    return SyntheticRig(
         name=name,
         camera_names=tuple(f"cam{i}" for i in range(k)),
         central=central,

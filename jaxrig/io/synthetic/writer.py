@@ -32,7 +32,7 @@ import numpy as np
 
 from jaxrig.io.synthetic.geometry import Scene
 from jaxrig.io.synthetic.raycast import render_view
-from jaxrig.io.synthetic.rigs import Rig
+from jaxrig.io.synthetic.rigs import SyntheticRig
 from jaxrig.io.synthetic.trajectory import RigTrajectory, world_from_body
 from jaxrig.io.tum import TumTrajectory, write_tum
 
@@ -70,7 +70,7 @@ class CaptureOptions:
         return 0.0 if self.time_offsets is None else float(self.time_offsets[k])
 
 
-def _check(options: CaptureOptions, rig: Rig) -> None:
+def _check(options: CaptureOptions, rig: SyntheticRig) -> None:
     k = len(rig)
     for name in ("exposure_gains", "time_offsets"):
         val = getattr(options, name)
@@ -84,14 +84,19 @@ def _check(options: CaptureOptions, rig: Rig) -> None:
         raise ValueError("noise_sigma and exposure_time must be >= 0")
 
 
-def camera_poses(traj: RigTrajectory, rig: Rig, times) -> np.ndarray:
+def camera_poses(traj: RigTrajectory, rig: SyntheticRig, times) -> np.ndarray:
     """``world_from_cam [T, K, 4, 4]`` at ``times [T]`` (seconds) for every camera."""
     body = world_from_body(traj, times)
     return body[:, None] @ rig.body_from_cam[None]
 
 
 def capture_frame(
-    scene: Scene, rig: Rig, traj: RigTrajectory, frame: int, camera: int, options: CaptureOptions
+    scene: Scene,
+    rig: SyntheticRig,
+    traj: RigTrajectory,
+    frame: int,
+    camera: int,
+    options: CaptureOptions,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One camera image of one frame.
 
@@ -150,7 +155,7 @@ def _json(path: str, obj) -> None:
 def write_scene(
     out_dir: str,
     scene: Scene,
-    rig: Rig,
+    rig: SyntheticRig,
     traj: RigTrajectory,
     options: CaptureOptions = CaptureOptions(),
     meta: dict | None = None,
