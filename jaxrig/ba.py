@@ -50,6 +50,8 @@ __all__ = [
     "LMInfo",
     "RigCams",
     "central_ba",
+    "central_cols",
+    "central_jacobians",
     "central_residuals",
     "dense_lm_step",
     "huber_cost",
@@ -65,6 +67,8 @@ __all__ = [
     "normalize_scale",
     "project_pinhole",
     "rig_ba",
+    "rig_cols",
+    "rig_jacobians",
     "rig_residuals",
     "schur_lm",
     "schur_lm_step",
@@ -215,22 +219,30 @@ class CentralCams(eqx.Module):
         return CentralCams(self.log_focal + delta[0], poses)
 
 
-def central_residuals(cams: CentralCams, delta: Array, pts_obs: Array, obs: dict) -> tuple:
-    """Residuals of the central BA at ``cams.retract(delta)``.
+def central_cols(frame_idx: Array) -> Array:
+    """``[O, 7]`` columns of the tangent vector each observation depends on."""
+    return jnp.concatenate(
+        [jnp.zeros_like(frame_idx)[:, None],
+         1 + 6 * frame_idx[:, None] + jnp.arange(6, dtype=frame_idx.dtype)[None, :]], axis=1)
+
+
+def central_residuals(cams: CentralCams, dloc: Array, pts_obs: Array, obs: dict) -> tuple:
+    """Residuals of the central BA at ``cams.retract(delta)`` with ``dloc = delta[obs["cols"]]``.
 
     Args:
       cams: `CentralCams`.
-      delta: ``[1 + 6T]`` tangent update.
+      dloc: ``[O, 7]`` per-observation slice of the tangent update (log-focal, then the
+        left increment of the observation's pose); see `central_cols`.
       pts_obs: ``[O, 3]`` world point of each observation.
-      obs: ``{"frame": [O] int32, "uv": [O, 2] float32 pixels, "principal": [2]}``.
+      obs: ``{"frame": [O] int32, "uv": [O, 2] float32 pixels, "principal": [2],
+        "cols": [O, 7]}``.
 
     Returns:
       ``(residual [O, 2] pixels, depth [O])``.
     """
-    c = cams.retract(delta)
-    pose = _take_se3(c.cam_from_world, obs["frame"])
+    pose = se3_compose(se3_exp(dloc[:, 1:7]), _take_se3(cams.cam_from_world, obs["frame"]))
     pc = se3_apply(pose, pts_obs)
-    uv = project_pinhole(pc, jnp.exp(c.log_focal), obs["principal"])
+    uv = project_pinhole(pc, jnp.exp(cams.log_focal + dloc[:, 0]), obs["principal"])
     return uv - obs["uv"], pc[:, 2]
 
 
@@ -260,21 +272,95 @@ class RigCams(eqx.Module):
         )
 
 
-def rig_residuals(cams: RigCams, delta: Array, pts_obs: Array, obs: dict) -> tuple:
+def rig_cols(cam_idx: Array, frame_idx: Array, num_cams: int) -> Array:
+    """``[O, 13]`` columns (focal_k, rig_k, central_t) of each observation."""
+    ar = jnp.arange(6, dtype=cam_idx.dtype)[None, :]
+    return jnp.concatenate(
+        [cam_idx[:, None], num_cams + 6 * cam_idx[:, None] + ar,
+         7 * num_cams + 6 * frame_idx[:, None] + ar], axis=1)
+
+
+def rig_residuals(cams: RigCams, dloc: Array, pts_obs: Array, obs: dict) -> tuple:
     """Rig BA residuals, ``cam_k_from_world(t) = cam_from_central[k] @ central_from_world[t]``.
 
     Args:
-      obs: ``{"cam": [O] int32, "frame": [O] int32, "uv": [O, 2], "principal": [2]}``.
+      dloc: ``[O, 13]`` per-observation tangent slice (log-focal of camera k, left increment
+        of ``cam_from_central[k]``, left increment of ``central_from_world[t]``); `rig_cols`.
+      obs: ``{"cam": [O] int32, "frame": [O] int32, "uv": [O, 2], "principal": [2],
+        "cols": [O, 13]}``.
 
     Returns:
       ``(residual [O, 2] pixels, depth [O])``.
     """
-    c = cams.retract(delta)
-    pose = se3_compose(_take_se3(c.cam_from_central, obs["cam"]),
-                       _take_se3(c.central_from_world, obs["frame"]))
-    pc = se3_apply(pose, pts_obs)
-    uv = project_pinhole(pc, jnp.exp(c.log_focal)[obs["cam"]], obs["principal"])
+    rig = se3_compose(se3_exp(dloc[:, 1:7]), _take_se3(cams.cam_from_central, obs["cam"]))
+    cen = se3_compose(se3_exp(dloc[:, 7:13]), _take_se3(cams.central_from_world, obs["frame"]))
+    pc = se3_apply(se3_compose(rig, cen), pts_obs)
+    uv = project_pinhole(pc, jnp.exp(cams.log_focal[obs["cam"]] + dloc[:, 0]), obs["principal"])
     return uv - obs["uv"], pc[:, 2]
+
+
+def _skew(p: Array) -> Array:
+    """``[O, 3, 3]`` cross-product matrices ``[p]x`` of ``p [O, 3]``."""
+    z = jnp.zeros_like(p[:, 0])
+    return jnp.stack([
+        jnp.stack([z, -p[:, 2], p[:, 1]], -1),
+        jnp.stack([p[:, 2], z, -p[:, 0]], -1),
+        jnp.stack([-p[:, 1], p[:, 0], z], -1),
+    ], -2)
+
+
+def _proj_jac(pc: Array, f: Array) -> tuple[Array, Array]:
+    """``d uv / d pc`` ``[O, 2, 3]`` and ``d uv / d log f`` ``[O, 2]``."""
+    z = jnp.where(jnp.abs(pc[:, 2]) < 1e-6, 1e-6, pc[:, 2])
+    x, y = pc[:, 0] / z, pc[:, 1] / z
+    fz = f / z
+    zero = jnp.zeros_like(z)
+    J = jnp.stack([jnp.stack([fz, zero, -fz * x], -1), jnp.stack([zero, fz, -fz * y], -1)], -2)
+    return J, jnp.stack([f * x, f * y], -1)
+
+
+def _left_jac(pc: Array) -> Array:
+    """``d (exp(δ) p) / d δ`` at δ = 0, ``[O, 3, 6]`` (jaxlie order: translation, rotation)."""
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=pc.dtype)[None], (pc.shape[0], 3, 3))
+    return jnp.concatenate([eye, -_skew(pc)], -1)
+
+
+def central_jacobians(cams: CentralCams, pts_obs: Array, obs: dict) -> tuple:
+    """Analytic `central_residuals` and its Jacobians at ``dloc = 0``.
+
+    Returns:
+      ``(residual [O,2], depth [O], J_cam [O,2,7], J_point [O,2,3])``.
+    """
+    pose = _take_se3(cams.cam_from_world, obs["frame"])
+    pc = se3_apply(pose, pts_obs)
+    f = jnp.exp(cams.log_focal)
+    uv = project_pinhole(pc, f, obs["principal"])
+    Jproj, Jf = _proj_jac(pc, jnp.broadcast_to(f, pc[:, 0].shape))
+    Jpose = jnp.einsum("oij,ojk->oik", Jproj, _left_jac(pc))
+    R = _nvmap(lambda q: q.rotation().as_matrix(), 1)(pose)
+    Jp = jnp.einsum("oij,ojk->oik", Jproj, R)
+    return uv - obs["uv"], pc[:, 2], jnp.concatenate([Jf[:, :, None], Jpose], -1), Jp
+
+
+def rig_jacobians(cams: RigCams, pts_obs: Array, obs: dict) -> tuple:
+    """Analytic `rig_residuals` and its Jacobians at ``dloc = 0``.
+
+    Returns:
+      ``(residual [O,2], depth [O], J_cam [O,2,13], J_point [O,2,3])``.
+    """
+    rig = _take_se3(cams.cam_from_central, obs["cam"])
+    cen = _take_se3(cams.central_from_world, obs["frame"])
+    q = se3_apply(cen, pts_obs)
+    pc = se3_apply(rig, q)
+    f = jnp.exp(cams.log_focal[obs["cam"]])
+    uv = project_pinhole(pc, f, obs["principal"])
+    Jproj, Jf = _proj_jac(pc, f)
+    rot = _nvmap(lambda a: a.rotation().as_matrix(), 1)
+    Rk, Rt = rot(rig), rot(cen)
+    J_rig = jnp.einsum("oij,ojk->oik", Jproj, _left_jac(pc))
+    J_cen = jnp.einsum("oij,ojk,okl->oil", Jproj, Rk, _left_jac(q))
+    Jp = jnp.einsum("oij,ojk,okl->oil", Jproj, Rk, Rt)
+    return uv - obs["uv"], pc[:, 2], jnp.concatenate([Jf[:, :, None], J_rig, J_cen], -1), Jp
 
 
 # ----------------------------------------------------------------------------- Schur LM
@@ -290,25 +376,44 @@ def _robust(r: Array, depth: Array, mask: Array, huber: float):
     return err, valid, w, cost
 
 
-def _normal_equations(residual_fn, cams, points, pt_idx, obs, mask, n, huber):
+def _zeros_local(obs, dtype):
+    return jnp.zeros(obs["cols"].shape, dtype)
+
+
+def _normal_equations(residual_fn, cams, points, pt_idx, obs, mask, n, huber,
+                      jacobian_fn=None):
     """Gauss–Newton blocks of the IRLS-weighted problem.
+
+    Per-observation Jacobians ``[O, 2, k]`` (k = ``obs["cols"].shape[1]``) and ``[O, 2, 3]``
+    come from ``jacfwd`` with one tangent shared by all observations (residual o depends on
+    its own slice only); the blocks are scattered into the camera columns.
 
     Returns ``(Hcc [n,n], gc [n], V [P,3,3], gp [P,3], W [P,n,3], cost)``.
     """
     P = points.shape[0]
+    cols = obs["cols"]
+    n_obs, k = cols.shape
     pts_obs = points[pt_idx]
-    zc = jnp.zeros((n,), points.dtype)
-    r, depth = residual_fn(cams, zc, pts_obs, obs)
+    zl = _zeros_local(obs, points.dtype)
+    if jacobian_fn is not None:
+        r, depth, Jc, Jp = jacobian_fn(cams, pts_obs, obs)
+    else:
+        r, depth = residual_fn(cams, zl, pts_obs, obs)
+        Jc = jax.jacfwd(
+            lambda d: residual_fn(cams, jnp.broadcast_to(d[None, :], (n_obs, k)), pts_obs,
+                                  obs)[0]
+        )(jnp.zeros((k,), points.dtype))  # [O,2,k]
+        Jp = jax.jacfwd(lambda dp: residual_fn(cams, zl, pts_obs + dp[None, :], obs)[0])(
+            jnp.zeros((3,), points.dtype)
+        )  # [O,2,3]
     _, _, w, cost = _robust(r, depth, mask, huber)
-    Jc = jax.jacfwd(lambda d: residual_fn(cams, d, pts_obs, obs)[0])(zc)  # [O,2,n]
-    Jp = jax.jacfwd(lambda dp: residual_fn(cams, zc, pts_obs + dp[None, :], obs)[0])(
-        jnp.zeros((3,), points.dtype)
-    )  # [O,2,3]
-    Hcc = jnp.einsum("oin,o,oim->nm", Jc, w, Jc)
-    gc = jnp.einsum("oin,o,oi->n", Jc, w, r)
+    Hloc = jnp.einsum("oia,o,oib->oab", Jc, w, Jc)
+    Hcc = jnp.zeros((n, n), points.dtype).at[cols[:, :, None], cols[:, None, :]].add(Hloc)
+    gc = jnp.zeros((n,), points.dtype).at[cols].add(jnp.einsum("oia,o,oi->oa", Jc, w, r))
     V = jax.ops.segment_sum(jnp.einsum("oia,o,oib->oab", Jp, w, Jp), pt_idx, P)
     gp = jax.ops.segment_sum(jnp.einsum("oia,o,oi->oa", Jp, w, r), pt_idx, P)
-    W = jax.ops.segment_sum(jnp.einsum("oin,o,oia->ona", Jc, w, Jp), pt_idx, P)
+    Wloc = jnp.einsum("oia,o,oib->oab", Jc, w, Jp)  # [O,k,3]
+    W = jnp.zeros((P, n, 3), points.dtype).at[pt_idx[:, None], cols].add(Wloc)
     return Hcc, gc, V, gp, W, cost
 
 
@@ -318,32 +423,43 @@ def _damp(H: Array, lam: Array) -> Array:
     return H + (lam * d + 1e-9)[..., :, None] * eye
 
 
-def schur_lm_step(residual_fn, cams, points, pt_idx, obs, mask, free, lam, huber):
+def schur_lm_step(residual_fn, cams, points, pt_idx, obs, mask, free, lam, huber,
+                  jacobian_fn=None):
     """One damped Gauss–Newton step with the points eliminated by Schur complement.
 
     Args:
-      residual_fn: ``(cams, delta [n], pts_obs [O,3], obs) -> (residual [O,2], depth [O])``.
+      residual_fn: ``(cams, dloc [O,k], pts_obs [O,3], obs) -> (residual [O,2], depth [O])``
+        where ``dloc = delta[obs["cols"]]`` is each observation's slice of the tangent
+        update ``delta [n]`` (so residual o depends on its own ``k`` columns only).
       cams: camera-side pytree with a ``retract(delta [n])`` method.
       points: ``[P, 3]`` world points.
       pt_idx: ``[O]`` int32 point index of each observation.
-      obs: pytree of per-observation data passed to ``residual_fn``.
+      obs: dict of per-observation data passed to ``residual_fn``; must hold
+        ``"cols": [O, k]`` int32, the tangent columns of each observation.
       mask: ``[O]`` bool, observations in use.
       free: ``[n]`` bool, camera-side parameters allowed to move.
       lam: Marquardt damping (``H + lam * diag(H)``), ``[]``.
       huber: Huber threshold (pixels).
+      jacobian_fn: optional ``(cams, pts_obs, obs) -> (residual, depth, J_cam [O,2,k],
+        J_point [O,2,3])`` analytic replacement for the autodiff Jacobians.
 
     Returns:
       ``(delta_c [n], delta_p [P, 3], cost)``: the step and the cost at the current state.
     """
     n = free.shape[0]
     Hcc, gc, V, gp, W, cost = _normal_equations(residual_fn, cams, points, pt_idx, obs, mask, n,
-                                                huber)
+                                                huber, jacobian_fn)
     fm = free.astype(Hcc.dtype)
     A = _damp(Hcc, lam) * (fm[:, None] * fm[None, :]) + jnp.diag(1.0 - fm)
     gc = gc * fm
     W = W * fm[None, :, None]
     Vinv = jnp.linalg.inv(_damp(V, lam))  # [P,3,3]
-    S = A - jnp.einsum("pna,pab,pmb->nm", W, Vinv, W)
+    Y = jnp.einsum("pna,pab->pnb", W, Vinv)
+    P = W.shape[0]
+    # One GEMM over the flattened (point, 3) axis: much faster on CPU than a batched einsum.
+    Yf = jnp.transpose(Y, (1, 0, 2)).reshape(n, 3 * P)
+    Wf = jnp.transpose(W, (1, 0, 2)).reshape(n, 3 * P)
+    S = A - Yf @ Wf.T
     rhs = -gc + jnp.einsum("pna,pab,pb->n", W, Vinv, gp)
     dc = jnp.linalg.solve(S, rhs)
     dp = -jnp.einsum("pab,pb->pa", Vinv, gp + jnp.einsum("pna,n->pa", W, dc))
@@ -360,7 +476,7 @@ def dense_lm_step(residual_fn, cams, points, pt_idx, obs, mask, free, lam, huber
 
     def res_all(x):
         dc, dp = x[:n], x[n:].reshape(P, 3)
-        return residual_fn(cams, dc, (points + dp)[pt_idx], obs)
+        return residual_fn(cams, dc[obs["cols"]], (points + dp)[pt_idx], obs)
 
     x0 = jnp.zeros((n + 3 * P,), points.dtype)
     r, depth = res_all(x0)
@@ -376,7 +492,7 @@ def dense_lm_step(residual_fn, cams, points, pt_idx, obs, mask, free, lam, huber
 
 
 def _reject_mask(residual_fn, cams, points, pt_idx, obs, base_mask, n, cfg: LMConfig):
-    r, depth = residual_fn(cams, jnp.zeros((n,), points.dtype), points[pt_idx], obs)
+    r, depth = residual_fn(cams, _zeros_local(obs, points.dtype), points[pt_idx], obs)
     err = jnp.sqrt(jnp.sum(r**2, axis=-1))
     valid = base_mask & (depth > 1e-6) & jnp.isfinite(err)
     e = jnp.where(valid, err, jnp.nan)
@@ -387,7 +503,7 @@ def _reject_mask(residual_fn, cams, points, pt_idx, obs, base_mask, n, cfg: LMCo
 
 
 def _cost(residual_fn, cams, points, pt_idx, obs, mask, n, huber):
-    r, depth = residual_fn(cams, jnp.zeros((n,), points.dtype), points[pt_idx], obs)
+    r, depth = residual_fn(cams, _zeros_local(obs, points.dtype), points[pt_idx], obs)
     cost = _robust(r, depth, mask, huber)[3]
     return jnp.where(jnp.isfinite(cost), cost, jnp.inf)
 
@@ -401,6 +517,7 @@ def schur_lm(
     mask: Array,
     free: Array,
     config: LMConfig = LMConfig(),
+    jacobian_fn=None,
 ):
     """Robust Levenberg–Marquardt with Schur elimination of the points.
 
@@ -423,7 +540,7 @@ def schur_lm(
         def body(s):
             cams, points, lam, cost, it, _ = s
             dc, dp, _ = schur_lm_step(residual_fn, cams, points, pt_idx, obs, mask_r, free, lam,
-                                      cfg.huber)
+                                      cfg.huber, jacobian_fn)
             ok_step = jnp.all(jnp.isfinite(dc)) & jnp.all(jnp.isfinite(dp))
             dc = jnp.where(ok_step, dc, 0.0)
             dp = jnp.where(ok_step, dp, 0.0)
@@ -448,7 +565,7 @@ def schur_lm(
         lm_round, (cams, points, jnp.int32(0)), None, length=cfg.rounds
     )
     inl = _reject_mask(residual_fn, cams, points, pt_idx, obs, mask, n, cfg)
-    r, depth = residual_fn(cams, jnp.zeros((n,), points.dtype), points[pt_idx], obs)
+    r, depth = residual_fn(cams, _zeros_local(obs, points.dtype), points[pt_idx], obs)
     err2 = jnp.sum(r**2, axis=-1)
     cnt = jnp.sum(inl)
     rmse = jnp.sqrt(jnp.sum(jnp.where(inl, err2, 0.0)) / jnp.maximum(cnt, 1))
@@ -490,8 +607,10 @@ def central_ba(
     free = jnp.ones((1 + 6 * T,), bool).at[1:7].set(False)
     if fix_focal:
         free = free.at[0].set(False)
-    obs = {"frame": frame_idx, "uv": uv, "principal": principal}
-    return schur_lm(central_residuals, cams, points, pt_idx, obs, mask, free, config)
+    obs = {"frame": frame_idx, "uv": uv, "principal": principal,
+           "cols": central_cols(frame_idx)}
+    return schur_lm(central_residuals, cams, points, pt_idx, obs, mask, free, config,
+                    central_jacobians)
 
 
 def rig_ba(
@@ -520,8 +639,10 @@ def rig_ba(
     free = jnp.ones((7 * K + 6 * T,), bool)
     free = free.at[K + 6 * central : K + 6 * central + 6].set(False)
     free = free.at[7 * K : 7 * K + 6].set(False)
-    obs = {"cam": cam_idx, "frame": frame_idx, "uv": uv, "principal": principal}
-    return schur_lm(rig_residuals, cams, points, pt_idx, obs, mask, free, config)
+    obs = {"cam": cam_idx, "frame": frame_idx, "uv": uv, "principal": principal,
+           "cols": rig_cols(cam_idx, frame_idx, K)}
+    return schur_lm(rig_residuals, cams, points, pt_idx, obs, mask, free, config,
+                    rig_jacobians)
 
 
 def normalize_scale(

@@ -52,9 +52,14 @@ def perturb(cam_from_world, pts, seed=1, rot=0.01, trans=0.05, pt_noise=0.1):
 def test_residual_jacobian_matches_finite_differences():
     cfw, pts, pi, fi, uv = make_problem(T=3, P=8)
     cams = ba.CentralCams(jnp.log(jnp.float32(F * 1.02)), cfw)
-    obs = {"frame": fi, "uv": uv, "principal": PP}
+    obs = {"frame": fi, "uv": uv, "principal": PP, "cols": ba.central_cols(fi)}
     n = 1 + 6 * 3
-    f = lambda d: ba.central_residuals(cams, d, pts[pi], obs)[0].ravel()
+    # Global tangent -> per-observation slices; compared with a retraction of the state.
+    f = lambda d: ba.central_residuals(cams, d[obs["cols"]], pts[pi], obs)[0].ravel()
+    d0 = jnp.zeros(n).at[0].set(0.01).at[7:13].set(jnp.array([0.1, 0, 0, 0, 0.02, 0]))
+    r_retract = ba.central_residuals(cams.retract(d0), jnp.zeros((pi.shape[0], 7)), pts[pi],
+                                     obs)[0].ravel()
+    np.testing.assert_allclose(f(d0), r_retract, atol=1e-3)
     J = np.asarray(jax.jacfwd(f)(jnp.zeros(n)))
     eps = 1e-3
     Jfd = np.stack(
@@ -63,11 +68,43 @@ def test_residual_jacobian_matches_finite_differences():
     np.testing.assert_allclose(J, Jfd, rtol=2e-2, atol=0.3)
 
 
+def _autodiff_jac(residual_fn, cams, pts_obs, obs):
+    n_obs, k = obs["cols"].shape
+    zl = jnp.zeros((n_obs, k))
+    Jc = jax.jacfwd(lambda d: residual_fn(cams, jnp.broadcast_to(d[None], (n_obs, k)), pts_obs,
+                                          obs)[0])(jnp.zeros(k))
+    Jp = jax.jacfwd(lambda d: residual_fn(cams, zl, pts_obs + d[None], obs)[0])(jnp.zeros(3))
+    return Jc, Jp
+
+
+def test_analytic_jacobians_match_autodiff():
+    cfw, pts, pi, fi, uv = make_problem(T=3, P=8)
+    cams = ba.CentralCams(jnp.log(jnp.float32(F * 1.02)), cfw)
+    obs = {"frame": fi, "uv": uv, "principal": PP, "cols": ba.central_cols(fi)}
+    r, z, Jc, Jp = ba.central_jacobians(cams, pts[pi], obs)
+    Jc_ad, Jp_ad = _autodiff_jac(ba.central_residuals, cams, pts[pi], obs)
+    np.testing.assert_allclose(Jc, Jc_ad, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(Jp, Jp_ad, rtol=1e-4, atol=1e-3)
+    # Rig: two cameras.
+    c1 = jaxlie.SE3.from_rotation_and_translation(_rot([0.05, 0.35, -0.02]),
+                                                  jnp.array([-0.5, 0.1, 0.05]))
+    cfc = jaxlie.SE3(jnp.stack([jaxlie.SE3.identity().wxyz_xyz, c1.wxyz_xyz]))
+    rc = ba.RigCams(jnp.log(jnp.array([F, 250.0])), cfc, cfw)
+    ci = jnp.asarray(np.arange(pi.shape[0]) % 2, jnp.int32)
+    robs = {"cam": ci, "frame": fi, "uv": uv, "principal": PP, "cols": ba.rig_cols(ci, fi, 2)}
+    r, z, Jc, Jp = ba.rig_jacobians(rc, pts[pi], robs)
+    Jc_ad, Jp_ad = _autodiff_jac(ba.rig_residuals, rc, pts[pi], robs)
+    np.testing.assert_allclose(r, ba.rig_residuals(rc, jnp.zeros((pi.shape[0], 13)), pts[pi],
+                                                   robs)[0], atol=1e-3)
+    np.testing.assert_allclose(Jc, Jc_ad, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(Jp, Jp_ad, rtol=1e-4, atol=1e-3)
+
+
 def test_schur_step_equals_dense_step():
     cfw, pts, pi, fi, uv = make_problem(T=3, P=10)
     cfw_p, pts_p = perturb(cfw, pts)
     cams = ba.CentralCams(jnp.log(jnp.float32(F * 1.05)), cfw_p)
-    obs = {"frame": fi, "uv": uv, "principal": PP}
+    obs = {"frame": fi, "uv": uv, "principal": PP, "cols": ba.central_cols(fi)}
     free = jnp.ones((19,), bool).at[1:7].set(False)
     mask = jnp.ones(pi.shape, bool)
     args = (ba.central_residuals, cams, pts_p, pi, obs, mask, free, jnp.float32(1e-2), 1e3)

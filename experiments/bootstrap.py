@@ -1,0 +1,111 @@
+"""Calibration-free rig bootstrap on a scene folder.
+
+    python -m experiments.bootstrap SCENE --n_init 8 --json
+
+Prints one JSON line ``{"central", "tree", "focal", "cam_from_central" ([qw,qx,qy,qz,tx,ty,tz]
+per camera), "reproj_rmse_px", "num_points", "seconds", "seconds_warm", "status", "tum"}``
+(plus ``"eval"`` against ``SCENE/gt`` when it exists) and writes the N_init central poses
+(``world_from_cam``) as a TUM file. ``seconds`` is the first run (with compilation),
+``seconds_warm`` a second run in the same process.
+"""
+
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+from absl import app, flags
+
+_N_INIT = flags.DEFINE_integer("n_init", 8, "timesteps used by the bootstrap")
+_STRIDE = flags.DEFINE_integer("stride", 1, "read every stride-th frame")
+_JSON = flags.DEFINE_bool("json", False, "print only the JSON line")
+_FEATURES = flags.DEFINE_enum("features", "sift", ["sift", "orb"], "feature extractor")
+_TUM = flags.DEFINE_string("tum", "", "output TUM file (default: TMPDIR/<scene>_central.txt)")
+_WARM = flags.DEFINE_bool("warm", True, "run twice and report the second run as seconds_warm")
+_DROP = flags.DEFINE_bool("drop_unconnected", False, "drop cameras that overlap nothing")
+_SEED = flags.DEFINE_integer("seed", 0, "RANSAC seed")
+
+
+def read_frames(scene: str, n: int, stride: int):
+    """``(images[k][t], names, timestamps[t] of camera 0)``; swap for any other reader."""
+    from jaxrig.io import open_scene
+
+    sc = open_scene(scene, stride=stride, max_frames=n)
+    frames = list(sc)
+    images = [[f.images[k] for f in frames] for k in range(len(sc.names))]
+    return images, list(sc.names), np.asarray([f.timestamps[0] for f in frames])
+
+
+def evaluate(res, scene, names, stamps):
+    """Errors against SCENE/gt (evaluation only; the bootstrap never reads it)."""
+    from jaxrig import bootstrap as bs
+    from jaxrig.io import read_ground_truth
+
+    gt = read_ground_truth(scene, cameras=names)
+    T = int(res.state.central_from_world.wxyz_xyz.shape[0])
+    wfc = []
+    for n in names:
+        tr = gt.trajectories[n]
+        idx = [int(np.argmin(np.abs(tr.timestamps - s))) for s in stamps[:T]]
+        wfc.append(tr.matrices()[idx])
+    err = bs.rig_errors(res.state, np.stack(wfc), [gt.intrinsics[n][0] for n in names])
+    return {k: np.round(np.asarray(v), 5).tolist() for k, v in err.items()}
+
+
+def main(argv):
+    if len(argv) != 2:
+        print("usage: python -m experiments.bootstrap SCENE [--n_init 8] [--json]", file=sys.stderr)
+        return 2
+    from experiments.common import setup_jax
+
+    setup_jax()
+    from jaxrig import bootstrap as bs
+    from jaxrig import features as ft
+    from jaxrig.io.tum import TumTrajectory, write_tum
+
+    scene = os.path.abspath(argv[1])
+    images, names, stamps = read_frames(scene, _N_INIT.value, _STRIDE.value)
+    cfg = bs.BootstrapConfig(n_init=_N_INIT.value, features=ft.FeatureConfig(_FEATURES.value),
+                             drop_unconnected=_DROP.value, seed=_SEED.value)
+    t0 = time.perf_counter()
+    res = bs.bootstrap(images, cfg, names)
+    seconds = time.perf_counter() - t0
+    warm = None
+    if _WARM.value and res.status == bs.Status.OK:
+        t0 = time.perf_counter()
+        res = bs.bootstrap(images, cfg, names)
+        warm = time.perf_counter() - t0
+    out = {"status": res.status.value, "seconds": round(seconds, 3),
+           "seconds_warm": None if warm is None else round(warm, 3)}
+    if res.status != bs.Status.OK:
+        out["message"] = res.message
+        print(json.dumps(out))
+        return 0
+    st = res.state
+    tum = _TUM.value or os.path.join(tempfile.gettempdir(),
+                                     os.path.basename(scene.rstrip("/")) + "_central.txt")
+    world_from_central = bs.world_from_central_matrices(st)
+    write_tum(tum, TumTrajectory.from_matrices(stamps[: len(world_from_central)],
+                                               world_from_central),
+              header=f"jaxrig bootstrap: central camera {names[res.tree.central]}")
+    out.update({
+        "central": res.tree.central,
+        "tree": list(res.tree.parent),
+        "focal": [round(float(f), 3) for f in np.asarray(st.rig.focal)],
+        "cam_from_central": np.round(np.asarray(st.rig.cam_from_central.wxyz_xyz), 6).tolist(),
+        "reproj_rmse_px": round(float(st.reproj_rmse_px), 4),
+        "num_points": res.diagnostics["num_points"],
+        "tum": tum,
+    })
+    if os.path.isdir(os.path.join(scene, "gt")):
+        out["eval"] = evaluate(res, scene, names, stamps)
+    if not _JSON.value:
+        print(json.dumps(res.diagnostics.get("cameras", {}), indent=1))
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    app.run(main)

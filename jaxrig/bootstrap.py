@@ -1,0 +1,874 @@
+"""Calibration-free rig bootstrap (paper §3.1, "Initialization").
+
+Given the first ``N_init`` synchronized frames of K cameras with unknown focal lengths and
+unknown placement on the rig, `bootstrap` produces the central camera m, the camera tree,
+every camera's focal, every camera's ``cam_from_central``, the N_init central poses and a
+3D point set with per-camera subsets, as a `BootstrapState` pytree.
+
+Pipeline (host driver; the numeric steps are pure JAX functions from `jaxrig.ba` and
+`jaxrig.ransac`, jitted here at the driver level with shapes padded to power-of-two
+buckets so a second run with similar sizes does not recompile):
+
+1. Features for every (camera, frame) (`jaxrig.features`). A camera frame with fewer
+   than ``min_features`` keypoints (black, textureless) → `BootstrapError` naming it.
+2. Pairwise match distances of the first frames → central camera and tree
+   (`jaxrig.rig`). Cameras that overlap nothing at t = 0 get cross-time distances (their
+   frame t against the other cameras' frames t') before the tree gives up on them.
+3. Central camera: exhaustive matching of its N_init frames (fundamental-matrix USAC),
+   tracks by connected components (tracks visiting a frame twice are dropped), the
+   ``max_tracks`` longest kept.
+4. Initialisation: the frame pair with the largest parallax (median homography transfer
+   error of its verified matches, among pairs with enough matches; below
+   ``min_parallax_px`` the status is `Status.NEED_MORE_FRAMES`), two-view pose from
+   ``E = Kᵀ F K`` for each focal candidate (``focal_candidates`` · image width), then
+   resection of the other frames (``cv2.solvePnPRansac`` at that focal) and linear
+   triangulation. The BA (`jaxrig.ba.central_ba`: focal, poses, points; Schur; Huber +
+   median/MAD) runs for all candidates at once (vmapped); the candidate with the lowest
+   truncated reprojection cost wins. Gauge: frame 0 is the world frame; scale so the mean
+   step between consecutive central camera centres is ``0.1`` (`jaxrig.ba.normalize_scale`).
+5. Every other camera k, layer by layer in tree order: its frames are matched against its
+   parent's frames (all timesteps, so a side camera can reuse what the front camera saw
+   earlier), correspondences with already registered 3D points are kept, and the batched
+   JAX PnP RANSAC with unknown focal (`jaxrig.ransac`) runs for all (camera, timestep)
+   problems of the layer at once. The timestep with the lowest reprojection error (among
+   those with enough inliers) gives the initial ``cam_from_central``, refined with the
+   optimistix mini BA (`jaxrig.ba.mini_ba`) over all timesteps with the rigid rig
+   constraint. Registering against the shared points aligns the scale.
+6. A final joint rig BA (`jaxrig.ba.rig_ba`) over all focals, ``cam_from_central``,
+   central poses and points (``joint_ba=True``), then the scale gauge again.
+
+Conventions: OpenCV axes, ``a_from_b``, pixel centres at +0.5 (`jaxrig.camera`),
+principal point at the image centre, no distortion, square pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import time
+import warnings
+from collections.abc import Sequence
+
+import cv2
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+from jax import Array
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from jaxrig import ba, ransac
+from jaxrig import features as ft
+from jaxrig import rig as rig_mod
+
+__all__ = [
+    "BootstrapConfig",
+    "BootstrapError",
+    "BootstrapResult",
+    "BootstrapState",
+    "Status",
+    "bootstrap",
+    "bootstrap_from_features",
+    "extract_all",
+    "rig_errors",
+    "world_from_central_matrices",
+]
+
+
+class BootstrapError(ValueError):
+    """The bootstrap cannot proceed; the message names the camera(s) and frame(s)."""
+
+
+class Status(enum.Enum):
+    """Outcome of a bootstrap attempt."""
+
+    OK = "ok"
+    NEED_MORE_FRAMES = "need_more_frames"  # no parallax yet (static or pure rotation)
+
+
+@dataclasses.dataclass(frozen=True)
+class BootstrapConfig:
+    """Settings of the bootstrap (static; hashable).
+
+    Attributes:
+      n_init: number of timesteps used.
+      features: extraction / matching settings.
+      min_features: fewer keypoints than this in a camera frame is an error.
+      max_tracks: central-camera tracks kept (longest first).
+      min_init_matches: verified matches needed for an initialisation pair.
+      min_parallax_px: median homography transfer error of the best pair below this →
+        `Status.NEED_MORE_FRAMES`.
+      focal_candidates: initial focal guesses, as fractions of the image width.
+      ba: LM settings of the central and rig BA.
+      screen_iters: LM iterations (one round) run for every focal candidate before the best
+        one gets the full central BA.
+      pnp_hypotheses, pnp_threshold_px, min_pnp_inliers: batched PnP RANSAC settings.
+      cross_time_window: camera k's frame t is matched to its parent's frames
+        ``|t - t'| <= window``.
+      joint_ba: run the final joint rig BA.
+      drop_unconnected: drop cameras that overlap nothing (with a warning) instead of raising.
+      target_step: scale gauge, mean step between consecutive central camera centres.
+      seed: PRNG seed of the RANSAC.
+    """
+
+    n_init: int = 8
+    features: ft.FeatureConfig = ft.FeatureConfig()
+    min_features: int = 50
+    max_tracks: int = 2000
+    min_init_matches: int = 40
+    min_parallax_px: float = 1.0
+    focal_candidates: tuple[float, ...] = (0.6, 0.9, 1.4)
+    ba: ba.LMConfig = ba.LMConfig(max_iters=40, rounds=2, rtol=1e-6)
+    screen_iters: int = 10
+    pnp_hypotheses: int = 512
+    pnp_threshold_px: float = 3.0
+    min_pnp_inliers: int = 20
+    cross_time_window: int = 8
+    joint_ba: bool = True
+    drop_unconnected: bool = False
+    target_step: float = 0.1
+    seed: int = 0
+
+
+class BootstrapState(eqx.Module):
+    """What later stages consume.
+
+    Attributes:
+      rig: `jaxrig.rig.Rig` (focal ``[K]``, ``cam_from_central`` SE3 ``[K]``, central, tree).
+      central_from_world: SE3 batch ``[T]``, central camera pose per timestep.
+      points: ``[P, 3]`` float32 world points (world = central camera at t = 0, scaled).
+      point_cams: ``[K, P]`` bool, points observed (as inliers) by each camera.
+      reproj_rmse_px: ``[]`` RMS reprojection error of the final BA over its inliers.
+    """
+
+    rig: rig_mod.Rig
+    central_from_world: jaxlie.SE3
+    points: Array
+    point_cams: Array
+    reproj_rmse_px: Array
+
+
+@dataclasses.dataclass
+class BootstrapResult:
+    """Host-side result: status, state (``None`` unless OK), tree and diagnostics."""
+
+    status: Status
+    state: BootstrapState | None
+    tree: rig_mod.CameraTree | None
+    message: str = ""
+    diagnostics: dict = dataclasses.field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _bucket(n: int, lo: int = 64) -> int:
+    return max(lo, 1 << int(np.ceil(np.log2(max(n, 1)))))
+
+
+def _k_matrix(f: float, w: int, h: int) -> np.ndarray:
+    return np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
+
+
+def _names(k: int, names: Sequence[str] | None) -> list[str]:
+    return list(names) if names is not None else [f"cam{i}" for i in range(k)]
+
+
+def extract_all(
+    images: Sequence[Sequence[np.ndarray]],
+    config: BootstrapConfig = BootstrapConfig(),
+    names: Sequence[str] | None = None,
+) -> list[list[ft.Features]]:
+    """Features of ``images[k][t]`` (camera k, timestep t); errors name camera and frames.
+
+    Raises:
+      BootstrapError: a camera frame has fewer than ``config.min_features`` keypoints.
+    """
+    nm = _names(len(images), names)
+    feats = [[ft.extract(img, config.features) for img in cam] for cam in images]
+    _check_features(feats, nm, config)
+    return feats
+
+
+def _check_features(feats, nm, config):
+    bad = {}
+    for k, cam in enumerate(feats):
+        for t, f in enumerate(cam):
+            if len(f) < config.min_features:
+                bad.setdefault(k, []).append(t)
+    if bad:
+        parts = [f"{nm[k]} frames {ts} ({[len(feats[k][t]) for t in ts]} keypoints)"
+                 for k, ts in bad.items()]
+        raise BootstrapError(
+            "too few keypoints (textureless or black images?) in " + "; ".join(parts)
+            + f": need at least {config.min_features}. Try other frames, a lower "
+            "features.contrast_threshold, or min_features."
+        )
+
+
+def _tracks(feats_t: list[ft.Features], pairs: dict, max_tracks: int):
+    """Tracks of one camera over T frames from pairwise verified matches.
+
+    Returns:
+      list of tracks, each an int array ``[L, 2]`` of (frame, keypoint), frames sorted.
+    """
+    sizes = [len(f) for f in feats_t]
+    off = np.concatenate([[0], np.cumsum(sizes)])
+    rows, cols = [], []
+    for (a, b), pm in pairs.items():
+        if pm.num_verified:
+            rows.append(off[a] + pm.idx[:, 0])
+            cols.append(off[b] + pm.idx[:, 1])
+    n = int(off[-1])
+    if not rows:
+        return []
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    g = coo_matrix((np.ones_like(r), (r, c)), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    frame_of = np.searchsorted(off, np.arange(n), side="right") - 1
+    order = np.argsort(lab, kind="stable")
+    lab_s = lab[order]
+    starts = np.concatenate([[0], np.nonzero(np.diff(lab_s))[0] + 1, [n]])
+    tracks = []
+    for s, e in zip(starts[:-1], starts[1:], strict=True):
+        if e - s < 2:
+            continue
+        nodes = order[s:e]
+        fr = frame_of[nodes]
+        if len(np.unique(fr)) != len(fr):
+            continue  # a track visiting a frame twice is ambiguous: drop it
+        o = np.argsort(fr)
+        tracks.append(np.stack([fr[o], nodes[o] - off[fr[o]]], -1))
+    tracks.sort(key=lambda tr: -len(tr))
+    return tracks[:max_tracks]
+
+
+def _parallax(pm: ft.PairMatch, fa: ft.Features, fb: ft.Features) -> float:
+    """Median homography transfer error (pixels) of a pair's verified matches."""
+    pa = fa.uv[pm.idx[:, 0]].astype(np.float64)
+    pb = fb.uv[pm.idx[:, 1]].astype(np.float64)
+    Hm, _ = cv2.findHomography(pa, pb, cv2.RANSAC, 2.0)
+    if Hm is None:
+        return float("inf")
+    q = np.c_[pa, np.ones(len(pa))] @ Hm.T
+    return float(np.median(np.linalg.norm(q[:, :2] / q[:, 2:] - pb, axis=1)))
+
+
+def _triangulate(P1, P2, x1, x2):
+    X = cv2.triangulatePoints(P1, P2, x1.T.astype(np.float64), x2.T.astype(np.float64))
+    return (X[:3] / X[3:]).T
+
+
+def _reproj(Kmat, Rt, X, uv):
+    pc = X @ Rt[:, :3].T + Rt[:, 3]
+    q = pc @ Kmat.T
+    return np.linalg.norm(q[:, :2] / q[:, 2:3] - uv, axis=1), pc[:, 2]
+
+
+def _init_central(f, pair, Fmat, tracks, feats_t, w, h):
+    """Two-view + resection + triangulation at focal ``f``.
+
+    Returns ``(Rt [T,3,4] cam_from_world or None, X [n_tracks,3], has_point [n_tracks])``.
+    """
+    T = len(feats_t)
+    Km = _k_matrix(f, w, h)
+    a, b = pair
+    E = Km.T @ Fmat @ Km
+    ntr = len(tracks)
+    uv_of = np.full((ntr, T, 2), np.nan)
+    for j, tr in enumerate(tracks):
+        for t, i in tr:
+            uv_of[j, t] = feats_t[t].uv[i]
+    both = ~np.isnan(uv_of[:, a, 0]) & ~np.isnan(uv_of[:, b, 0])
+    if both.sum() < 8:
+        return None, None, None
+    pa, pb = uv_of[both, a], uv_of[both, b]
+    _, R, tvec, _ = cv2.recoverPose(E, pa, pb, Km)
+    Rt = np.full((T, 3, 4), np.nan)
+    Rt[a] = np.eye(3, 4)
+    Rt[b] = np.c_[R, tvec.ravel()]
+    X = np.full((ntr, 3), np.nan)
+    has = np.zeros(ntr, bool)
+
+    def tri_new():
+        reg = [t for t in range(T) if np.isfinite(Rt[t, 0, 0])]
+        seen = ~np.isnan(uv_of[:, reg, 0])
+        cand = np.nonzero(~has & (seen.sum(1) >= 2))[0]
+        for j in cand:
+            ts = [reg[i] for i in np.nonzero(seen[j])[0]]
+            t1, t2 = ts[0], ts[-1]
+            Xj = _triangulate(Km @ Rt[t1], Km @ Rt[t2], uv_of[j, t1][None], uv_of[j, t2][None])
+            e1, z1 = _reproj(Km, Rt[t1], Xj, uv_of[j, t1][None])
+            e2, z2 = _reproj(Km, Rt[t2], Xj, uv_of[j, t2][None])
+            if z1[0] > 0 and z2[0] > 0 and e1[0] < 4.0 and e2[0] < 4.0:
+                X[j], has[j] = Xj[0], True
+
+    tri_new()
+    while True:
+        todo = [t for t in range(T) if not np.isfinite(Rt[t, 0, 0])]
+        if not todo:
+            break
+        counts = [int(np.sum(has & ~np.isnan(uv_of[:, t, 0]))) for t in todo]
+        t = todo[int(np.argmax(counts))]
+        sel = has & ~np.isnan(uv_of[:, t, 0])
+        if sel.sum() < 12:
+            break
+        ok, rvec, tv, inl = cv2.solvePnPRansac(X[sel], uv_of[sel, t], Km, None,
+                                               reprojectionError=3.0, iterationsCount=500)
+        if not ok or inl is None or len(inl) < 12:
+            break
+        Rt[t] = np.c_[cv2.Rodrigues(rvec)[0], tv.ravel()]
+        tri_new()
+    if not np.all(np.isfinite(Rt[:, 0, 0])):
+        return None, None, None
+    # Re-express in frame 0 (world = central camera at t = 0).
+    T0 = np.eye(4)
+    T0[:3] = Rt[0]
+    T0inv = np.linalg.inv(T0)
+    Rt = np.einsum("tij,jk->tik", Rt, T0inv)
+    X = X @ T0[:3, :3].T + T0[:3, 3]
+    return Rt, X, has
+
+
+def _se3_from_rt(Rt: np.ndarray) -> jaxlie.SE3:
+    Rt = np.asarray(Rt, np.float32)
+    flat = Rt.reshape(-1, 3, 4)
+    so3 = jax.vmap(jaxlie.SO3.from_matrix)(jnp.asarray(flat[:, :, :3]))
+    wxyz_xyz = jnp.concatenate([so3.wxyz, jnp.asarray(flat[:, :, 3])], -1)
+    return jaxlie.SE3(wxyz_xyz.reshape(Rt.shape[:-2] + (7,)))
+
+
+# ----------------------------------------------------------------------------- jitted steps
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _central_ba_candidates(cams, points, pt_idx, frame_idx, uv, mask, principal, config):
+    """`ba.central_ba` vmapped over focal candidates; plus a truncated cost per candidate."""
+
+    def one(c, p):
+        c2, p2, info = ba.central_ba(c, p, pt_idx, frame_idx, uv, mask, principal,
+                                     config=config)
+        r, z = ba.central_residuals(c2, jnp.zeros((pt_idx.shape[0], 7)), p2[pt_idx],
+                                    {"frame": frame_idx, "uv": uv, "principal": principal})
+        e2 = jnp.sum(r**2, -1)
+        tcost = jnp.sum(jnp.where(mask, jnp.where(z > 0, jnp.minimum(e2, 16.0), 16.0), 0.0))
+        return c2, p2, info, tcost
+
+    return jax.vmap(one)(cams, points)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _central_ba(cams, points, pt_idx, frame_idx, uv, mask, principal, config):
+    return ba.central_ba(cams, points, pt_idx, frame_idx, uv, mask, principal, config=config)
+
+
+@functools.partial(jax.jit, static_argnames=("num_hypotheses", "threshold_px", "min_inliers"))
+def _pnp(key, points, uv, valid, principal, num_hypotheses, threshold_px, min_inliers):
+    return ransac.pnp_ransac_batched(key, points, uv, valid, principal,
+                                     num_hypotheses=num_hypotheses, threshold_px=threshold_px,
+                                     min_inliers=min_inliers)
+
+
+_mini_ba = jax.jit(ba.mini_ba)
+
+
+@functools.partial(jax.jit, static_argnames=("central", "config"))
+def _rig_ba(cams, points, pt_idx, cam_idx, frame_idx, uv, mask, principal, central, config):
+    return ba.rig_ba(cams, points, pt_idx, cam_idx, frame_idx, uv, mask, principal,
+                     central=central, config=config)
+
+
+# ----------------------------------------------------------------------------- pipeline
+
+
+def bootstrap(
+    images: Sequence[Sequence[np.ndarray]],
+    config: BootstrapConfig = BootstrapConfig(),
+    names: Sequence[str] | None = None,
+) -> BootstrapResult:
+    """Bootstrap from images ``images[k][t]`` (camera k, timestep t; RGB or gray uint8).
+
+    All cameras must provide the same number of timesteps; only the first
+    ``config.n_init`` are used. Image size may differ between cameras.
+    """
+    t0 = time.perf_counter()
+    nm = _names(len(images), names)
+    imgs = [list(cam)[: config.n_init] for cam in images]
+    feats = extract_all(imgs, config, nm)
+    sizes = [(int(cam[0].shape[1]), int(cam[0].shape[0])) for cam in imgs]
+    res = bootstrap_from_features(feats, sizes, config, nm)
+    res.diagnostics["seconds_features"] = time.perf_counter() - t0 - res.diagnostics.get(
+        "seconds_solve", 0.0)
+    return res
+
+
+def _cross_time_dist(feats, unreached, reached, config):
+    """min over (t, t') of the match distance between cameras u and r."""
+    k = len(feats)
+    d = np.full((k, k), np.inf)
+    T = len(feats[0])
+    for u in unreached:
+        for r in reached:
+            best = np.inf
+            for t in range(T):
+                for t2 in range(T):
+                    best = min(best, ft.match_pair(feats[u][t], feats[r][t2],
+                                                   config.features).distance)
+            d[u, r] = d[r, u] = best
+    return d
+
+
+def _camera_tree(feats, nm, config):
+    k = len(feats)
+    dist, _ = ft.match_distance_matrix([cam[0] for cam in feats], config.features)
+    if k == 1:
+        return rig_mod.build_tree(dist, names=nm), dist
+    overlap = np.isfinite(dist) & ~np.eye(k, dtype=bool)
+    lonely = [i for i in range(k) if not overlap[i].any()]
+    if lonely:
+        # A camera that overlaps nobody at t = 0 may overlap somebody across time.
+        others = [i for i in range(k) if i not in lonely] or list(range(k))
+        extra = _cross_time_dist(feats, lonely, others, config)
+        dist = np.where(np.isfinite(dist), dist, extra)
+    try:
+        tree = rig_mod.build_tree(dist, names=nm, drop_unconnected=config.drop_unconnected)
+    except rig_mod.RigError:
+        # Unreached cameras (not lonely at t = 0, but outside the central component) also
+        # get cross-time distances before giving up.
+        central = rig_mod.central_camera(dist)
+        reach = _reachable(dist, central)
+        extra = _cross_time_dist(feats, [i for i in range(k) if i not in reach], reach, config)
+        dist = np.where(np.isfinite(dist), dist, extra)
+        tree = rig_mod.build_tree(dist, names=nm, drop_unconnected=config.drop_unconnected)
+    return tree, dist
+
+
+def _reachable(dist, c):
+    k = dist.shape[0]
+    seen, todo = {c}, [c]
+    while todo:
+        i = todo.pop()
+        for j in range(k):
+            if j not in seen and np.isfinite(dist[i, j]):
+                seen.add(j)
+                todo.append(j)
+    return sorted(seen)
+
+
+def bootstrap_from_features(
+    feats: Sequence[Sequence[ft.Features]],
+    image_sizes: Sequence[tuple[int, int]],
+    config: BootstrapConfig = BootstrapConfig(),
+    names: Sequence[str] | None = None,
+) -> BootstrapResult:
+    """Bootstrap from precomputed features ``feats[k][t]``.
+
+    Args:
+      feats: per camera k, per timestep t, `jaxrig.features.Features`.
+      image_sizes: ``(width, height)`` per camera.
+      config: `BootstrapConfig`.
+      names: camera names for messages (default ``cam0..``).
+
+    Returns:
+      `BootstrapResult`; ``status`` is `Status.NEED_MORE_FRAMES` when the central camera
+      shows no parallax over the frames given.
+
+    Raises:
+      BootstrapError: too few keypoints / matches (names the camera and frames).
+      jaxrig.rig.RigError: a camera overlaps no other (unless ``drop_unconnected``).
+    """
+    t_start = time.perf_counter()
+    K = len(feats)
+    nm = _names(K, names)
+    feats = [list(cam)[: config.n_init] for cam in feats]
+    T = min(len(cam) for cam in feats)
+    if T < 2:
+        return BootstrapResult(Status.NEED_MORE_FRAMES, None, None,
+                               f"need at least 2 timesteps, got {T}")
+    feats = [cam[:T] for cam in feats]
+    _check_features(feats, nm, config)
+    diag: dict = {}
+    timing: dict = {}
+    diag["timing"] = timing
+
+    # 2. Central camera and tree.
+    tree, dist = _camera_tree(feats, nm, config)
+    m = tree.central
+    diag["match_distance"] = dist.tolist()
+    w, h = image_sizes[m]
+    principal = jnp.array([w / 2.0, h / 2.0], jnp.float32)
+
+    timing["tree"] = time.perf_counter() - t_start
+    # 3. Central tracks.
+    fm = feats[m]
+    pairs = {(a, b): ft.match_pair(fm[a], fm[b], config.features)
+             for a in range(T) for b in range(a + 1, T)}
+    tracks = _tracks(fm, pairs, config.max_tracks)
+    if len(tracks) < config.min_init_matches:
+        counts = {f"{a}-{b}": p.num_verified for (a, b), p in pairs.items()}
+        raise BootstrapError(
+            f"central camera {nm[m]}: only {len(tracks)} tracks over frames 0..{T - 1} "
+            f"(verified matches per frame pair: {counts}); need {config.min_init_matches}. "
+            "Try more frames, slower motion, or lower features.min_matches."
+        )
+
+    # 4. Initialisation pair: largest parallax among pairs with enough matches.
+    nmax = max(p.num_verified for p in pairs.values())
+    need = max(config.min_init_matches, int(0.25 * nmax))
+    elig = [(ab, p) for ab, p in pairs.items() if p.num_verified >= need and p.model is not None]
+    par = {ab: _parallax(p, fm[ab[0]], fm[ab[1]]) for ab, p in elig}
+    pair = max(par, key=par.get)
+    diag["init_pair"] = list(pair)
+    diag["init_parallax_px"] = par[pair]
+    if par[pair] < config.min_parallax_px:
+        return BootstrapResult(
+            Status.NEED_MORE_FRAMES, None, tree,
+            f"central camera {nm[m]}: no parallax over frames 0..{T - 1} (best pair {pair}: "
+            f"median homography transfer error {par[pair]:.2f} px < {config.min_parallax_px}); "
+            "static or purely rotating: wait for more frames", diag)
+
+    inits = []
+    for frac in config.focal_candidates:
+        f0 = frac * w
+        Rt, X, has = _init_central(f0, pair, pairs[pair].model, tracks, fm, w, h)
+        if Rt is not None and has.sum() >= config.min_init_matches:
+            inits.append((f0, Rt, X, has))
+    if not inits:
+        raise BootstrapError(
+            f"central camera {nm[m]}: could not register all frames 0..{T - 1} from the "
+            f"initial pair {pair} at any focal guess {config.focal_candidates} x width; "
+            "try more frames or more features."
+        )
+    # Observations of all tracks (points without an initial triangulation are left out).
+    has_any = np.any(np.stack([x[3] for x in inits]), axis=0)
+    tr_ids = np.nonzero(has_any)[0]
+    P = len(tr_ids)
+    obs_p, obs_t, obs_uv = [], [], []
+    for new_j, j in enumerate(tr_ids):
+        for t, i in tracks[j]:
+            obs_p.append(new_j)
+            obs_t.append(t)
+            obs_uv.append(fm[t].uv[i])
+    n_obs = len(obs_p)
+    Pb, Ob = _bucket(P), _bucket(n_obs)
+    pt_idx = np.zeros(Ob, np.int32)
+    pt_idx[:n_obs] = obs_p
+    fr_idx = np.zeros(Ob, np.int32)
+    fr_idx[:n_obs] = obs_t
+    uv = np.zeros((Ob, 2), np.float32)
+    uv[:n_obs] = obs_uv
+    base_mask = np.zeros(Ob, bool)
+    base_mask[:n_obs] = True
+    cams_l, pts_l, masks = [], [], []
+    for f0, Rt, X, has in inits:
+        pts = np.zeros((Pb, 3), np.float32)
+        Xs = X[tr_ids]
+        ok = has[tr_ids]
+        pts[:P][ok] = Xs[ok]
+        cams_l.append(ba.CentralCams(jnp.log(jnp.float32(f0)), _se3_from_rt(Rt)))
+        pts_l.append(pts)
+        masks.append(ok)
+    # Points not triangulated for one candidate: start them at the mean depth of the others.
+    for c, (pts, ok) in enumerate(zip(pts_l, masks, strict=True)):
+        if not ok.all():
+            fill = np.median(pts[:P][ok], axis=0) if ok.any() else np.array([0, 0, 1.0])
+            pts[:P][~ok] = fill
+            pts_l[c] = pts
+    n_cand = len(inits)
+    cams_b = jax.tree.map(lambda *xs: jnp.stack(xs), *cams_l)
+    pts_b = jnp.asarray(np.stack(pts_l))
+    timing["central_init"] = time.perf_counter() - t_start
+    tb = time.perf_counter()
+    args = (jnp.asarray(pt_idx), jnp.asarray(fr_idx), jnp.asarray(uv), jnp.asarray(base_mask),
+            principal)
+    if len(inits) > 1:
+        screen = dataclasses.replace(config.ba, rounds=1, max_iters=config.screen_iters)
+        cams_s, pts_s, _, tcost = _central_ba_candidates(cams_b, pts_b, *args, config=screen)
+        tcost = np.asarray(tcost)
+    else:
+        cams_s, pts_s, tcost = cams_b, pts_b, np.zeros(1)
+    best = int(np.argmin(tcost))
+    cams_c, points, info_c = _central_ba(jax.tree.map(lambda a: a[best], cams_s), pts_s[best],
+                                         *args, config=config.ba)
+    timing["central_ba"] = time.perf_counter() - tb
+    diag["central_ba_shapes"] = {"points": Pb, "observations": Ob, "candidates": len(inits)}
+    diag["focal_candidates_px"] = [float(x[0]) for x in inits]
+    diag["focal_candidates_screened_px"] = np.exp(np.asarray(cams_s.log_focal)).tolist()
+    diag["focal_candidates_cost"] = tcost.tolist()
+    inl_central = np.asarray(info_c.inlier)
+    diag["central_rmse_px"] = float(info_c.rmse_px)
+    diag["central_focal_px"] = float(jnp.exp(cams_c.log_focal))
+    central_from_world, points, _ = ba.normalize_scale(cams_c.cam_from_world, points,
+                                                       config.target_step)
+    del n_cand
+
+    # Point id of every (camera, frame, keypoint): central from its tracks.
+    pid_of = [[np.full(len(feats[k][t]), -1, np.int64) for t in range(T)] for k in range(K)]
+    for o in range(n_obs):
+        if inl_central[o]:
+            j = tracks[tr_ids[obs_p[o]]]
+            t = obs_t[o]
+            i = j[j[:, 0] == t][0, 1]
+            pid_of[m][t][i] = obs_p[o]
+
+    focal = np.zeros(K)
+    focal[m] = float(jnp.exp(cams_c.log_focal))
+    cam_from_central = [jaxlie.SE3.identity().wxyz_xyz for _ in range(K)]
+    # Observations for the joint BA: (point, camera, frame, uv).
+    rig_obs = [(np.asarray(obs_p)[inl_central[:n_obs]], np.full(int(inl_central[:n_obs].sum()), m),
+                np.asarray(obs_t)[inl_central[:n_obs]], np.asarray(obs_uv)[inl_central[:n_obs]])]
+    points_np = np.asarray(points)
+    per_cam = {}
+    key = jax.random.PRNGKey(config.seed)
+    max_layer = max(tree.layer)
+    for layer in range(1, max_layer + 1):
+        cams_layer = [k for k in tree.order if tree.layer[k] == layer]
+        if not cams_layer:
+            continue
+        # 5a. 2D-3D correspondences against the parent's registered keypoints.
+        tc = time.perf_counter()
+        corr = {}
+        for k in cams_layer:
+            p = tree.parent[k]
+            for t in range(T):
+                votes: dict[int, dict[int, int]] = {}
+                for t2 in range(T):
+                    if abs(t - t2) > config.cross_time_window:
+                        continue
+                    pm = ft.match_pair(feats[k][t], feats[p][t2], config.features)
+                    if pm.num_verified == 0:
+                        continue
+                    pids = pid_of[p][t2][pm.idx[:, 1]]
+                    for ik, pid in zip(pm.idx[:, 0], pids, strict=True):
+                        if pid >= 0:
+                            d = votes.setdefault(int(ik), {})
+                            d[int(pid)] = d.get(int(pid), 0) + 1
+                ks, ps, used = [], [], set()
+                for ik, d in votes.items():
+                    pid = max(d, key=d.get)
+                    if pid not in used:
+                        used.add(pid)
+                        ks.append(ik)
+                        ps.append(pid)
+                corr[(k, t)] = (np.asarray(ks, np.int64), np.asarray(ps, np.int64))
+        # 5b. Batched PnP over (camera, timestep) of this layer.
+        probs = [(k, t) for k in cams_layer for t in range(T)]
+        N = _bucket(max(len(corr[q][0]) for q in probs))
+        B = len(probs)
+        Xb = np.zeros((B, N, 3), np.float32)
+        Ub = np.zeros((B, N, 2), np.float32)
+        Vb = np.zeros((B, N), bool)
+        for b, (k, t) in enumerate(probs):
+            ks, ps = corr[(k, t)]
+            n = len(ks)
+            Xb[b, :n] = points_np[ps]
+            Ub[b, :n] = feats[k][t].uv[ks] if n else np.zeros((0, 2))
+            Vb[b, :n] = True
+        principal_k = jnp.asarray(
+            np.array([image_sizes[cams_layer[0]][0] / 2, image_sizes[cams_layer[0]][1] / 2],
+                     np.float32))
+        sizes_layer = {image_sizes[k] for k in cams_layer}
+        if len(sizes_layer) > 1:
+            raise BootstrapError(f"cameras {[nm[k] for k in cams_layer]} of one tree layer "
+                                 "have different image sizes; not supported yet")
+        key, sub = jax.random.split(key)
+        tb = time.perf_counter()
+        pnp = _pnp(sub, jnp.asarray(Xb), jnp.asarray(Ub), jnp.asarray(Vb), principal_k,
+                   num_hypotheses=config.pnp_hypotheses, threshold_px=config.pnp_threshold_px,
+                   min_inliers=config.min_pnp_inliers)
+        ninl = np.asarray(pnp.num_inliers)
+        timing[f"pnp_layer{layer}"] = time.perf_counter() - tb
+        timing[f"corr_layer{layer}"] = tb - tc
+        rmse = np.asarray(pnp.rmse_px)
+        okb = np.asarray(pnp.ok)
+        for k in cams_layer:
+            bs = [b for b, q in enumerate(probs) if q[0] == k]
+            good = [b for b in bs if okb[b]]
+            if not good:
+                raise BootstrapError(
+                    f"camera {nm[k]}: no timestep 0..{T - 1} could be registered against "
+                    f"{nm[tree.parent[k]]}'s 3D points (2D-3D correspondences per frame: "
+                    f"{[len(corr[probs[b]][0]) for b in bs]}, PnP inliers "
+                    f"{[int(ninl[b]) for b in bs]}); try more frames or a lower "
+                    "min_pnp_inliers."
+                )
+            top = max(ninl[b] for b in good)
+            strong = [b for b in good if ninl[b] >= 0.5 * top]
+            bstar = min(strong, key=lambda b: rmse[b])
+            tstar = probs[bstar][1]
+            Tk = jaxlie.SE3(pnp.cam_from_world.wxyz_xyz[bstar])
+            Tc = jaxlie.SE3(central_from_world.wxyz_xyz[tstar])
+            c_from_c = Tk @ Tc.inverse()
+            # 5c. Mini BA over all timesteps.
+            pts_o, fr_o, uv_o = [], [], []
+            kp_o = []
+            for t in range(T):
+                ks, ps = corr[(k, t)]
+                pts_o.append(ps)
+                fr_o.append(np.full(len(ks), t))
+                uv_o.append(feats[k][t].uv[ks] if len(ks) else np.zeros((0, 2), np.float32))
+                kp_o.append(ks)
+            ps_all = np.concatenate(pts_o)
+            fr_all = np.concatenate(fr_o)
+            uv_all = np.concatenate(uv_o)
+            kp_all = np.concatenate(kp_o)
+            n = len(ps_all)
+            Nb = _bucket(n)
+            Xo = np.zeros((Nb, 3), np.float32)
+            Xo[:n] = points_np[ps_all]
+            Fo = np.zeros(Nb, np.int32)
+            Fo[:n] = fr_all
+            Uo = np.zeros((Nb, 2), np.float32)
+            Uo[:n] = uv_all
+            Mo = np.zeros(Nb, bool)
+            Mo[:n] = True
+            pk = jnp.asarray(np.array([image_sizes[k][0] / 2, image_sizes[k][1] / 2],
+                                      np.float32))
+            tb = time.perf_counter()
+            T_est, lf, rm, inl = _mini_ba(c_from_c, jnp.log(pnp.focal[bstar]),
+                                          central_from_world, jnp.asarray(Xo), jnp.asarray(Fo),
+                                          jnp.asarray(Uo), jnp.asarray(Mo), pk)
+            inl = np.asarray(inl)[:n]
+            timing[f"mini_ba_{nm[k]}"] = time.perf_counter() - tb
+            focal[k] = float(jnp.exp(lf))
+            cam_from_central[k] = T_est.wxyz_xyz
+            per_cam[nm[k]] = {
+                "t_star": int(tstar),
+                "pnp_inliers": [int(ninl[b]) for b in bs],
+                "pnp_focal": [float(pnp.focal[b]) for b in bs],
+                "mini_ba_rmse_px": float(rm),
+                "mini_ba_inliers": int(inl.sum()),
+            }
+            for o in np.nonzero(inl)[0]:
+                pid_of[k][fr_all[o]][kp_all[o]] = ps_all[o]
+            rig_obs.append((ps_all[inl], np.full(int(inl.sum()), k), fr_all[inl], uv_all[inl]))
+    diag["cameras"] = per_cam
+
+    rig_cams = ba.RigCams(jnp.log(jnp.asarray(focal, jnp.float32)),
+                          jaxlie.SE3(jnp.stack(cam_from_central)), central_from_world)
+    op = np.concatenate([o[0] for o in rig_obs]).astype(np.int32)
+    oc = np.concatenate([o[1] for o in rig_obs]).astype(np.int32)
+    ot = np.concatenate([o[2] for o in rig_obs]).astype(np.int32)
+    ou = np.concatenate([o[3] for o in rig_obs]).astype(np.float32)
+    n = len(op)
+    Nb = _bucket(n)
+
+    def pad(a, fill=0):
+        out = np.full((Nb,) + a.shape[1:], fill, a.dtype)
+        out[:n] = a
+        return out
+
+    mask = pad(np.ones(n, bool), False)
+    principal_all = principal
+    if len({tuple(s) for s in image_sizes}) > 1:
+        warnings.warn("cameras differ in image size: the joint BA uses the central camera's "
+                      "principal point for all; skipping it", stacklevel=2)
+        do_joint = False
+    else:
+        do_joint = config.joint_ba and K > 1
+    tb = time.perf_counter()
+    if do_joint:
+        rig_cams, points, info = _rig_ba(rig_cams, points, jnp.asarray(pad(op)),
+                                         jnp.asarray(pad(oc)), jnp.asarray(pad(ot)),
+                                         jnp.asarray(pad(ou)), jnp.asarray(mask), principal_all,
+                                         central=m, config=config.ba)
+        inl_all = np.asarray(info.inlier)[:n]
+        timing["rig_ba"] = time.perf_counter() - tb
+    else:
+        inl_all = np.ones(n, bool)
+    # Scale gauge again (the joint BA may drift in scale within its damping).
+    cfw, points, s = ba.normalize_scale(rig_cams.central_from_world, points, config.target_step)
+    cfc = rig_cams.cam_from_central.wxyz_xyz
+    cfc = jnp.concatenate([cfc[:, :4], cfc[:, 4:] * s], -1)
+    focal_out = jnp.exp(rig_cams.log_focal)
+    # Final reprojection errors per camera.
+    r, z = ba.rig_residuals(
+        ba.RigCams(rig_cams.log_focal, jaxlie.SE3(cfc), cfw),
+        jnp.zeros((Nb, 13)), points[jnp.asarray(pad(op))],
+        {"cam": jnp.asarray(pad(oc)), "frame": jnp.asarray(pad(ot)), "uv": jnp.asarray(pad(ou)),
+         "principal": principal_all})
+    e = np.linalg.norm(np.asarray(r), axis=1)[:n]
+    keep = inl_all & (np.asarray(z)[:n] > 0)
+    rmse = float(np.sqrt(np.mean(e[keep] ** 2))) if keep.any() else float("nan")
+    diag["reproj_rmse_px_per_camera"] = {
+        nm[k]: float(np.sqrt(np.mean(e[keep & (oc == k)] ** 2))) if (keep & (oc == k)).any()
+        else float("nan") for k in range(K)}
+    Pn = int(P)
+    point_cams = np.zeros((K, Pb), bool)
+    point_cams[oc[keep], op[keep]] = True
+    sizes = np.asarray([[s_[0] / 2, s_[1] / 2] for s_ in image_sizes], np.float32)
+    rig_state = rig_mod.Rig(jaxlie.SE3(cfc), focal_out, jnp.asarray(sizes), m, tree.parent)
+    state = BootstrapState(rig_state, cfw, points[:Pn], jnp.asarray(point_cams[:, :Pn]),
+                           jnp.float32(rmse))
+    diag["num_points"] = int(point_cams[:, :Pn].any(0).sum())
+    diag["num_observations"] = int(keep.sum())
+    diag["seconds_solve"] = time.perf_counter() - t_start
+    return BootstrapResult(Status.OK, state, tree, "", diag)
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def world_from_central_matrices(state: BootstrapState) -> np.ndarray:
+    """``[T, 4, 4]`` float64 ``world_from_cam`` of the central camera (host)."""
+    cfw = np.asarray(state.central_from_world.wxyz_xyz, np.float64)
+    out = []
+    for row in cfw:
+        M = np.asarray(jaxlie.SE3(jnp.asarray(row, jnp.float32)).as_matrix(), np.float64)
+        out.append(np.linalg.inv(M))
+    return np.stack(out)
+
+
+def _umeyama(a: np.ndarray, b: np.ndarray):
+    """Similarity ``b ≈ s R a + t`` (least squares) for points ``[N, 3]``."""
+    ma, mb = a.mean(0), b.mean(0)
+    A, B = a - ma, b - mb
+    U, S, Vt = np.linalg.svd(B.T @ A)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / max(np.sum(A**2), 1e-300)
+    return s, R, mb - s * R @ ma
+
+
+def rig_errors(state: BootstrapState, gt_world_from_cam: np.ndarray, gt_focal) -> dict:
+    """Errors of a bootstrap against ground truth, as issue 4 defines them.
+
+    Args:
+      state: the `BootstrapState`.
+      gt_world_from_cam: ``[K, T, 4, 4]`` true ``world_from_cam`` per camera and timestep.
+      gt_focal: ``[K]`` true focal lengths (pixels).
+
+    Returns:
+      dict with ``focal_rel_err [K]``, ``rot_err_deg [K]`` (of ``cam_from_central``),
+      ``centre_err_rel [K]`` (max over timesteps of camera k's centre error after Sim(3)
+      alignment of the central trajectory, divided by the central path length) and
+      ``central_ate_rel`` (RMS central-centre error / path length).
+    """
+    gt = np.asarray(gt_world_from_cam, np.float64)
+    m = state.rig.central
+    K = gt.shape[0]
+    wfc = world_from_central_matrices(state)
+    T = wfc.shape[0]
+    f = np.asarray(state.rig.focal, np.float64)
+    f_err = np.abs(f - np.asarray(gt_focal)) / np.asarray(gt_focal)
+    s, R, tr = _umeyama(wfc[:, :3, 3], gt[m, :T, :3, 3])
+    path = float(np.sum(np.linalg.norm(np.diff(gt[m, :T, :3, 3], axis=0), axis=1)))
+    rot_err, c_err = [], []
+    for k in range(K):
+        ck = np.asarray(jaxlie.SE3(state.rig.cam_from_central.wxyz_xyz[k]).as_matrix(),
+                        np.float64)
+        gt_rel = np.linalg.inv(gt[k, 0]) @ gt[m, 0]
+        Rd = ck[:3, :3].T @ gt_rel[:3, :3]
+        rot_err.append(np.degrees(np.arccos(np.clip((np.trace(Rd) - 1) / 2, -1, 1))))
+        errs = []
+        for t in range(T):
+            c_est = (wfc[t] @ np.linalg.inv(ck))[:3, 3]
+            errs.append(np.linalg.norm(s * R @ c_est + tr - gt[k, t, :3, 3]))
+        c_err.append(max(errs) / path)
+    ce = wfc[:, :3, 3] @ (s * R).T + tr
+    ate = float(np.sqrt(np.mean(np.sum((ce - gt[m, :T, :3, 3]) ** 2, 1)))) / path
+    return {"focal_rel_err": f_err, "rot_err_deg": np.asarray(rot_err),
+            "centre_err_rel": np.asarray(c_err), "central_ate_rel": ate}

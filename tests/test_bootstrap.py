@@ -1,0 +1,87 @@
+"""End-to-end bootstrap on synthetic feature tracks (exact answers known), and bad inputs."""
+
+import numpy as np
+
+from jaxrig import bootstrap as bs
+from jaxrig import features as ft
+
+W, H = 320, 240
+
+
+def _yaw(deg):
+    a = np.radians(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def make_rig_tracks(yaws=(-50.0, 0.0, 50.0), focals=(210.0, 240.0, 260.0), T=8, seed=0,
+                    noise=0.3, speed=1.0, yaw_rate=2.0, n_points=4000):
+    """A street: facades at x = ±8 m, ground 1.5 m below, the rig driving along +z and turning.
+
+    Returns feats[k][t], gt dict with world_from_cam per (k, t), focals, cam_from_central.
+    """
+    rng = np.random.default_rng(seed)
+    n3 = n_points // 3
+    z = rng.uniform(-10, 70, n_points)
+    left = np.stack([np.full(n3, -8.0), rng.uniform(-6, 1.5, n3), z[:n3]], -1)
+    right = np.stack([np.full(n3, 8.0), rng.uniform(-6, 1.5, n3), z[n3:2 * n3]], -1)
+    m = n_points - 2 * n3
+    ground = np.stack([rng.uniform(-8, 8, m), np.full(m, 1.5), z[2 * n3:]], -1)
+    X = np.concatenate([left, right, ground])
+    X += rng.normal(size=X.shape) * 0.3  # relief
+    desc = rng.normal(size=(len(X), 128)).astype(np.float32)
+    K = len(yaws)
+    # Rig: camera k rotated by yaw_k and offset sideways from the rig centre.
+    central_from_cam = []
+    for k, yw in enumerate(yaws):
+        M = np.eye(4)
+        M[:3, :3] = _yaw(yw)
+        M[:3, 3] = [0.3 * np.sign(yw), 0.0, 0.1 * (k == 1)]
+        central_from_cam.append(M)
+    # Reference frame: camera with yaw 0 (index of the middle).
+    mid = int(np.argmin(np.abs(yaws)))
+    ref_from_cam = [np.linalg.inv(central_from_cam[mid]) @ M for M in central_from_cam]
+    feats = [[None] * T for _ in range(K)]
+    world_from = np.zeros((K, T, 4, 4))
+    for t in range(T):
+        rig_pose = np.eye(4)
+        rig_pose[:3, :3] = _yaw(yaw_rate * t)
+        rig_pose[:3, 3] = [0.05 * t**1.5, 0.0, speed * t]
+        for k in range(K):
+            wfc = rig_pose @ central_from_cam[k]
+            world_from[k, t] = wfc
+            cfw = np.linalg.inv(wfc)
+            pc = X @ cfw[:3, :3].T + cfw[:3, 3]
+            f = focals[k]
+            zc = np.maximum(pc[:, 2], 1e-6)
+            uv = f * pc[:, :2] / zc[:, None] + np.array([W / 2, H / 2])
+            vis = (pc[:, 2] > 0.5) & np.all((uv > 1) & (uv < [W - 1, H - 1]), axis=1)
+            vis &= pc[:, 2] < 60
+            idx = np.nonzero(vis)[0]
+            rng.shuffle(idx)
+            idx = idx[:800]
+            u = uv[idx] + rng.normal(size=(len(idx), 2)) * noise
+            d = desc[idx] + 0.05 * rng.normal(size=(len(idx), 128)).astype(np.float32)
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            feats[k][t] = ft.Features(u.astype(np.float32), d.astype(np.float32), "sift", (W, H))
+    gt = {"world_from_cam": world_from, "focals": np.asarray(focals),
+          "ref_from_cam": ref_from_cam, "mid": mid}
+    return feats, gt
+
+
+def evaluate(res, gt):
+    e = bs.rig_errors(res.state, gt["world_from_cam"], gt["focals"])
+    return e["focal_rel_err"], e["rot_err_deg"], e["centre_err_rel"]
+
+
+def test_three_camera_rig_from_synthetic_tracks():
+    feats, gt = make_rig_tracks()
+    cfg = bs.BootstrapConfig()
+    res = bs.bootstrap_from_features(feats, [(W, H)] * 3, cfg, names=["left", "front", "right"])
+    assert res.status == bs.Status.OK, res.message
+    assert res.tree.central == 1 and res.tree.parent == (1, -1, 1)
+    f_err, r_err, c_err = evaluate(res, gt)
+    assert np.all(f_err < 0.01), (f_err, res.diagnostics)
+    assert np.all(r_err < 0.5), r_err
+    assert np.all(c_err < 0.01), c_err
+    assert float(res.state.reproj_rmse_px) < 1.0
+    assert res.state.points.shape[0] == res.state.point_cams.shape[1]
