@@ -227,13 +227,17 @@ def verify(
         return np.zeros(m, bool), None
     p1 = np.ascontiguousarray(uv_a, np.float64)
     p2 = np.ascontiguousarray(uv_b, np.float64)
-    if intrinsics is None:
-        F, mask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC, config.ransac_px,
-                                         config.confidence, config.max_iters)
-    else:
-        fx, _, cx, cy = (float(v) for v in intrinsics)
-        F, mask = cv2.findEssentialMat(p1, p2, fx, (cx, cy), cv2.USAC_MAGSAC,
-                                       config.confidence, config.ransac_px)
+    try:
+        if intrinsics is None:
+            F, mask = cv2.findFundamentalMat(p1, p2, cv2.USAC_MAGSAC, config.ransac_px,
+                                             config.confidence, config.max_iters)
+        else:
+            fx, _, cx, cy = (float(v) for v in intrinsics)
+            F, mask = cv2.findEssentialMat(p1, p2, fx, (cx, cy), cv2.USAC_MAGSAC,
+                                           config.confidence, config.ransac_px)
+    except cv2.error:
+        # USAC asserts on some degenerate inputs (e.g. all points on a line): no model.
+        return np.zeros(m, bool), None
     if F is None or mask is None or F.shape[0] < 3:
         return np.zeros(m, bool), None
     return mask.ravel().astype(bool), F[:3].astype(np.float64)
