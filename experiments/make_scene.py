@@ -6,7 +6,10 @@ Prints one JSON line: the summary (images written, seconds).
 """
 
 import json
+import os
+import time
 
+import jax
 import numpy as np
 from absl import app, flags
 
@@ -28,7 +31,8 @@ _BLUR = flags.DEFINE_integer("motion_blur_samples", 1, "sub-frames averaged per 
 _EXPOSURE = flags.DEFINE_float("exposure_time", 0.1, "seconds spanned by the motion blur")
 _NOISE = flags.DEFINE_float("noise_sigma", 0.0, "Gaussian sensor noise std on [0, 1] values")
 _SS = flags.DEFINE_integer("supersample", 3, "odd samples per pixel side (anti-aliasing)")
-_WORKERS = flags.DEFINE_integer("workers", 2, "rendering processes")
+_WORKERS = flags.DEFINE_integer(
+    "workers", 0, "rendering processes (0: 2 on CPU, 1 on an accelerator)")
 
 
 def _gains(spec: str, k: int, seed: int):
@@ -45,6 +49,7 @@ def main(argv):
                       ("height", _HEIGHT.value)):
         if val <= 0:
             raise app.UsageError(f"--{name} must be positive, got {val}")
+    start = time.perf_counter()
     scene = synthetic.build_scene(_SCENE.value, _SEED.value)
     rig = synthetic.make_rig(_RIG.value, _SEED.value, _WIDTH.value, _HEIGHT.value)
     traj = synthetic.trajectory(scene, _FRAMES.value, _FPS.value, _SEED.value)
@@ -62,7 +67,10 @@ def main(argv):
         seed=_SEED.value,
     )
     meta = {"scene": _SCENE.value, "rig": _RIG.value, "seed": _SEED.value}
-    summary = synthetic.write_scene(_OUT.value, scene, rig, traj, options, meta, _WORKERS.value)
+    workers = _WORKERS.value or (min(2, os.cpu_count() or 1) if jax.default_backend() == "cpu"
+                                 else 1)
+    summary = synthetic.write_scene(_OUT.value, scene, rig, traj, options, meta, workers)
+    summary.update(total_seconds=round(time.perf_counter() - start, 2), workers=workers)
     print(json.dumps(summary))
 
 

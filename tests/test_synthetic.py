@@ -183,6 +183,19 @@ def test_extra_pose_render_equals_written_image(written, street):
     np.testing.assert_allclose(depth, _depth(out, "cam2", 1), rtol=1e-4)
 
 
+def test_tile_culling_changes_nothing(written, street):
+    # Reference: every tile casts against every primitive.
+    _, rig, traj = written
+    poses = syn.camera_poses(traj, rig, [0.25, 0.5])
+    for world_from_cam in poses.reshape(-1, 4, 4):
+        cam_from_world = np.linalg.inv(world_from_cam)
+        rgb, depth = syn.render_view(street, cam_from_world, rig.intrinsics[0], W, H)
+        rgb_all, depth_all = syn.render_view(street, cam_from_world, rig.intrinsics[0], W, H,
+                                             cull=False)
+        np.testing.assert_array_equal(rgb, rgb_all)
+        np.testing.assert_array_equal(depth, depth_all)
+
+
 # ---------------------------------------------------------------- analytic ray casting
 
 

@@ -31,7 +31,15 @@ from jax import Array
 
 from jaxrig.io.synthetic.geometry import Scene
 
-__all__ = ["AMBIENT", "DIFFUSE", "render_image", "render_view", "visible_primitives"]
+__all__ = [
+    "AMBIENT",
+    "DIFFUSE",
+    "TILE",
+    "render_image",
+    "render_view",
+    "tile_grid",
+    "visible_primitives",
+]
 
 AMBIENT = 0.55
 DIFFUSE = 0.45
@@ -79,21 +87,22 @@ def _box_slabs(g, origin, dirs):
     return near, far, o_l, d_l
 
 
-def _cast_boxes(box_geom, count, origin, dirs):
-    """Nearest hit among the first ``count`` rows of ``box_geom [B, 8]``, per ray.
+def _cast_boxes(box_geom, order, count, origin, dirs):
+    """Nearest hit among boxes ``order[:count]`` (rows of ``box_geom [B, 8]``), per ray.
 
-    Returns ``(t [N], index [N] int32)``, ``t = inf`` where no box is hit.
+    Returns ``(t [N], index [N] int32)`` (index into ``box_geom``), ``t = inf`` on a miss.
     """
 
     def body(i, carry):
         t_best, i_best = carry
-        g = box_geom[i]
+        j = order[i]
+        g = box_geom[j]
         near, far, _, _ = _box_slabs(tuple(g[k] for k in range(8)), origin, dirs)
         t_near = jnp.maximum(jnp.maximum(near[0], near[1]), near[2])
         t_far = jnp.minimum(jnp.minimum(far[0], far[1]), far[2])
         t = jnp.where((t_near <= t_far) & (t_near > _EPS_T), t_near, jnp.inf)
         better = t < t_best
-        return jnp.where(better, t, t_best), jnp.where(better, i, i_best)
+        return jnp.where(better, t, t_best), jnp.where(better, j, i_best)
 
     n = dirs[0].shape[0]
     init = (jnp.full((n,), jnp.inf, jnp.float32), jnp.zeros((n,), jnp.int32))
@@ -127,16 +136,17 @@ def _cylinder_t(g, origin, dirs, inv_a, inv_dz):
     return t_side, cap(height), cap(0.0)
 
 
-def _cast_cylinders(cyl_geom, count, origin, dirs, inv_a, inv_dz):
-    """Nearest hit among the first ``count`` rows of ``cyl_geom [C, 5]``: ``(t, index)``."""
+def _cast_cylinders(cyl_geom, order, count, origin, dirs, inv_a, inv_dz):
+    """Nearest hit among cylinders ``order[:count]`` of ``cyl_geom [C, 5]``: ``(t, index)``."""
 
     def body(i, carry):
         t_best, i_best = carry
-        g = cyl_geom[i]
+        j = order[i]
+        g = cyl_geom[j]
         ts = _cylinder_t(tuple(g[k] for k in range(5)), origin, dirs, inv_a, inv_dz)
         t = jnp.minimum(jnp.minimum(ts[0], ts[1]), ts[2])
         better = t < t_best
-        return jnp.where(better, t, t_best), jnp.where(better, i, i_best)
+        return jnp.where(better, t, t_best), jnp.where(better, j, i_best)
 
     n = dirs[0].shape[0]
     init = (jnp.full((n,), jnp.inf, jnp.float32), jnp.zeros((n,), jnp.int32))
@@ -257,11 +267,24 @@ def _sky(sky, dirs):
                           + glow, 0.0, 1.0) for k in range(3))
 
 
+TILE = (16, 64)
+"""Pixel rows x columns of one tile. Rays are cast tile by tile (all sub-samples of a
+tile at once), so each per-primitive pass stays in cache, and each tile only tests the
+primitives whose bounding box can reach its sub-frustum."""
+
+
+def tile_grid(width: int, height: int, tile=TILE) -> tuple[int, int]:
+    """``(tiles down, tiles across)`` covering a ``width x height`` image."""
+    return -(-height // tile[0]), -(-width // tile[1])
+
+
 def render_image(
     tex: dict,
     box_geom: Array,
+    box_order: Array,
     box_count: Array,
     cyl_geom: Array,
+    cyl_order: Array,
     cyl_count: Array,
     faces: Array,
     sky: dict,
@@ -274,12 +297,17 @@ def render_image(
 ) -> tuple[Array, Array]:
     """Ray-cast one pinhole image. Pure JAX; jit with static ``width/height/supersample``.
 
+    The image is cut into `TILE`-sized tiles, row-major, ``n = prod(tile_grid(width,
+    height))`` of them; tile k casts its rays against boxes ``box_order[k, :box_count[k]]``
+    and cylinders ``cyl_order[k, :cyl_count[k]]`` only (see `render_view` for the
+    conservative culling that fills these; ``arange`` and full counts cast everything).
+
     Args:
       tex: ``{"texels": [T, 4] uint32, "levels": [M, L, 3] int32}`` (see `atlas`).
-      box_geom: ``[B, 8]`` float32 rows ``(cx, cy, cz, hx, hy, hz, cos(yaw), sin(yaw))``;
-        only the first ``box_count`` (int32 scalar) rows are cast against.
-      cyl_geom: ``[C, 5]`` float32 rows ``(base x, y, z, radius, height)``; first
-        ``cyl_count``.
+      box_geom: ``[B, 8]`` float32 rows ``(cx, cy, cz, hx, hy, hz, cos(yaw), sin(yaw))``.
+      box_order: ``[n, B]`` int32; box_count: ``[n]`` int32.
+      cyl_geom: ``[C, 5]`` float32 rows ``(base x, y, z, radius, height)``.
+      cyl_order: ``[n, C]`` int32; cyl_count: ``[n]`` int32.
       faces: ``[3 B + 2 C + 1, 8]`` float32 rows ``(material, su, sv, ou, ov, texel
         metres, top mip level, wrap)``: box i's faces normal to local axis a at row
         ``3 i + a``, cylinder j's side / cap at ``3 B + 2 j + (0 | 1)``, ground last.
@@ -293,37 +321,34 @@ def render_image(
     """
     if supersample < 1 or supersample % 2 == 0:
         raise ValueError(f"supersample must be odd and >= 1, got {supersample}")
-    rows = min(_ROWS_PER_CHUNK, height)
-    n_chunks = -(-height // rows)
+    th, tw = TILE
+    n_down, n_across = tile_grid(width, height)
 
-    def chunk(row0):
-        return _render_rows(tex, box_geom, box_count, cyl_geom, cyl_count, faces, sky,
-                            world_from_cam, intrinsics, row0, rows, width, supersample)
+    def tile(args):
+        k, b_order, b_count, c_order, c_count = args
+        row0, col0 = (k // n_across) * th, (k % n_across) * tw
+        return _render_tile(tex, box_geom, b_order, b_count, cyl_geom, c_order, c_count, faces,
+                            sky, world_from_cam, intrinsics, row0, col0, supersample)
 
-    rgb, depth = jax.lax.map(chunk, jnp.arange(n_chunks, dtype=jnp.int32) * rows)
-    rgb = rgb.reshape(n_chunks * rows, width, 3)[:height]
-    depth = depth.reshape(n_chunks * rows, width)[:height]
+    ids = jnp.arange(n_down * n_across, dtype=jnp.int32)
+    rgb, depth = jax.lax.map(tile, (ids, box_order, box_count, cyl_order, cyl_count))
+    rgb = rgb.reshape(n_down, n_across, th, tw, 3).transpose(0, 2, 1, 3, 4)
+    depth = depth.reshape(n_down, n_across, th, tw).transpose(0, 2, 1, 3)
+    rgb = rgb.reshape(n_down * th, n_across * tw, 3)[:height, :width]
+    depth = depth.reshape(n_down * th, n_across * tw)[:height, :width]
     return rgb, depth
 
 
-# Rays are cast in blocks of this many pixel rows (all their sub-samples), so every
-# per-primitive pass over the rays stays in cache.
-_ROWS_PER_CHUNK = 4
-
-
-def _render_rows(tex, box_geom, box_count, cyl_geom, cyl_count, faces, sky, world_from_cam,
-                 intrinsics, row0, rows, width, ss):
-    """`render_image` for pixel rows ``row0 .. row0 + rows - 1``.
-
-    Returns ``rgb [rows, W, 3]`` and ``depth [rows, W]``.
-    """
+def _render_tile(tex, box_geom, box_order, box_count, cyl_geom, cyl_order, cyl_count, faces,
+                 sky, world_from_cam, intrinsics, row0, col0, ss):
+    """`render_image` for one `TILE` at pixel ``(row0, col0)``: ``[th, tw, 3]``, ``[th, tw]``."""
+    height, width = TILE
     n_box, n_cyl = box_geom.shape[0], cyl_geom.shape[0]
     offs = (jnp.arange(ss, dtype=jnp.float32) + 0.5) / ss
     u = (jnp.arange(width, dtype=jnp.float32)[:, None] + offs[None, :]).reshape(-1)
-    v = (jnp.arange(rows, dtype=jnp.float32)[:, None] + offs[None, :]).reshape(-1)
-    v = v + row0.astype(jnp.float32)
-    uu, vv = jnp.meshgrid(u, v, indexing="xy")  # [rows*ss, W*ss]
-    height = rows
+    v = (jnp.arange(height, dtype=jnp.float32)[:, None] + offs[None, :]).reshape(-1)
+    uu, vv = jnp.meshgrid(u + col0.astype(jnp.float32), v + row0.astype(jnp.float32),
+                          indexing="xy")  # [th * ss, tw * ss]
     fx, fy, cx, cy = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3]
     xc, yc = ((uu - cx) / fx).reshape(-1), ((vv - cy) / fy).reshape(-1)
     rot = world_from_cam.rotation().as_matrix()
@@ -334,8 +359,8 @@ def _render_rows(tex, box_geom, box_count, cyl_geom, cyl_count, faces, sky, worl
     inv_dz = _safe_inv(dirs[2])
     inv_a = 1.0 / jnp.maximum(dirs[0] * dirs[0] + dirs[1] * dirs[1], 1e-12)
 
-    t_box, i_box = _cast_boxes(box_geom, box_count, origin, dirs)
-    t_cyl, i_cyl = _cast_cylinders(cyl_geom, cyl_count, origin, dirs, inv_a, inv_dz)
+    t_box, i_box = _cast_boxes(box_geom, box_order, box_count, origin, dirs)
+    t_cyl, i_cyl = _cast_cylinders(cyl_geom, cyl_order, cyl_count, origin, dirs, inv_a, inv_dz)
     t_gnd = jnp.where(dirs[2] < -1e-9, -origin[2] * inv_dz, jnp.inf)
     t_gnd = jnp.where(t_gnd > _EPS_T, t_gnd, jnp.inf)
     t = jnp.minimum(jnp.minimum(t_box, t_cyl), t_gnd)
@@ -380,41 +405,59 @@ def _render_rows(tex, box_geom, box_count, cyl_geom, cyl_count, faces, sky, worl
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "supersample"))
-def _render_image_jit(tex, box_geom, nb, cyl_geom, nc, faces, sky, world_from_cam_matrix, intr,
-                      *, width, height, supersample):
+def _render_image_jit(tex, box_geom, box_order, box_count, cyl_geom, cyl_order, cyl_count, faces,
+                      sky, world_from_cam_matrix, intr, *, width, height, supersample):
     world_from_cam = jaxlie.SE3.from_matrix(world_from_cam_matrix)
-    return render_image(tex, box_geom, nb, cyl_geom, nc, faces, sky, world_from_cam, intr,
-                        width=width, height=height, supersample=supersample)
+    return render_image(tex, box_geom, box_order, box_count, cyl_geom, cyl_order, cyl_count,
+                        faces, sky, world_from_cam, intr, width=width, height=height,
+                        supersample=supersample)
+
+
+def _outside_planes(corners_world, cam_from_world, intrinsics, x0, x1, y0, y1):
+    """Conservative frustum test for image rectangles ``[x0, x1] x [y0, y1]``.
+
+    Args:
+      corners_world: ``[P, 8, 3]`` bounding-box corners (world).
+      x0, x1: ``[A]`` column bounds (pixels); y0, y1: ``[D]`` row bounds.
+
+    Returns ``[D, A, P]`` bool, True where a primitive surely misses that sub-frustum:
+    all its corners lie outside one of its planes (camera plane z = 0 or a side).
+    """
+    fx, fy, cx, cy = (float(x) for x in intrinsics)
+    p = corners_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    x, y, z = p[None, ..., 0], p[None, ..., 1], p[None, ..., 2]  # [1, P, 8]
+    col = lambda a: np.asarray(a, np.float64)[:, None, None]
+    left = np.all(fx * x + (cx - col(x0)) * z < 0, -1)  # [A, P]
+    right = np.all((col(x1) - cx) * z - fx * x < 0, -1)
+    top = np.all(fy * y + (cy - col(y0)) * z < 0, -1)  # [D, P]
+    bottom = np.all((col(y1) - cy) * z - fy * y < 0, -1)
+    behind = np.all(z < 0, -1)  # [1, P]
+    return (top | bottom)[:, None, :] | (left | right | behind)[None, :, :]
 
 
 def visible_primitives(
-    corners_world: np.ndarray, cam_from_world: np.ndarray, intrinsics, width: int, height: int
+    corners_world: np.ndarray, cam_from_world: np.ndarray, intrinsics, width: int, height: int,
+    tile=None,
 ) -> np.ndarray:
-    """Conservative frustum culling: ``[P]`` bool, False only if surely out of view.
+    """Conservative frustum culling: False only where a primitive is surely out of view.
 
     Args:
       corners_world: ``[P, 8, 3]`` bounding-box corners of each primitive (world).
       cam_from_world: ``[4, 4]`` matrix, OpenCV camera axes.
       intrinsics: ``(fx, fy, cx, cy)``.
+      tile: None for the whole image (returns ``[P]``), or ``(rows, cols)`` (returns
+        ``[n_tiles, P]`` for the row-major tiles of `render_image`).
 
-    A primitive is culled when all its corners lie outside one of the five planes
-    (the four image borders, widened by 2 px, and the camera plane z = 0).
+    Each frustum is widened by 1 px on every side.
     """
-    fx, fy, cx, cy = (float(x) for x in intrinsics)
-    p = corners_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    m = 2.0
-    planes = [
-        z,
-        fx * x + (cx + m) * z,
-        (width + m - cx) * z - fx * x,
-        fy * y + (cy + m) * z,
-        (height + m - cy) * z - fy * y,
-    ]
-    outside = np.zeros(p.shape[0], bool)
-    for val in planes:
-        outside |= np.all(val < 0, axis=1)
-    return ~outside
+    th, tw = (height, width) if tile is None else tile
+    n_down, n_across = -(-height // th), -(-width // tw)
+    x0 = np.arange(n_across) * tw - 1.0
+    y0 = np.arange(n_down) * th - 1.0
+    out = _outside_planes(corners_world, cam_from_world, intrinsics, x0, x0 + tw + 2.0, y0,
+                          y0 + th + 2.0)
+    vis = ~out.reshape(n_down * n_across, -1)
+    return vis[0] if tile is None else vis
 
 
 def _as_matrix(pose) -> np.ndarray:
@@ -424,12 +467,6 @@ def _as_matrix(pose) -> np.ndarray:
     if m.shape != (4, 4):
         raise ValueError(f"pose must be a jaxlie.SE3 or a [4, 4] matrix, got shape {m.shape}")
     return m
-
-
-def _visible_first(keep: np.ndarray) -> np.ndarray:
-    """Permutation putting the visible primitives first (array sizes stay fixed, so one
-    compile serves every view of a scene)."""
-    return np.concatenate([np.nonzero(keep)[0], np.nonzero(~keep)[0]])
 
 
 def _face_rows(atlas, material, scale, offset) -> np.ndarray:
@@ -457,8 +494,9 @@ def _scene_tables(scene: Scene):
     tex = {"texels": jnp.asarray(a.texels), "levels": jnp.asarray(levels)}
     sky = {k: jnp.asarray(getattr(scene.sky, k), jnp.float32)
            for k in ("horizon", "zenith", "sun_direction")}
-    return dict(box_geom=box_geom, cyl_geom=cyl_geom, box_faces=box_faces, cyl_faces=cyl_faces,
-                ground=ground, tex=tex, sky=sky, box_corners=b.corners(),
+    faces = np.concatenate([box_faces.reshape(-1, 8), cyl_faces.reshape(-1, 8), ground[None]])
+    return dict(box_geom=jnp.asarray(box_geom), cyl_geom=jnp.asarray(cyl_geom),
+                faces=jnp.asarray(faces), tex=tex, sky=sky, box_corners=b.corners(),
                 cyl_corners=c.corners())
 
 
@@ -469,6 +507,7 @@ def render_view(
     width: int,
     height: int,
     supersample: int = 3,
+    cull: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render any camera pose of ``scene`` (on or off the trajectory).
 
@@ -479,6 +518,8 @@ def render_view(
       intrinsics: ``(fx, fy, cx, cy)`` in pixels, pixel centres at +0.5.
       width, height: image size in pixels (> 0).
       supersample: odd number of samples per pixel side (3 = 3x3 samples).
+      cull: skip, per tile, the primitives whose bounding box surely misses the tile's
+        frustum (conservative: the image is the same; False casts against everything).
 
     Returns:
       ``rgb [height, width, 3]`` float32 in [0, 1] (no exposure gain or noise) and
@@ -489,18 +530,22 @@ def render_view(
     cam_from_world = _as_matrix(cam_from_world)
     intr = np.asarray(intrinsics, np.float64).reshape(4)
     tables = _scene_tables(scene)
-    keep_b = visible_primitives(tables["box_corners"], cam_from_world, intr, width, height)
-    keep_c = visible_primitives(tables["cyl_corners"], cam_from_world, intr, width, height)
-    perm_b, perm_c = _visible_first(keep_b), _visible_first(keep_c)
-    faces = np.concatenate([tables["box_faces"][perm_b].reshape(-1, 8),
-                            tables["cyl_faces"][perm_c].reshape(-1, 8), tables["ground"][None]])
+    n_tiles = int(np.prod(tile_grid(width, height)))
+    orders = []
+    for corners in (tables["box_corners"], tables["cyl_corners"]):
+        if cull:
+            vis = visible_primitives(corners, cam_from_world, intr, width, height, TILE)
+        else:
+            vis = np.ones((n_tiles, corners.shape[0]), bool)
+        order = np.argsort(~vis, axis=1, kind="stable").astype(np.int32)
+        orders += [jnp.asarray(order), jnp.asarray(vis.sum(1).astype(np.int32))]
     rgb, depth = _render_image_jit(
         tables["tex"],
-        jnp.asarray(tables["box_geom"][perm_b]),
-        jnp.asarray(int(keep_b.sum()), jnp.int32),
-        jnp.asarray(tables["cyl_geom"][perm_c]),
-        jnp.asarray(int(keep_c.sum()), jnp.int32),
-        jnp.asarray(faces),
+        tables["box_geom"],
+        *orders[:2],
+        tables["cyl_geom"],
+        *orders[2:],
+        tables["faces"],
         tables["sky"],
         jnp.asarray(np.linalg.inv(cam_from_world), jnp.float32),
         jnp.asarray(intr, jnp.float32),

@@ -234,4 +234,5 @@ def write_scene(
         "meta": meta or {},
     })
     seconds = time.perf_counter() - start
-    return {"out": out_dir, "frames": n, "cameras": k, "images": n * k, "seconds": seconds}
+    return {"out": out_dir, "frames": n, "cameras": k, "images": n * k,
+            "seconds": round(seconds, 2)}
