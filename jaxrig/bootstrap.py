@@ -614,7 +614,7 @@ def bootstrap_from_features(
             i = j[j[:, 0] == t][0, 1]
             pid_of[m][t][i] = obs_p[o]
 
-    focal = np.zeros(K)
+    focal = np.full(K, float(w))  # placeholder for dropped cameras (no observations)
     focal[m] = float(jnp.exp(cams_c.log_focal))
     cam_from_central = [jaxlie.SE3.identity().wxyz_xyz for _ in range(K)]
     # Observations for the joint BA: (point, camera, frame, uv).
@@ -784,6 +784,9 @@ def bootstrap_from_features(
     cfc = rig_cams.cam_from_central.wxyz_xyz
     cfc = jnp.concatenate([cfc[:, :4], cfc[:, 4:] * s], -1)
     focal_out = jnp.exp(rig_cams.log_focal)
+    if tree.dropped:
+        focal_out = focal_out.at[jnp.asarray(tree.dropped)].set(jnp.nan)
+        diag["dropped"] = [nm[k] for k in tree.dropped]
     # Final reprojection errors per camera.
     r, z = ba.rig_residuals(
         ba.RigCams(rig_cams.log_focal, jaxlie.SE3(cfc), cfw),

@@ -1,9 +1,11 @@
 """End-to-end bootstrap on synthetic feature tracks (exact answers known), and bad inputs."""
 
 import numpy as np
+import pytest
 
 from jaxrig import bootstrap as bs
 from jaxrig import features as ft
+from jaxrig import rig
 
 W, H = 320, 240
 
@@ -14,7 +16,7 @@ def _yaw(deg):
 
 
 def make_rig_tracks(yaws=(-50.0, 0.0, 50.0), focals=(210.0, 240.0, 260.0), T=8, seed=0,
-                    noise=0.3, speed=1.0, yaw_rate=2.0, n_points=4000):
+                    noise=0.3, speed=1.0, yaw_rate=2.0, n_points=4000, drift=0.05):
     """A street: facades at x = ±8 m, ground 1.5 m below, the rig driving along +z and turning.
 
     Returns feats[k][t], gt dict with world_from_cam per (k, t), focals, cam_from_central.
@@ -45,7 +47,7 @@ def make_rig_tracks(yaws=(-50.0, 0.0, 50.0), focals=(210.0, 240.0, 260.0), T=8, 
     for t in range(T):
         rig_pose = np.eye(4)
         rig_pose[:3, :3] = _yaw(yaw_rate * t)
-        rig_pose[:3, 3] = [0.05 * t**1.5, 0.0, speed * t]
+        rig_pose[:3, 3] = [drift * t**1.5, 0.0, speed * t]
         for k in range(K):
             wfc = rig_pose @ central_from_cam[k]
             world_from[k, t] = wfc
@@ -85,3 +87,68 @@ def test_three_camera_rig_from_synthetic_tracks():
     assert np.all(c_err < 0.01), c_err
     assert float(res.state.reproj_rmse_px) < 1.0
     assert res.state.points.shape[0] == res.state.point_cams.shape[1]
+
+
+def test_monocular_k1():
+    # One camera: the focal is observable only through the rotation of the trajectory. With
+    # 2 deg/frame of yaw (the rig test) it converges to 2.5 % off (the noisy optimum: a
+    # longer LM gives the same); 5 deg/frame makes it well determined.
+    feats, gt = make_rig_tracks(yaws=(0.0,), focals=(240.0,), n_points=3000, yaw_rate=5.0)
+    res = bs.bootstrap_from_features(feats, [(W, H)], bs.BootstrapConfig())
+    assert res.status == bs.Status.OK
+    assert res.tree.parent == (-1,)
+    f_err, r_err, c_err = evaluate(res, gt)
+    assert f_err[0] < 0.01 and c_err[0] < 0.01
+    assert float(res.state.reproj_rmse_px) < 1.0
+
+
+def test_pure_rotation_waits_for_more_frames():
+    feats, _ = make_rig_tracks(yaws=(0.0,), focals=(240.0,), speed=0.0, drift=0.0,
+                               yaw_rate=3.0, n_points=3000)
+    res = bs.bootstrap_from_features(feats, [(W, H)], bs.BootstrapConfig())
+    assert res.status == bs.Status.NEED_MORE_FRAMES
+    assert res.state is None and "parallax" in res.message
+
+
+def test_black_and_textureless_frames_name_camera_and_frames():
+    import skimage.data
+
+    photo = skimage.data.astronaut()[:240, :320]
+    black = np.zeros((240, 320, 3), np.uint8)
+    gray = np.full((240, 320, 3), 128, np.uint8)
+    images = [[photo, photo, photo], [photo, black, gray]]
+    with pytest.raises(bs.BootstrapError, match=r"rear frames \[1, 2\]"):
+        bs.bootstrap(images, bs.BootstrapConfig(n_init=3), names=["front", "rear"])
+
+
+def test_unrelated_frames_are_too_few_matches():
+    rng = np.random.default_rng(0)
+    feats = [[ft.Features(rng.uniform([0, 0], [W, H], (300, 2)).astype(np.float32),
+                          _unit(rng.normal(size=(300, 128))), "sift", (W, H))
+              for _ in range(4)]]
+    with pytest.raises(bs.BootstrapError, match="cam0.*tracks"):
+        bs.bootstrap_from_features(feats, [(W, H)], bs.BootstrapConfig(n_init=4))
+
+
+def _unit(x):
+    x = x.astype(np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def test_camera_overlapping_nobody_raises_or_is_dropped():
+    feats, gt = make_rig_tracks(yaws=(0.0, 50.0), focals=(240.0, 260.0), n_points=3000)
+    rng = np.random.default_rng(1)
+    sky = [ft.Features(rng.uniform([0, 0], [W, H], (300, 2)).astype(np.float32),
+                       _unit(rng.normal(size=(300, 128))), "sift", (W, H)) for _ in range(8)]
+    feats = feats + [sky]
+    names = ["front", "right", "sky"]
+    with pytest.raises(rig.RigError, match="sky"):
+        bs.bootstrap_from_features(feats, [(W, H)] * 3, bs.BootstrapConfig(), names)
+    cfg = bs.BootstrapConfig(drop_unconnected=True)
+    with pytest.warns(UserWarning, match="sky"):
+        res = bs.bootstrap_from_features(feats, [(W, H)] * 3, cfg, names)
+    assert res.status == bs.Status.OK
+    assert res.tree.dropped == (2,) and res.diagnostics["dropped"] == ["sky"]
+    focal = np.asarray(res.state.rig.focal)
+    assert np.isnan(focal[2])
+    np.testing.assert_allclose(focal[:2], [240.0, 260.0], rtol=0.01)
