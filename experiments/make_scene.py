@@ -45,6 +45,10 @@ def _gains(spec: str, k: int, seed: int):
 
 def main(argv):
     del argv
+    # Persistent compilation cache (as tests/conftest.py); the env var reaches the workers.
+    cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser(
+        os.environ.get("JAXRIG_COMPILATION_CACHE", "~/.cache/jaxrig/jax")))
+    jax.config.update("jax_compilation_cache_dir", cache)
     for name, val in (("frames", _FRAMES.value), ("width", _WIDTH.value),
                       ("height", _HEIGHT.value)):
         if val <= 0:
