@@ -1,0 +1,382 @@
+"""Depth and confidence for Gaussian insertion: a guided multi-view plane sweep in JAX.
+
+One *reference* view (a keyframe camera) is matched against ``S`` *source* views with
+known poses: the overlapping cameras of the same rig timestep and previous keyframes of
+the same camera (the caller chooses; this module only needs images, intrinsics and
+``src_from_ref`` transforms). The result is a z-depth map, a confidence in [0, 1] and a
+validity mask; pixels whose depth is ambiguous are *flagged* (``valid = False``,
+``depth = 0``), never guessed.
+
+Algorithm (all vectorised over pixels x depth hypotheses, no Python loop over pixels):
+
+1. **Coarse sweep** at half resolution over ``num_depths`` fronto-parallel planes spaced
+   uniformly in inverse depth between ``min_depth`` and ``max_depth``.
+2. **Guided sweep** at full resolution over ``num_fine`` per-pixel hypotheses spaced in
+   inverse depth around a prior: the coarse winner, or a caller's prior (e.g. the
+   render's depth where its alpha is high, or interpolated triangulated keypoints)
+   where ``prior_valid``. Each pixel is warped at its own hypothesis, so a patch
+   follows the prior surface rather than a fronto-parallel plane.
+3. **Cost**: zero-mean normalised cross-correlation (ZNCC) of grey ``(2r+1)^2``
+   patches, averaged over the sources in which the whole patch projects inside the
+   image in front of the camera. Sub-hypothesis precision by a parabola through the
+   best score and its two neighbours (in inverse depth).
+4. **Confidence** requires all of: aggregated ZNCC >= ``min_score``; a distinct coarse
+   peak (best minus the best score more than two planes away >= ``min_margin``); a
+   guided peak that is interior (not at either end of the fine range); enough
+   reference texture (patch std >= ``min_std``); and enough parallax: the best
+   source's pixel moves by >= ``min_parallax`` pixels per unit of log depth, so
+   that a fraction of a pixel of matching error is a small relative depth error.
+   Pixels near the epipole of a forward-moving camera or seen only across a tiny
+   rig baseline fail the last test.
+
+Frames and conventions are `jaxrig.camera`'s: OpenCV axes, pixel centres at +0.5,
+intrinsics ``(fx, fy, cx, cy)``, transforms ``a_from_b`` as ``[4, 4]`` matrices here
+(``p_a = a_from_b @ p_b``). Nothing is jitted inside; jit with the keyword sizes
+static (``num_depths``, ``num_fine``, ``radius``, ...).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+__all__ = [
+    "DepthResult",
+    "depth_range_from_sparse",
+    "plane_sweep_depth",
+    "relative_poses",
+    "to_gray",
+    "zncc_volume",
+]
+
+
+class DepthResult(eqx.Module):
+    """Depth of one reference view (``H x W``); all arrays finite."""
+
+    depth: Array
+    """``[H, W]`` float32 camera-frame z-depth in metres; 0 where not ``valid``."""
+    confidence: Array
+    """``[H, W]`` float32 in [0, 1]; 0 where not ``valid``."""
+    valid: Array
+    """``[H, W]`` bool, depth passed every confidence test."""
+    score: Array
+    """``[H, W]`` float32 aggregated ZNCC of the chosen hypothesis (-1 where unseen)."""
+    parallax: Array
+    """``[H, W]`` float32 best-source pixel motion per unit log depth at the chosen depth."""
+
+
+def to_gray(images: Array) -> Array:
+    """``[..., H, W, 3]`` RGB in [0, 1] → ``[..., H, W]`` luma (Rec. 601 weights)."""
+    w = jnp.asarray([0.299, 0.587, 0.114], images.dtype)
+    return jnp.einsum("...c,c->...", images, w)
+
+
+def relative_poses(ref_cam_from_world: Array, src_cam_from_world: Array) -> Array:
+    """``src_from_ref [S, 4, 4]`` from ``ref_cam_from_world [4, 4]`` and sources ``[S, 4, 4]``."""
+    ref_inv = jnp.linalg.inv(ref_cam_from_world)
+    return jnp.einsum("sij,jk->sik", src_cam_from_world, ref_inv)
+
+
+def depth_range_from_sparse(
+    z: np.ndarray, lo_pct: float = 2.0, hi_pct: float = 98.0, widen: float = 1.5
+) -> tuple[float, float]:
+    """Host helper: a sweep range ``(min_depth, max_depth)`` from triangulated depths.
+
+    ``z`` is a 1-D array of camera z-depths of triangulated keypoints in the reference
+    view (non-finite or non-positive entries ignored). The percentiles are widened by
+    ``widen`` (divide / multiply). Raises ``ValueError`` with fewer than 5 usable points.
+    """
+    z = np.asarray(z, np.float64).ravel()
+    z = z[np.isfinite(z) & (z > 0)]
+    if z.size < 5:
+        raise ValueError(f"depth_range_from_sparse: need >= 5 positive depths, got {z.size}")
+    lo, hi = np.percentile(z, [lo_pct, hi_pct])
+    return float(lo / widen), float(hi * widen)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _box_sum(x: Array, r: int) -> Array:
+    """Sum over ``(2r+1)^2`` windows of the last two axes (zero padding), separable.
+
+    Two 1-D ``reduce_window`` passes; much faster on CPU than a 2-D window or cumsums.
+    """
+    k = 2 * r + 1
+    lead = (1,) * (x.ndim - 2)
+    nopad = [(0, 0)] * (x.ndim - 2)
+    x = jax.lax.reduce_window(
+        x, 0.0, jax.lax.add, lead + (1, k), lead + (1, 1), nopad + [(0, 0), (r, r)]
+    )
+    return jax.lax.reduce_window(
+        x, 0.0, jax.lax.add, lead + (k, 1), lead + (1, 1), nopad + [(r, r), (0, 0)]
+    )
+
+
+def _bilinear(img: Array, uv: Array) -> tuple[Array, Array]:
+    """Sample ``img [H, W]`` at continuous pixel coordinates ``uv [..., 2]`` (centres +0.5).
+
+    Returns ``(values [...], inside [...])``; ``inside`` is False (value 0) when any of the
+    four taps falls outside the image or ``uv`` is not finite.
+    """
+    h, w = img.shape
+    x = uv[..., 0] - 0.5
+    y = uv[..., 1] - 0.5
+    finite = jnp.isfinite(x) & jnp.isfinite(y)
+    x = jnp.where(finite, x, -10.0)
+    y = jnp.where(finite, y, -10.0)
+    inside = finite & (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
+    x0 = jnp.clip(jnp.floor(x), 0, w - 2)
+    y0 = jnp.clip(jnp.floor(y), 0, h - 2)
+    fx = jnp.clip(x - x0, 0.0, 1.0)
+    fy = jnp.clip(y - y0, 0.0, 1.0)
+    i = (y0.astype(jnp.int32) * w + x0.astype(jnp.int32)).ravel()
+    flat = img.ravel()
+    v00 = flat[i].reshape(x.shape)
+    v01 = flat[i + 1].reshape(x.shape)
+    v10 = flat[i + w].reshape(x.shape)
+    v11 = flat[i + w + 1].reshape(x.shape)
+    top = v00 + fx * (v01 - v00)
+    bot = v10 + fx * (v11 - v10)
+    val = top + fy * (bot - top)
+    return jnp.where(inside, val, 0.0), inside
+
+
+def _warp_terms(src_from_ref: Array, k_ref: Array, k_src: Array, uv: Array):
+    """Per-pixel terms ``a [H, W, 3]``, ``b [3]`` with ``h(d) = d a + b`` the source homog pixel.
+
+    For reference pixel ``uv`` at z-depth ``d`` the point is ``d K_ref^-1 [u, v, 1]``; in
+    the source it projects to ``K_src (R d K_ref^-1 x + t)`` = ``d a + b``.
+    """
+    fx, fy, cx, cy = k_ref[0], k_ref[1], k_ref[2], k_ref[3]
+    ray = jnp.stack([(uv[..., 0] - cx) / fx, (uv[..., 1] - cy) / fy, jnp.ones_like(uv[..., 0])], -1)
+    ks = jnp.asarray(
+        [[k_src[0], 0.0, k_src[2]], [0.0, k_src[1], k_src[3]], [0.0, 0.0, 1.0]], jnp.float32
+    )
+    rot = src_from_ref[:3, :3]
+    t = src_from_ref[:3, 3]
+    a = jnp.einsum("ij,hwj->hwi", ks @ rot, ray)
+    b = ks @ t
+    return a, b
+
+
+def _project_hyp(a: Array, b: Array, depth: Array) -> tuple[Array, Array]:
+    """Source pixel ``uv [D, H, W, 2]`` and source z ``[D, H, W]`` for hypotheses ``depth``."""
+    h = depth[..., None] * a[None] + b[None, None, None]
+    z = h[..., 2]
+    zs = jnp.where(z > 1e-6, z, 1e-6)
+    uv = h[..., :2] / zs[..., None]
+    return uv, z
+
+
+def zncc_volume(ref: Array, warped: Array, inside: Array, radius: int, eps: float = 1e-6):
+    """ZNCC of ``(2r+1)^2`` patches of ``ref [H, W]`` against each ``warped [D, H, W]``.
+
+    Returns ``(zncc [D, H, W], ok [D, H, W], ref_std [H, W])``; ``ok`` is True where every
+    tap of the warped patch was ``inside`` and both patches have non-zero variance.
+    """
+    n = float((2 * radius + 1) ** 2)
+    mr = _box_sum(ref, radius) / n
+    vr = jnp.maximum(_box_sum(ref * ref, radius) / n - mr * mr, 0.0)
+    mw = _box_sum(warped, radius) / n
+    vw = jnp.maximum(_box_sum(warped * warped, radius) / n - mw * mw, 0.0)
+    cov = _box_sum(warped * ref[None], radius) / n - mw * mr[None]
+    full = _box_sum(inside.astype(jnp.float32), radius) > n - 0.5
+    # border pixels whose patch leaves the reference image are not ok either
+    hh, ww = ref.shape
+    iy = jnp.arange(hh)[:, None]
+    ix = jnp.arange(ww)[None, :]
+    border = (iy >= radius) & (iy < hh - radius) & (ix >= radius) & (ix < ww - radius)
+    ok = full & (vw > eps) & (vr > eps)[None] & border[None]
+    z = cov / jnp.sqrt(jnp.maximum(vr[None] * vw, eps * eps))
+    return jnp.where(ok, jnp.clip(z, -1.0, 1.0), -1.0), ok, jnp.sqrt(vr)
+
+
+def _sweep(ref, srcs, a_s, b_s, depth_hyp, radius):
+    """Mean ZNCC over sources ``[D, H, W]``, number of sources ``[D, H, W]``."""
+    total = jnp.zeros(depth_hyp.shape, jnp.float32)
+    count = jnp.zeros(depth_hyp.shape, jnp.float32)
+    ref_std = None
+    for s in range(srcs.shape[0]):
+        uv, z = _project_hyp(a_s[s], b_s[s], depth_hyp)
+        val, inside = _bilinear(srcs[s], uv)
+        inside = inside & (z > 1e-3)
+        zn, ok, ref_std = zncc_volume(ref, val, inside, radius)
+        total = total + jnp.where(ok, zn, 0.0)
+        count = count + ok.astype(jnp.float32)
+    mean = jnp.where(count > 0, total / jnp.maximum(count, 1.0), -1.0)
+    return mean, count, ref_std
+
+
+def _downsample2(x: Array) -> Array:
+    """2x2 box downsample of the last two axes (even sizes)."""
+    h, w = x.shape[-2:]
+    x = x.reshape(*x.shape[:-2], h // 2, 2, w // 2, 2)
+    return x.mean(axis=(-3, -1))
+
+
+def _pixel_grid(width: int, height: int) -> Array:
+    u = jnp.arange(width, dtype=jnp.float32) + 0.5
+    v = jnp.arange(height, dtype=jnp.float32) + 0.5
+    uu, vv = jnp.meshgrid(u, v, indexing="xy")
+    return jnp.stack([uu, vv], axis=-1)
+
+
+# --------------------------------------------------------------------------- public
+
+
+def plane_sweep_depth(
+    ref_image: Array,
+    ref_intrinsics: Array,
+    src_images: Array,
+    src_intrinsics: Array,
+    src_from_ref: Array,
+    *,
+    min_depth: float | Array = 1.0,
+    max_depth: float | Array = 150.0,
+    prior_depth: Array | None = None,
+    prior_valid: Array | None = None,
+    src_valid: Array | None = None,
+    num_depths: int = 64,
+    num_fine: int = 9,
+    radius: int = 3,
+    coarse_radius: int = 2,
+    min_score: float = 0.75,
+    min_margin: float = 0.05,
+    min_std: float = 0.01,
+    min_parallax: float = 10.0,
+) -> DepthResult:
+    """Depth and confidence of one reference view by a guided multi-view plane sweep.
+
+    Args:
+      ref_image: ``[H, W, 3]`` float RGB in [0, 1] (H, W even), the keyframe camera.
+      ref_intrinsics: ``[4]`` ``(fx, fy, cx, cy)`` of the reference camera.
+      src_images: ``[S, H, W, 3]`` source views (same size), S >= 1 static.
+      src_intrinsics: ``[S, 4]``.
+      src_from_ref: ``[S, 4, 4]`` rigid transforms, reference camera frame → source
+        camera frame (see `relative_poses`).
+      min_depth, max_depth: sweep range in metres (z-depth), e.g. from
+        `depth_range_from_sparse` on triangulated keypoints.
+      prior_depth: optional ``[H, W]`` z-depth prior (render depth where its alpha is
+        high, interpolated sparse depth); where ``prior_valid [H, W]`` it replaces the
+        coarse winner as the centre of the guided sweep.
+      src_valid: optional ``[S]`` bool; a False source is ignored (padding, so a fixed
+        S compiles once).
+      num_depths, num_fine: coarse planes and guided hypotheses per pixel (static).
+      radius, coarse_radius: ZNCC patch half-sizes at full and half resolution.
+      min_score, min_margin, min_std, min_parallax: confidence tests (module doc).
+
+    Returns:
+      A `DepthResult`; never NaN/inf; ``depth = 0`` and ``confidence = 0`` where invalid.
+    """
+    h, w = ref_image.shape[:2]
+    if h % 2 or w % 2:
+        raise ValueError(f"plane_sweep_depth: image size must be even, got {w}x{h}")
+    ref_g = to_gray(ref_image.astype(jnp.float32))
+    src_g = to_gray(src_images.astype(jnp.float32))
+    if src_valid is not None:
+        # an ignored source becomes a flat image: zero variance, never ok
+        src_g = jnp.where(src_valid[:, None, None], src_g, 0.0)
+    num_src = src_g.shape[0]
+    min_depth = jnp.asarray(min_depth, jnp.float32)
+    max_depth = jnp.asarray(max_depth, jnp.float32)
+
+    # ---- coarse sweep at half resolution, shared planes
+    kc = ref_intrinsics * 0.5
+    kcs = src_intrinsics * 0.5
+    uv_c = _pixel_grid(w // 2, h // 2)
+    a_c, b_c = [], []
+    for s in range(num_src):
+        a, b = _warp_terms(src_from_ref[s], kc, kcs[s], uv_c)
+        a_c.append(a)
+        b_c.append(b)
+    inv_lo, inv_hi = 1.0 / max_depth, 1.0 / min_depth
+    inv_planes = inv_lo + (inv_hi - inv_lo) * jnp.linspace(0.0, 1.0, num_depths)
+    inv_step = (inv_hi - inv_lo) / (num_depths - 1)
+    hyp_c = jnp.broadcast_to((1.0 / inv_planes)[:, None, None], (num_depths, h // 2, w // 2))
+    score_c, _, _ = _sweep(
+        _downsample2(ref_g), _downsample2(src_g), a_c, b_c, hyp_c, coarse_radius
+    )
+    best_c = jnp.argmax(score_c, axis=0)
+    best_score_c = jnp.max(score_c, axis=0)
+    idx = jnp.arange(num_depths)[:, None, None]
+    far = jnp.abs(idx - best_c[None]) > 2
+    second = jnp.max(jnp.where(far, score_c, -1.0), axis=0)
+    margin_c = best_score_c - second
+    inv_c = inv_planes[best_c]
+
+    def up(x):
+        return jnp.repeat(jnp.repeat(x, 2, axis=0), 2, axis=1)
+
+    inv_centre = up(inv_c)
+    margin = up(margin_c)
+    if prior_depth is not None:
+        pv = jnp.ones((h, w), bool) if prior_valid is None else prior_valid
+        pv = pv & jnp.isfinite(prior_depth) & (prior_depth > 0)
+        inv_prior = 1.0 / jnp.where(pv, prior_depth, 1.0)
+        inv_centre = jnp.where(pv, inv_prior, inv_centre)
+        margin = jnp.where(pv, jnp.inf, margin)
+
+    # ---- guided sweep at full resolution, per-pixel hypotheses in inverse depth
+    fine_step = 3.0 * inv_step / (num_fine - 1)
+    offs = (jnp.arange(num_fine, dtype=jnp.float32) - (num_fine - 1) / 2) * fine_step
+    inv_hyp = jnp.maximum(inv_centre[None] + offs[:, None, None], 1e-4)
+    hyp = 1.0 / inv_hyp
+    uv = _pixel_grid(w, h)
+    a_f, b_f = [], []
+    for s in range(num_src):
+        a, b = _warp_terms(src_from_ref[s], ref_intrinsics, src_intrinsics[s], uv)
+        a_f.append(a)
+        b_f.append(b)
+    score_f, count_f, ref_std = _sweep(ref_g, src_g, a_f, b_f, hyp, radius)
+    j = jnp.argmax(score_f, axis=0)
+    s0 = jnp.max(score_f, axis=0)
+    jm = jnp.clip(j - 1, 0, num_fine - 1)
+    jp = jnp.clip(j + 1, 0, num_fine - 1)
+    sm = jnp.take_along_axis(score_f, jm[None], axis=0)[0]
+    sp = jnp.take_along_axis(score_f, jp[None], axis=0)[0]
+    interior = (j > 0) & (j < num_fine - 1)
+    denom = sm - 2.0 * s0 + sp
+    delta = jnp.where(interior & (denom < -1e-6), 0.5 * (sm - sp) / jnp.minimum(denom, -1e-6), 0.0)
+    delta = jnp.clip(delta, -0.5, 0.5)
+    inv_best = jnp.take_along_axis(inv_hyp, j[None], axis=0)[0] + delta * fine_step
+    inv_best = jnp.maximum(inv_best, 1e-4)
+    depth = 1.0 / inv_best
+
+    # ---- parallax of the best source at the chosen depth (px per unit log depth)
+    par = jnp.zeros((h, w), jnp.float32)
+    for s in range(num_src):
+        uv0, z0 = _project_hyp(a_f[s], b_f[s], depth[None])
+        uv1, z1 = _project_hyp(a_f[s], b_f[s], depth[None] * 1.01)
+        _, ins = _bilinear(src_g[s], uv0[0])
+        ok = ins & (z0[0] > 1e-3) & (z1[0] > 1e-3)
+        if src_valid is not None:
+            ok = ok & src_valid[s]
+        motion = jnp.linalg.norm(uv1[0] - uv0[0], axis=-1) / jnp.log(1.01)
+        par = jnp.maximum(par, jnp.where(ok, motion, 0.0))
+
+    best_count = jnp.take_along_axis(count_f, j[None], axis=0)[0]
+    valid = (
+        (s0 >= min_score)
+        & (margin >= min_margin)
+        & interior
+        & (ref_std >= min_std)
+        & (par >= min_parallax)
+        & (best_count > 0)
+        & (depth >= min_depth * 0.5)
+        & (depth <= max_depth * 2.0)
+        & jnp.isfinite(depth)
+    )
+    conf = jnp.clip((s0 - min_score) / (1.0 - min_score + 1e-6), 0.0, 1.0)
+    conf = conf * jnp.clip(par / (2.0 * min_parallax), 0.0, 1.0)
+    conf = jnp.where(valid, jnp.maximum(conf, 1e-3), 0.0)
+    return DepthResult(
+        depth=jnp.where(valid, depth, 0.0).astype(jnp.float32),
+        confidence=conf.astype(jnp.float32),
+        valid=valid,
+        score=jnp.where(jnp.isfinite(s0), s0, -1.0).astype(jnp.float32),
+        parallax=par.astype(jnp.float32),
+    )
