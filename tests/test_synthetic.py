@@ -13,6 +13,7 @@ import subprocess
 import sys
 
 import cv2
+import jaxlie
 import numpy as np
 import pytest
 
@@ -181,6 +182,11 @@ def test_extra_pose_render_equals_written_image(written, street):
     got = _image(out, "cam2", 1) * 255
     assert np.abs(expect - got).max() <= 1.0
     np.testing.assert_allclose(depth, _depth(out, "cam2", 1), rtol=1e-4)
+    # The same pose as a float32 jaxlie.SE3 renders the same image (up to edge pixels
+    # that a float32 rounding of the pose moves across a sub-sample).
+    pose = jaxlie.SE3.from_matrix(np.linalg.inv(world_from_cam).astype(np.float32))
+    rgb_se3, _ = syn.render_view(street, pose, rig.intrinsics[2], W, H)
+    assert np.mean(np.abs(rgb_se3 - rgb) > 2 / 255) < 0.01
 
 
 def test_tile_culling_changes_nothing(written, street):
