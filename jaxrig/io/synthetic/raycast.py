@@ -479,7 +479,7 @@ def _face_rows(atlas, material, scale, offset) -> np.ndarray:
                      texel, top, atlas.wrap[material]], -1).astype(np.float32)
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=4)
 def _scene_tables(scene: Scene):
     """Host-side tables of ``scene``: geometry rows, face rows, corners, device textures."""
     b, c, a = scene.boxes, scene.cylinders, scene.atlas
