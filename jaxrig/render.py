@@ -45,7 +45,7 @@ from jax import Array
 from jaxrig import tiles
 from jaxrig.gaussians import Gaussians, eval_sh, quat_to_rotmat
 
-__all__ = ["RenderResult", "render", "render_rig", "project_gaussians"]
+__all__ = ["RenderResult", "count_intersections", "project_gaussians", "render", "render_rig"]
 
 NEAR_PLANE = 0.01
 FAR_PLANE = 1e10
@@ -206,6 +206,33 @@ def project_gaussians(
     params = jnp.where(visible[:, None], params, 0.0)
     radii = jnp.where(visible[:, None], jnp.stack([rx, ry], -1), 0.0).astype(jnp.int32)
     return params, radii, visible, valid
+
+
+def count_intersections(
+    gaussians: Gaussians,
+    cam_from_world: jaxlie.SE3,
+    intrinsics: Array,
+    width: int,
+    height: int,
+    *,
+    antialiased: bool = False,
+    tile_size: int = 16,
+    per_tile: bool = False,
+) -> Array:
+    """(tile, Gaussian) pairs an exact `render` of this view needs (cheap: no sort).
+
+    Use it to pick the static ``max_intersections`` capacity (e.g. a power-of-two
+    bucket). Returns ``[]`` int32, or ``[tiles_y, tiles_x]`` counts with ``per_tile``.
+    """
+    cam_from_world, intrinsics = _check_inputs(cam_from_world, intrinsics, width, height)
+    params, radii, visible, _ = project_gaussians(
+        gaussians, cam_from_world, intrinsics, width, height, antialiased
+    )
+    tx, ty = -(-width // tile_size), -(-height // tile_size)
+    x0, x1, y0, y1 = tiles.tile_rects(tile_size, tx, ty, params[:, :2], radii, visible)
+    if per_tile:
+        return tiles.tile_counts(tx, ty, x0, x1, y0, y1)
+    return jnp.sum((x1 - x0) * (y1 - y0)).astype(jnp.int32)
 
 
 def render(

@@ -144,6 +144,35 @@ class Binning(eqx.Module):
     """``[]`` int32 image pixels in tiles that lost intersections to the overflow."""
 
 
+def tile_rects(tile: int, tiles_x: int, tiles_y: int, means2d, radii, visible):
+    """Tile rectangle ``[x0, x1) × [y0, y1)`` (int32 ``[N]`` each) of every Gaussian's box.
+
+    Empty (``x0 == x1``) for invisible Gaussians. Pixel ``j`` (centre ``j + 0.5``) lies in
+    tile ``j // tile``; the box ``mean ± radius`` covers every pixel with ``α >= 1/255``.
+    """
+    f = means2d.dtype
+    mxy = jnp.where(visible[:, None], means2d, 0.0)
+    rad = jnp.where(visible[:, None], radii, 0).astype(f)
+    lo = jnp.floor((mxy - rad) / tile)
+    hi = jnp.ceil((mxy + rad) / tile)
+    x0 = jnp.clip(lo[:, 0], 0, tiles_x).astype(jnp.int32)
+    x1 = jnp.clip(hi[:, 0], 0, tiles_x).astype(jnp.int32)
+    y0 = jnp.clip(lo[:, 1], 0, tiles_y).astype(jnp.int32)
+    y1 = jnp.clip(hi[:, 1], 0, tiles_y).astype(jnp.int32)
+    empty = ~visible | (x1 <= x0) | (y1 <= y0)
+    x1 = jnp.where(empty, x0, x1)
+    y1 = jnp.where(empty, y0, y1)
+    return x0, x1, y0, y1
+
+
+def tile_counts(tiles_x: int, tiles_y: int, x0, x1, y0, y1) -> Array:
+    """Exact Gaussians per tile ``[tiles_y, tiles_x]`` int32 via a 2D difference array."""
+    one = ((x1 > x0) & (y1 > y0)).astype(jnp.int32)
+    diff = jnp.zeros((tiles_y + 1, tiles_x + 1), jnp.int32)
+    diff = diff.at[y0, x0].add(one).at[y0, x1].add(-one).at[y1, x0].add(-one).at[y1, x1].add(one)
+    return jnp.cumsum(jnp.cumsum(diff, axis=0), axis=1)[:tiles_y, :tiles_x]
+
+
 def bin_gaussians(
     cfg: RasterConfig, means2d: Array, radii: Array, depths: Array, visible: Array
 ) -> Binning:
@@ -159,31 +188,16 @@ def bin_gaussians(
     n = means2d.shape[0]
     ts, tx, ty, nt = cfg.tile, cfg.tiles_x, cfg.tiles_y, cfg.num_tiles
     m_cap, c, u_cap = cfg.max_intersections, cfg.chunk, cfg.max_units
-    f = means2d.dtype
 
     order = jnp.argsort(jnp.where(visible, depths, jnp.inf), stable=True).astype(jnp.int32)
-    mxy = jnp.where(visible[:, None], means2d, 0.0)[order]
-    rad = radii[order].astype(f)
-    vis = visible[order]
-    lo = jnp.floor((mxy - rad) / ts)
-    hi = jnp.ceil((mxy + rad) / ts)
-    x0 = jnp.clip(lo[:, 0], 0, tx).astype(jnp.int32)
-    x1 = jnp.clip(hi[:, 0], 0, tx).astype(jnp.int32)
-    y0 = jnp.clip(lo[:, 1], 0, ty).astype(jnp.int32)
-    y1 = jnp.clip(hi[:, 1], 0, ty).astype(jnp.int32)
-    w = jnp.maximum(x1 - x0, 0)
-    h = jnp.maximum(y1 - y0, 0)
-    cnt = jnp.where(vis, w * h, 0)
+    x0, x1, y0, y1 = tile_rects(cfg.tile, tx, ty, means2d[order], radii[order], visible[order])
+    w = x1 - x0
+    cnt = w * (y1 - y0)
     vis = cnt > 0
     csum = jnp.cumsum(cnt)
     gstart = csum - cnt
     total = csum[-1]
-
-    # Exact per-tile counts (before any capacity cut) from a 2D difference array.
-    one = vis.astype(jnp.int32)
-    diff = jnp.zeros((ty + 1, tx + 1), jnp.int32)
-    diff = diff.at[y0, x0].add(one).at[y0, x1].add(-one).at[y1, x0].add(-one).at[y1, x1].add(one)
-    true_count = jnp.cumsum(jnp.cumsum(diff, axis=0), axis=1)[:ty, :tx].reshape(nt)
+    true_count = tile_counts(tx, ty, x0, x1, y0, y1).reshape(nt)
 
     # Expand: slot m belongs to the (rank-ordered) Gaussian whose range holds m.
     slots = jnp.arange(m_cap, dtype=jnp.int32)
@@ -249,39 +263,125 @@ def bin_gaussians(
 
 
 def _unit_pixels(cfg: RasterConfig, unit_tile: Array, dtype) -> tuple[Array, Array]:
-    """Pixel-centre coordinates of each unit's tile: ``px [U, 1, ts]``, ``py [U, ts, 1]``."""
+    """Pixel-centre coordinates ``px, py [U, ts*ts]`` of each unit's tile (row-major)."""
     ts = cfg.tile
     t = jnp.minimum(unit_tile, cfg.num_tiles - 1)
-    lx = jnp.arange(ts, dtype=dtype) + 0.5
+    lx = jnp.tile(jnp.arange(ts, dtype=dtype), ts) + 0.5
+    ly = jnp.repeat(jnp.arange(ts, dtype=dtype), ts) + 0.5
     ox = ((t % cfg.tiles_x) * ts).astype(dtype)
     oy = ((t // cfg.tiles_x) * ts).astype(dtype)
-    return (ox[:, None, None] + lx[None, None, :]), (oy[:, None, None] + lx[None, :, None])
+    return ox[:, None] + lx[None, :], oy[:, None] + ly[None, :]
 
 
-def _eval_alpha(p: Array, px: Array, py: Array):
-    """Alpha of one slot for ``B`` units: ``p [10, B]``, ``px [B,1,ts]``, ``py [B,ts,1]``."""
-    mx, my, ca, cb, cc, op = (p[i][:, None, None] for i in range(6))
-    dx = mx - px
-    dy = my - py
+def _alpha_block(tab: Array, px: Array, py: Array):
+    """Alphas of a batch: ``tab [C, 10, B]``, ``px, py [B, P]`` → arrays ``[C, B, P]``.
+
+    Returns ``(dx, dy, e^{-σ}, o e^{-σ}, α)`` with ``α = 0`` where the slot is skipped
+    (``σ < 0`` or ``α < 1/255``; empty slots have opacity 0).
+    """
+    mx, my, ca, cb, cc, op = (tab[:, i, :, None] for i in range(6))
+    dx = mx - px[None]
+    dy = my - py[None]
     sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
     e = jnp.exp(-sigma)
     g = op * e
     alpha = jnp.minimum(ALPHA_MAX, g)
     ok = (sigma >= 0) & (alpha >= ALPHA_MIN)
-    return dx, dy, e, g, alpha, ok
+    return dx, dy, e, g, jnp.where(ok, alpha, 0.0)
 
 
-def _gather_table(cfg: RasterConfig, binning: Binning, params: Array) -> Array:
-    """Per-slot parameters ``[nb, C, 10, B]`` (empty slots get opacity 0)."""
+def _weights(alpha: Array, t_in: Array, kmax: Array):
+    """Compositing weights of a batch with gsplat's skip and stop rules.
+
+    ``alpha [C, B, P]`` with skipped slots already at 0, ``t_in [B, P]`` the un-stopped
+    transmittance in front of the unit, ``kmax`` the slots to visit. Returns
+    ``(before [C, B, P], inc [C, B, P] bool)``: the transmittance in front of every slot
+    and whether it is composited. Since transmittance never increases, "stop before
+    the Gaussian that brings T to <= 1e-4" is exactly "include iff the un-stopped
+    product through it is > 1e-4", so only the un-stopped product is carried (a
+    sequential loop over the slots; everything else is vectorised around it).
+    """
+    c = alpha.shape[0]
+
+    def slot(k, st):
+        t, before, inc = st
+        a = alpha[k]
+        tn = t * (1.0 - a)
+        before = lax.dynamic_update_index_in_dim(before, t, k, 0)
+        inc = lax.dynamic_update_index_in_dim(inc, tn > T_MIN, k, 0)
+        return jnp.maximum(tn, 1e-30), before, inc
+
+    init = (t_in, jnp.zeros_like(alpha), jnp.zeros(alpha.shape, bool))
+    _, before, inc = lax.fori_loop(0, jnp.minimum(kmax, c), slot, init)
+    return before, inc & (alpha > 0)
+
+
+def _backward_slots(alpha: Array, gdot: Array, t_in: Array, a_start: Array, kmax: Array):
+    """The sequential part of the VJP: per-slot weights and ``dL/dα``.
+
+    ``alpha, gdot [C, B, P]`` (``gdot = g_rgbd · (r, g, b, z)`` of the slot), ``t_in,
+    a_start [B, P]``: transmittance and cotangent-weighted remainder ``A`` in front of
+    the unit. With ``A_k`` what lies behind slot k (later contributions and the final
+    transmittance), ``dL/dα_k = T_k gdot_k − A_k / (1 − α_k)``.
+    """
+    c = alpha.shape[0]
+
+    def slot(k, st):
+        t, acc, wgt, d_alpha = st
+        a = alpha[k]
+        tn = t * (1.0 - a)
+        inc = (tn > T_MIN) & (a > 0)
+        w = jnp.where(inc, a * t, 0.0)
+        acc = acc - gdot[k] * w
+        da = jnp.where(inc, t * gdot[k] - acc / (1.0 - a), 0.0)
+        wgt = lax.dynamic_update_index_in_dim(wgt, w, k, 0)
+        d_alpha = lax.dynamic_update_index_in_dim(d_alpha, da, k, 0)
+        return jnp.maximum(tn, 1e-30), acc, wgt, d_alpha
+
+    init = (t_in, a_start, jnp.zeros_like(alpha), jnp.zeros_like(alpha))
+    return lax.fori_loop(0, jnp.minimum(kmax, c), slot, init)[2:]
+
+
+class _Work(eqx.Module):
+    """Units in processing order: the first ``n`` of ``perm``, sorted by slot count."""
+
+    perm: Array  # [U] unit ids
+    n: Array  # [] how many of them need processing
+    table: Array  # [nb, C, 10, B] slot parameters (empty slots: opacity 0)
+    px: Array  # [nb, B, P]
+    py: Array  # [nb, B, P]
+    kmax: Array  # [nb] occupied slots per batch
+
+
+def _work(cfg: RasterConfig, binning: Binning, params: Array, need: Array) -> _Work:
+    """Gather the slot parameters of the units with ``need`` (those first)."""
     b, c = cfg.batch, cfg.chunk
     nb = cfg.max_units // b
-    ext = jnp.concatenate([params, jnp.zeros((1, NUM_PARAMS), params.dtype)], axis=0)
-    gid = binning.unit_gid.reshape(nb, b, c).transpose(0, 2, 1)  # [nb, C, B]
-    return ext[gid].transpose(0, 1, 3, 2)
+    f = params.dtype
+    # Needed units first, longest first, so that each batch's slot loop is short.
+    cnt = jnp.where(need, binning.unit_count, -1)
+    perm = jnp.argsort(-cnt, stable=True).astype(jnp.int32)
+    ext = jnp.concatenate([params, jnp.zeros((1, NUM_PARAMS), f)], axis=0)
+    gid = binning.unit_gid[perm].reshape(nb, b, c).transpose(0, 2, 1)  # [nb, C, B]
+    px, py = _unit_pixels(cfg, binning.unit_tile[perm], f)
+    return _Work(
+        perm=perm,
+        n=jnp.sum(need).astype(jnp.int32),
+        table=ext[gid].transpose(0, 1, 3, 2),
+        px=px.reshape(nb, b, -1),
+        py=py.reshape(nb, b, -1),
+        kmax=jnp.maximum(cnt[perm], 0).reshape(nb, b).max(axis=1),
+    )
+
+
+def _unpermute(perm: Array, x: Array, fill) -> Array:
+    """Results ``[nb, B, ...]`` in processing order → ``[U, ...]`` in unit order."""
+    x = x.reshape((perm.shape[0],) + x.shape[2:])
+    return jnp.full(x.shape, fill, x.dtype).at[perm].set(x)
 
 
 def _batched(cfg: RasterConfig, num_units: Array, body, init):
-    """``while`` over occupied unit batches: ``body(i, carry) -> carry``."""
+    """``while`` over the occupied unit batches: ``body(i, carry) -> carry``."""
     nb_used = (num_units + cfg.batch - 1) // cfg.batch
 
     def cond(st):
@@ -307,75 +407,55 @@ def _segmented_scan(op, values: Array, flags: Array, reverse: bool = False) -> A
 
 def _forward(cfg: RasterConfig, binning: Binning, params: Array):
     ts, b = cfg.tile, cfg.batch
+    npx = ts * ts
     u = cfg.max_units
     nb = u // b
     f = params.dtype
-    table = _gather_table(cfg, binning, params)
-    px, py = _unit_pixels(cfg, binning.unit_tile, f)
-    px = px.reshape(nb, b, 1, ts)
-    py = py.reshape(nb, b, ts, 1)
-    kmax = binning.unit_count.reshape(nb, b).max(axis=1)
+    valid = jnp.arange(u) < binning.num_units
 
-    # Pass 1: transmittance product of each unit (no stop rule).
+    # Pass 1: transmittance product of every unit that has a successor (no stop rule).
+    w1 = _work(cfg, binning, params, valid & ~binning.unit_last)
+
     def body1(i, prod):
-        tab, pxi, pyi = table[i], px[i], py[i]
-
-        def slot(k, pr):
-            _, _, _, _, alpha, ok = _eval_alpha(tab[k], pxi, pyi)
-            return pr * jnp.where(ok, 1.0 - alpha, 1.0)
-
-        pr = lax.fori_loop(0, kmax[i], slot, jnp.ones((b, ts, ts), f))
+        alpha = _alpha_block(w1.table[i], w1.px[i], w1.py[i])[4]
+        pr = jnp.prod(1.0 - alpha, axis=0)
         return lax.dynamic_update_index_in_dim(prod, pr, i, 0)
 
-    prod = _batched(cfg, binning.num_units, body1, jnp.ones((nb, b, ts, ts), f))
-    prod = prod.reshape(u, ts, ts)
+    prod = _batched(cfg, w1.n, body1, jnp.ones((nb, b, npx), f))
+    prod = _unpermute(w1.perm, prod, 1.0)
     incl = _segmented_scan(jnp.multiply, prod, binning.unit_first)
-    shifted = jnp.concatenate([jnp.ones((1, ts, ts), f), incl[:-1]])
-    t_in = jnp.where(binning.unit_first[:, None, None], 1.0, shifted)
+    shifted = jnp.concatenate([jnp.ones((1, npx), f), incl[:-1]])
+    t_in = jnp.where(binning.unit_first[:, None], 1.0, shifted)
 
-    # Pass 2: composite each unit from its incoming transmittance.
-    t_in_b = t_in.reshape(nb, b, ts, ts)
+    # Pass 2: composite every unit that is not hidden, from its incoming transmittance.
+    active = valid & jnp.any(t_in > T_MIN, axis=1)
+    w2 = _work(cfg, binning, params, active)
+    t_in_b = t_in[w2.perm].reshape(nb, b, npx)
 
     def body2(i, acc):
         contrib, t_end = acc
-        tab, pxi, pyi, t0 = table[i], px[i], py[i], t_in_b[i]
-
-        def slot(k, st):
-            t, done, cr, cg, cb_, cd = st
-            p = tab[k]
-            _, _, _, _, alpha, ok = _eval_alpha(p, pxi, pyi)
-            tn = t * (1.0 - alpha)
-            keep = tn > T_MIN
-            inc = ok & ~done & keep
-            done = done | (ok & ~keep)
-            wgt = jnp.where(inc, alpha * t, 0.0)
-            cr = cr + wgt * p[6][:, None, None]
-            cg = cg + wgt * p[7][:, None, None]
-            cb_ = cb_ + wgt * p[8][:, None, None]
-            cd = cd + wgt * p[9][:, None, None]
-            t = jnp.where(inc, tn, t)
-            return t, done, cr, cg, cb_, cd
-
-        z = jnp.zeros((b, ts, ts), f)
-        st = (t0, t0 <= T_MIN, z, z, z, z)
-        t, _, cr, cg, cb_, cd = lax.fori_loop(0, kmax[i], slot, st)
-        contrib = lax.dynamic_update_index_in_dim(contrib, jnp.stack([cr, cg, cb_, cd], 1), i, 0)
-        t_end = lax.dynamic_update_index_in_dim(t_end, t, i, 0)
+        tab = w2.table[i]
+        alpha = _alpha_block(tab, w2.px[i], w2.py[i])[4]
+        before, inc = _weights(alpha, t_in_b[i], w2.kmax[i])
+        wgt = jnp.where(inc, alpha * before, 0.0)
+        rgbd = jnp.einsum("kbp,kcb->bcp", wgt, tab[:, 6:10, :])
+        te = t_in_b[i] - jnp.sum(wgt, axis=0)  # Σ α_i T_i telescopes to T_in − T_end
+        contrib = lax.dynamic_update_index_in_dim(contrib, rgbd, i, 0)
+        t_end = lax.dynamic_update_index_in_dim(t_end, te, i, 0)
         return contrib, t_end
 
     contrib, t_end = _batched(
-        cfg,
-        binning.num_units,
-        body2,
-        (jnp.zeros((nb, b, 4, ts, ts), f), jnp.ones((nb, b, ts, ts), f)),
+        cfg, w2.n, body2, (jnp.zeros((nb, b, 4, npx), f), jnp.ones((nb, b, npx), f))
     )
-    contrib = contrib.reshape(u, 4, ts, ts)
-    t_end = t_end.reshape(u, ts, ts)
+    contrib = _unpermute(w2.perm, contrib, 0.0)
+    t_end = _unpermute(w2.perm, t_end, 1.0)
     nt = cfg.num_tiles
-    tile_rgbd = jnp.zeros((nt, 4, ts, ts), f).at[binning.unit_tile].add(contrib, mode="drop")
+    tile_rgbd = jnp.zeros((nt, 4, npx), f).at[binning.unit_tile].add(contrib, mode="drop")
     t_fin_u = jnp.where(t_in > T_MIN, t_end, 1.0)
-    tile_t = jnp.ones((nt, ts, ts), f).at[binning.unit_tile].min(t_fin_u, mode="drop")
-    return tile_rgbd, tile_t, (t_in, contrib)
+    tile_t = jnp.ones((nt, npx), f).at[binning.unit_tile].min(t_fin_u, mode="drop")
+    tile_rgbd = tile_rgbd.reshape(nt, 4, ts, ts)
+    tile_t = tile_t.reshape(nt, ts, ts)
+    return tile_rgbd, tile_t, (t_in, contrib, active)
 
 
 def _tiles_to_image(cfg: RasterConfig, x: Array) -> Array:
@@ -418,82 +498,59 @@ def composite(cfg: RasterConfig, binning: Binning, params: Array) -> tuple[Array
 
 
 def _composite_fwd(cfg, binning, params):
-    tile_rgbd, tile_t, (t_in, contrib) = _forward(cfg, binning, params)
+    tile_rgbd, tile_t, (t_in, contrib, active) = _forward(cfg, binning, params)
     out = (_tiles_to_image(cfg, tile_rgbd), _tiles_to_image(cfg, tile_t))
-    return out, (binning, params, t_in, contrib, tile_t)
+    return out, (binning, params, t_in, contrib, active, tile_t)
 
 
 def _composite_bwd(cfg, res, cts):
-    binning, params, t_in, contrib, tile_t = res
+    binning, params, t_in, contrib, active, tile_t = res
     g_rgbd, g_t = cts
-    ts, b, u = cfg.tile, cfg.batch, cfg.max_units
+    ts, b, u, c = cfg.tile, cfg.batch, cfg.max_units, cfg.chunk
+    npx = ts * ts
     nb = u // b
+    nt = cfg.num_tiles
     f = params.dtype
-    g_rgbd = _image_to_tiles(cfg, g_rgbd.astype(f))  # [nt, 4, ts, ts]
-    g_t = _image_to_tiles(cfg, g_t.astype(f))  # [nt, ts, ts]
-    ut = jnp.minimum(binning.unit_tile, cfg.num_tiles - 1)
-    g_u = g_rgbd[ut]  # [U, 4, ts, ts]
-    q = jnp.sum(g_u * contrib, axis=1)  # [U, ts, ts]
-    suffix = _segmented_scan(jnp.add, q, binning.unit_last, reverse=True)
-    a_start = suffix + (g_t * tile_t)[ut]
+    g_rgbd = _image_to_tiles(cfg, g_rgbd.astype(f)).reshape(nt, 4, npx)
+    g_t = _image_to_tiles(cfg, g_t.astype(f)).reshape(nt, npx)
+    tile_t = tile_t.reshape(nt, npx)
+    ut = jnp.minimum(binning.unit_tile, nt - 1)
+    g_u = g_rgbd[ut]  # [U, 4, P]
+    q = jnp.sum(g_u * contrib, axis=1)  # [U, P]
+    # A at the start of every unit: everything it and the units behind it add, plus T_final.
+    a_start = _segmented_scan(jnp.add, q, binning.unit_last, reverse=True) + (g_t * tile_t)[ut]
 
-    table = _gather_table(cfg, binning, params)
-    px, py = _unit_pixels(cfg, binning.unit_tile, f)
-    px = px.reshape(nb, b, 1, ts)
-    py = py.reshape(nb, b, ts, 1)
-    kmax = binning.unit_count.reshape(nb, b).max(axis=1)
-    t_in_b = t_in.reshape(nb, b, ts, ts)
-    a_b = a_start.reshape(nb, b, ts, ts)
-    g_b = g_u.reshape(nb, b, 4, ts, ts)
+    wk = _work(cfg, binning, params, active)
+    t_in_b = t_in[wk.perm].reshape(nb, b, npx)
+    a_b = a_start[wk.perm].reshape(nb, b, npx)
+    g_b = g_u[wk.perm].reshape(nb, b, 4, npx)
 
     def body(i, grads):
-        tab, pxi, pyi = table[i], px[i], py[i]
-        gr, gg, gb, gd = (g_b[i][:, j] for j in range(4))
-        t0 = t_in_b[i]
+        tab = wk.table[i]
+        dx, dy, e, g, alpha = _alpha_block(tab, wk.px[i], wk.py[i])
+        gi = g_b[i]  # [B, 4, P]
+        gdot = jnp.einsum("bcp,kcb->kbp", gi, tab[:, 6:10, :])
+        wgt, d_alpha = _backward_slots(alpha, gdot, t_in_b[i], a_b[i], wk.kmax[i])
+        d_g = jnp.where(g < ALPHA_MAX, d_alpha, 0.0)
+        d_sigma = -d_g * g
+        ca, cb, cc = (tab[:, j, :, None] for j in (2, 3, 4))
+        geo = jnp.stack(
+            [
+                jnp.sum(d_sigma * (ca * dx + cb * dy), axis=2),
+                jnp.sum(d_sigma * (cc * dy + cb * dx), axis=2),
+                jnp.sum(d_sigma * (0.5 * dx * dx), axis=2),
+                jnp.sum(d_sigma * (dx * dy), axis=2),
+                jnp.sum(d_sigma * (0.5 * dy * dy), axis=2),
+                jnp.sum(d_g * e, axis=2),
+            ],
+            axis=1,
+        )  # [C, 6, B]
+        d_col = jnp.einsum("kbp,bcp->kcb", wgt, gi)  # [C, 4, B]
+        out = jnp.concatenate([geo, d_col], axis=1)
+        return lax.dynamic_update_index_in_dim(grads, out, i, 0)
 
-        def slot(k, st):
-            t, done, acc, gk = st
-            p = tab[k]
-            dx, dy, e, g, alpha, ok = _eval_alpha(p, pxi, pyi)
-            tn = t * (1.0 - alpha)
-            keep = tn > T_MIN
-            inc = ok & ~done & keep
-            done = done | (ok & ~keep)
-            col = [p[j][:, None, None] for j in (6, 7, 8, 9)]
-            gdot = gr * col[0] + gg * col[1] + gb * col[2] + gd * col[3]
-            wgt = jnp.where(inc, alpha * t, 0.0)
-            acc = acc - gdot * wgt
-            d_alpha = jnp.where(inc, t * gdot - acc / (1.0 - alpha), 0.0)
-            d_g = jnp.where(g < ALPHA_MAX, d_alpha, 0.0)
-            d_sigma = -d_g * g
-            ca, cb, cc = (p[j][:, None, None] for j in (2, 3, 4))
-            s = (1, 2)
-            out = jnp.stack(
-                [
-                    jnp.sum(d_sigma * (ca * dx + cb * dy), s),
-                    jnp.sum(d_sigma * (cc * dy + cb * dx), s),
-                    jnp.sum(d_sigma * (0.5 * dx * dx), s),
-                    jnp.sum(d_sigma * (dx * dy), s),
-                    jnp.sum(d_sigma * (0.5 * dy * dy), s),
-                    jnp.sum(d_g * e, s),
-                    jnp.sum(wgt * gr, s),
-                    jnp.sum(wgt * gg, s),
-                    jnp.sum(wgt * gb, s),
-                    jnp.sum(wgt * gd, s),
-                ]
-            )
-            gk = lax.dynamic_update_index_in_dim(gk, out, k, 0)
-            t = jnp.where(inc, tn, t)
-            return t, done, acc, gk
-
-        st = (t0, t0 <= T_MIN, a_b[i], jnp.zeros((cfg.chunk, NUM_PARAMS, b), f))
-        gk = lax.fori_loop(0, kmax[i], slot, st)[3]
-        return lax.dynamic_update_index_in_dim(grads, gk, i, 0)
-
-    grads = _batched(
-        cfg, binning.num_units, body, jnp.zeros((nb, cfg.chunk, NUM_PARAMS, b), f)
-    )
-    gid = binning.unit_gid.reshape(nb, b, cfg.chunk).transpose(0, 2, 1).reshape(-1)
+    grads = _batched(cfg, wk.n, body, jnp.zeros((nb, c, NUM_PARAMS, b), f))
+    gid = binning.unit_gid[wk.perm].reshape(nb, b, c).transpose(0, 2, 1).reshape(-1)
     grads = grads.transpose(0, 1, 3, 2).reshape(-1, NUM_PARAMS)
     d_params = jnp.zeros_like(params).at[gid].add(grads, mode="drop")
     return None, d_params
