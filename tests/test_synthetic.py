@@ -30,6 +30,11 @@ def street():
 
 
 @pytest.fixture(scope="module")
+def aerial():
+    return syn.build_scene("aerial", 3)
+
+
+@pytest.fixture(scope="module")
 def written(street, tmp_path_factory):
     """A 3-frame street/front3 capture with exposure gains, written to disk."""
     out = str(tmp_path_factory.mktemp("street"))
@@ -132,8 +137,8 @@ def test_gt_depth_and_colour_agree_across_cameras(written, cam_i, cam_j):
 
 @pytest.mark.parametrize("scene, rig_name, pairs", [("aerial", "drone2", [(0, 1), (1, 0)]),
                                                     ("street", "helmet5", [(0, 1), (0, 4)])])
-def test_gt_consistency_other_scenes_and_rigs(tmp_path, scene, rig_name, pairs):
-    world = syn.build_scene(scene, 3)
+def test_gt_consistency_other_scenes_and_rigs(tmp_path, request, scene, rig_name, pairs):
+    world = request.getfixturevalue("aerial") if scene == "aerial" else syn.build_scene(scene, 3)
     rig = syn.make_rig(rig_name, 3, 96, 72)
     gains = tuple(np.linspace(0.85, 1.1, len(rig)).tolist())
     syn.write_scene(str(tmp_path), world, rig, syn.trajectory(world, 2, 4.0, 3),
@@ -320,6 +325,33 @@ def test_rig_presets(name, yaws):
         assert np.all(fwd[:, 1] > 0.7)
         assert np.rad2deg(np.arccos(fwd[0] @ fwd[1])) < 50
     np.testing.assert_array_equal(syn.make_rig(name, 3, 320, 240).intrinsics, rig.intrinsics)
+
+
+def _heading_deg(poses):
+    fwd = poses[:, :3, 2]  # body z (forward) in the world
+    return np.rad2deg(np.unwrap(np.arctan2(fwd[:, 1], fwd[:, 0])))
+
+
+def test_trajectories_smooth_realistic_and_turning(street, aerial):
+    traj = syn.trajectory(street, 60, 4.0, 0)
+    body = syn.world_from_body(traj, traj.frame_times())
+    pos = body[:, :3, 3]
+    step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    assert np.all((step > 1.0) & (step < 1.5))  # metres per frame at 4 fps
+    assert np.ptp(pos[:, 0]) > 70  # a good part of the ~100 m street
+    assert np.all(np.abs(pos[:, 1]) < 1.2) and np.all(np.abs(pos[:, 2] - 1.6) < 0.1)
+    heading = _heading_deg(body)
+    assert np.ptp(heading) > 4  # rotation is exercised ...
+    assert np.abs(np.diff(heading, 2)).max() < 1.5  # ... smoothly (deg per frame^2)
+    np.testing.assert_allclose(body[:, :3, :3] @ body[:, :3, :3].transpose(0, 2, 1),
+                               np.broadcast_to(np.eye(3), (60, 3, 3)), atol=1e-12)
+    traj = syn.trajectory(aerial, 60, 4.0, 3)
+    body = syn.world_from_body(traj, traj.frame_times())
+    assert np.all((body[:, 2, 3] > 40) & (body[:, 2, 3] < 80))
+    step = np.linalg.norm(np.diff(body[:, :3, 3], axis=0), axis=1)
+    assert np.all((step > 1.5) & (step < 4.0))
+    assert np.ptp(_heading_deg(body)) > 3
+    assert np.abs(body[:, :2, 3]).max() < aerial.layout["half_extent"]  # stays over the city
 
 
 # ---------------------------------------------------------------- capture options
