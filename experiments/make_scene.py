@@ -59,6 +59,9 @@ def main(argv):
     traj = synthetic.trajectory(scene, _FRAMES.value, _FPS.value, _SEED.value)
     offsets = None
     if _OFFSET.value:
+        if not -len(rig) <= _OFFSET_CAM.value < len(rig):
+            raise app.UsageError(f"--time_offset_camera {_OFFSET_CAM.value}: rig {rig.name} "
+                                 f"has cameras 0..{len(rig) - 1}")
         offsets = [0.0] * len(rig)
         offsets[_OFFSET_CAM.value] = _OFFSET.value
     options = synthetic.CaptureOptions(

@@ -143,7 +143,9 @@ def _worker_task(task: tuple[int, int]) -> None:
     w = _WORKER
     img, depth, _ = capture_frame(w["scene"], w["rig"], w["traj"], i, c, w["options"])
     name = w["rig"].camera_names[c]
-    cv2.imwrite(os.path.join(w["out_dir"], name, f"{i:06d}.png"), img[..., ::-1])
+    path = os.path.join(w["out_dir"], name, f"{i:06d}.png")
+    if not cv2.imwrite(path, img[..., ::-1]):
+        raise OSError(f"camera {name}, frame {i}: could not write {path}")
     np.save(os.path.join(w["out_dir"], "gt", "depth", name, f"{i:06d}.npy"), depth)
 
 
