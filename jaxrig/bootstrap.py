@@ -333,6 +333,67 @@ def _init_central(f, pair, Fmat, tracks, feats_t, w, h):
     return Rt, X, has
 
 
+def _camera_points(fk, pid_k, cfw_k, f, w, h, points_np, config, next_pid):
+    """Tracks of a registered camera over its frames: extend known points, triangulate new.
+
+    Args:
+      fk: features of camera k per timestep; pid_k: per timestep ``[N_t]`` point ids (-1
+        none), updated in place; cfw_k: ``[T, 3, 4]`` cam_k_from_world; f: focal.
+      points_np: ``[P, 3]`` current points; next_pid: id of the first new point.
+
+    Returns:
+      ``(new_points [P_new, 3], obs (pid [O], t [O], uv [O, 2]))``.
+    """
+    T = len(fk)
+    pairs = {(a, b): ft.match_pair(fk[a], fk[b], config.features)
+             for a in range(T) for b in range(a + 1, T)}
+    tracks = _tracks(fk, pairs, config.max_tracks)
+    Km = _k_matrix(f, w, h)
+    centres = np.stack([-R[:, :3].T @ R[:, 3] for R in cfw_k])
+    new_pts, o_p, o_t, o_uv = [], [], [], []
+    for tr in tracks:
+        uvs = np.stack([fk[t].uv[i] for t, i in tr]).astype(np.float64)
+        known = [pid_k[t][i] for t, i in tr if pid_k[t][i] >= 0]
+        if known:
+            pid = max(set(known), key=known.count)
+            X = points_np[pid] if pid < len(points_np) else new_pts[pid - next_pid]
+        else:
+            (t1, _), (t2, _) = tr[0], tr[-1]
+            X = _triangulate(Km @ cfw_k[t1], Km @ cfw_k[t2], uvs[:1], uvs[-1:])[0]
+            r1, r2 = X - centres[t1], X - centres[t2]
+            cosang = r1 @ r2 / max(np.linalg.norm(r1) * np.linalg.norm(r2), 1e-12)
+            if not np.isfinite(cosang) or cosang > np.cos(np.radians(1.0)):
+                continue  # too little parallax for a reliable depth
+            pid = None
+        ok = []
+        for (t, _i), u in zip(tr, uvs, strict=True):
+            e, z = _reproj(Km, cfw_k[t], X[None], u[None])
+            ok.append(z[0] > 0 and e[0] < 2.0)
+        if pid is None:
+            if not all(ok):
+                continue
+            pid = next_pid + len(new_pts)
+            new_pts.append(X)
+        for ((t, i), u), good in zip(zip(tr, uvs, strict=True), ok, strict=True):
+            if good and pid_k[t][i] < 0:
+                pid_k[t][i] = pid
+                o_p.append(pid)
+                o_t.append(t)
+                o_uv.append(u)
+    new = np.asarray(new_pts, np.float64).reshape(-1, 3)
+    return new, (np.asarray(o_p, np.int64), np.asarray(o_t, np.int64),
+                 np.asarray(o_uv, np.float32).reshape(-1, 2))
+
+
+def _cam_from_world_mats(cam_from_central: jaxlie.SE3, central_from_world: jaxlie.SE3):
+    """``[T, 3, 4]`` float64 cam_from_world of one camera from its rig transform."""
+    A = np.asarray(cam_from_central.as_matrix(), np.float64)
+    out = []
+    for row in np.asarray(central_from_world.wxyz_xyz):
+        out.append((A @ np.asarray(jaxlie.SE3(jnp.asarray(row)).as_matrix(), np.float64))[:3])
+    return np.stack(out)
+
+
 def _se3_from_rt(Rt: np.ndarray) -> jaxlie.SE3:
     Rt = np.asarray(Rt, np.float32)
     flat = Rt.reshape(-1, 3, 4)
@@ -620,7 +681,7 @@ def bootstrap_from_features(
     # Observations for the joint BA: (point, camera, frame, uv).
     rig_obs = [(np.asarray(obs_p)[inl_central[:n_obs]], np.full(int(inl_central[:n_obs].sum()), m),
                 np.asarray(obs_t)[inl_central[:n_obs]], np.asarray(obs_uv)[inl_central[:n_obs]])]
-    points_np = np.asarray(points)
+    points_np = np.asarray(points, np.float64)[:P]
     per_cam = {}
     key = jax.random.PRNGKey(config.seed)
     max_layer = max(tree.layer)
@@ -745,7 +806,21 @@ def bootstrap_from_features(
             for o in np.nonzero(inl)[0]:
                 pid_of[k][fr_all[o]][kp_all[o]] = ps_all[o]
             rig_obs.append((ps_all[inl], np.full(int(inl.sum()), k), fr_all[inl], uv_all[inl]))
+            # New points from camera k's own tracks (its children register against them).
+            tb = time.perf_counter()
+            cfw_k = _cam_from_world_mats(T_est, central_from_world)
+            new, (op_k, ot_k, ou_k) = _camera_points(
+                feats[k], pid_of[k], cfw_k, focal[k], image_sizes[k][0], image_sizes[k][1],
+                points_np, config, len(points_np))
+            points_np = np.concatenate([points_np, new])
+            rig_obs.append((op_k, np.full(len(op_k), k), ot_k, ou_k))
+            per_cam[nm[k]]["new_points"] = int(len(new))
+            per_cam[nm[k]]["extended_observations"] = int(len(op_k))
+            timing[f"points_{nm[k]}"] = time.perf_counter() - tb
     diag["cameras"] = per_cam
+    P = len(points_np)
+    Pb = _bucket(P)
+    points = jnp.asarray(np.concatenate([points_np, np.zeros((Pb - P, 3))]), jnp.float32)
 
     rig_cams = ba.RigCams(jnp.log(jnp.asarray(focal, jnp.float32)),
                           jaxlie.SE3(jnp.stack(cam_from_central)), central_from_world)
