@@ -66,6 +66,12 @@ class DepthResult(eqx.Module):
     """``[H, W]`` float32 aggregated ZNCC of the chosen hypothesis (-1 where unseen)."""
     parallax: Array
     """``[H, W]`` float32 best-source pixel motion per unit log depth at the chosen depth."""
+    margin: Array
+    """``[H, W]`` float32 coarse peak distinctness (best minus best far score; inf at a prior)."""
+    sharpness: Array
+    """``[H, W]`` float32 ``-(s₋ − 2 s₀ + s₊)`` of the guided score around its peak."""
+    worst_source: Array
+    """``[H, W]`` float32 lowest ZNCC among sources with enough parallax (1 when none)."""
 
 
 def to_gray(images: Array) -> Array:
@@ -195,26 +201,43 @@ def zncc_volume(ref: Array, warped: Array, inside: Array, radius: int, eps: floa
     return jnp.where(ok, jnp.clip(z, -1.0, 1.0), -1.0), ok, jnp.sqrt(vr)
 
 
-def _sweep(ref, srcs, a_s, b_s, depth_hyp, radius):
-    """Mean ZNCC over sources ``[D, H, W]``, number of sources ``[D, H, W]``."""
+def _sweep(ref, srcs, a_s, b_s, depth_hyp, radius, par_ref):
+    """Parallax-weighted mean ZNCC over sources ``[D, H, W]`` and valid-source count.
+
+    Each source's weight is its pixel motion per unit log depth at the hypothesis,
+    ``d |a_xy b_z − b_xy a_z| / h_z²``, divided by ``par_ref`` and clipped to [0.05, 1],
+    so a tiny-baseline source cannot outvote a wide one. Sources where the patch does
+    not project fully inside the image (or has no variance) are left out.
+    """
     total = jnp.zeros(depth_hyp.shape, jnp.float32)
+    worst = jnp.ones(depth_hyp.shape, jnp.float32)
+    wsum = jnp.zeros(depth_hyp.shape, jnp.float32)
     count = jnp.zeros(depth_hyp.shape, jnp.float32)
     ref_std = None
     for s in range(srcs.shape[0]):
-        uv, z = _project_hyp(a_s[s], b_s[s], depth_hyp)
+        a, b = a_s[s], b_s[s]
+        uv, z = _project_hyp(a, b, depth_hyp)
         val, inside = _bilinear(srcs[s], uv)
         inside = inside & (z > 1e-3)
         zn, ok, ref_std = zncc_volume(ref, val, inside, radius)
-        total = total + jnp.where(ok, zn, 0.0)
+        cross = a[..., :2] * b[2] - b[None, None, :2] * a[..., 2:3]  # [H, W, 2]
+        zs = jnp.where(z > 1e-3, z, 1e-3)
+        par = depth_hyp * jnp.linalg.norm(cross, axis=-1)[None] / (zs * zs)
+        wgt = jnp.where(ok, jnp.clip(par / par_ref, 0.05, 1.0), 0.0)
+        total = total + wgt * zn
+        worst = jnp.where(ok & (par >= par_ref), jnp.minimum(worst, zn), worst)
+        wsum = wsum + wgt
         count = count + ok.astype(jnp.float32)
-    mean = jnp.where(count > 0, total / jnp.maximum(count, 1.0), -1.0)
-    return mean, count, ref_std
+    mean = jnp.where(count > 0, total / jnp.maximum(wsum, 1e-6), -1.0)
+    return mean, count, ref_std, worst
 
 
-def _downsample2(x: Array) -> Array:
-    """2x2 box downsample of the last two axes (even sizes)."""
+def _downsample(x: Array, f: int) -> Array:
+    """``f x f`` box downsample of the last two axes (sizes divisible by ``f``)."""
+    if f == 1:
+        return x
     h, w = x.shape[-2:]
-    x = x.reshape(*x.shape[:-2], h // 2, 2, w // 2, 2)
+    x = x.reshape(*x.shape[:-2], h // f, f, w // f, f)
     return x.mean(axis=(-3, -1))
 
 
@@ -243,11 +266,18 @@ def plane_sweep_depth(
     num_depths: int = 64,
     num_fine: int = 9,
     radius: int = 3,
-    coarse_radius: int = 2,
-    min_score: float = 0.75,
-    min_margin: float = 0.05,
+    coarse_radius: int = 3,
+    coarse_factor: int = 2,
+    coarse_sources: int | None = None,
+    min_sharpness: float = 0.0,
+    min_source_score: float = -1.0,
+    fine_span: float = 3.0,
+    refine_passes: int = 1,
+    prior_span: float = 0.1,
+    min_score: float = 0.7,
+    min_margin: float = 0.02,
     min_std: float = 0.01,
-    min_parallax: float = 10.0,
+    min_parallax: float = 8.0,
 ) -> DepthResult:
     """Depth and confidence of one reference view by a guided multi-view plane sweep.
 
@@ -266,28 +296,42 @@ def plane_sweep_depth(
       src_valid: optional ``[S]`` bool; a False source is ignored (padding, so a fixed
         S compiles once).
       num_depths, num_fine: coarse planes and guided hypotheses per pixel (static).
-      radius, coarse_radius: ZNCC patch half-sizes at full and half resolution.
-      min_score, min_margin, min_std, min_parallax: confidence tests (module doc).
+      radius, coarse_radius: ZNCC patch half-sizes at full and coarse resolution.
+      coarse_factor: downsampling of the coarse sweep (static, divides H and W).
+      coarse_sources: use only the first this many sources in the coarse sweep (static;
+        e.g. the previous keyframes, whose baselines are widest); None: all.
+      fine_span: width of the guided window around the coarse winner, in coarse planes.
+      refine_passes: guided passes (static); each further pass narrows the window to
+        +-1 step of the previous one.
+      prior_span: half-width of the guided window around a prior, relative depth.
+      min_score, min_margin, min_std, min_parallax: confidence tests (module doc);
+        min_sharpness (curvature of the guided score at its peak) and
+        min_source_score (lowest ZNCC of any source with enough parallax) are optional
+        extra tests, off by default.
 
     Returns:
       A `DepthResult`; never NaN/inf; ``depth = 0`` and ``confidence = 0`` where invalid.
     """
     h, w = ref_image.shape[:2]
-    if h % 2 or w % 2:
-        raise ValueError(f"plane_sweep_depth: image size must be even, got {w}x{h}")
+    if h % coarse_factor or w % coarse_factor:
+        raise ValueError(
+            f"plane_sweep_depth: image size {w}x{h} not divisible by coarse_factor {coarse_factor}"
+        )
     ref_g = to_gray(ref_image.astype(jnp.float32))
     src_g = to_gray(src_images.astype(jnp.float32))
     if src_valid is not None:
         # an ignored source becomes a flat image: zero variance, never ok
         src_g = jnp.where(src_valid[:, None, None], src_g, 0.0)
     num_src = src_g.shape[0]
+    nc = num_src if coarse_sources is None else max(1, min(coarse_sources, num_src))
     min_depth = jnp.asarray(min_depth, jnp.float32)
     max_depth = jnp.asarray(max_depth, jnp.float32)
 
     # ---- coarse sweep at half resolution, shared planes
-    kc = ref_intrinsics * 0.5
-    kcs = src_intrinsics * 0.5
-    uv_c = _pixel_grid(w // 2, h // 2)
+    cf = coarse_factor
+    kc = ref_intrinsics / cf
+    kcs = src_intrinsics / cf
+    uv_c = _pixel_grid(w // cf, h // cf)
     a_c, b_c = [], []
     for s in range(num_src):
         a, b = _warp_terms(src_from_ref[s], kc, kcs[s], uv_c)
@@ -296,9 +340,10 @@ def plane_sweep_depth(
     inv_lo, inv_hi = 1.0 / max_depth, 1.0 / min_depth
     inv_planes = inv_lo + (inv_hi - inv_lo) * jnp.linspace(0.0, 1.0, num_depths)
     inv_step = (inv_hi - inv_lo) / (num_depths - 1)
-    hyp_c = jnp.broadcast_to((1.0 / inv_planes)[:, None, None], (num_depths, h // 2, w // 2))
-    score_c, _, _ = _sweep(
-        _downsample2(ref_g), _downsample2(src_g), a_c, b_c, hyp_c, coarse_radius
+    hyp_c = jnp.broadcast_to((1.0 / inv_planes)[:, None, None], (num_depths, h // cf, w // cf))
+    score_c, _, _, _ = _sweep(
+        _downsample(ref_g, cf), _downsample(src_g[:nc], cf), a_c[:nc], b_c[:nc], hyp_c,
+        coarse_radius, min_parallax / cf,
     )
     best_c = jnp.argmax(score_c, axis=0)
     best_score_c = jnp.max(score_c, axis=0)
@@ -309,7 +354,7 @@ def plane_sweep_depth(
     inv_c = inv_planes[best_c]
 
     def up(x):
-        return jnp.repeat(jnp.repeat(x, 2, axis=0), 2, axis=1)
+        return jnp.repeat(jnp.repeat(x, cf, axis=0), cf, axis=1)
 
     inv_centre = up(inv_c)
     margin = up(margin_c)
@@ -321,29 +366,44 @@ def plane_sweep_depth(
         margin = jnp.where(pv, jnp.inf, margin)
 
     # ---- guided sweep at full resolution, per-pixel hypotheses in inverse depth
-    fine_step = 3.0 * inv_step / (num_fine - 1)
-    offs = (jnp.arange(num_fine, dtype=jnp.float32) - (num_fine - 1) / 2) * fine_step
-    inv_hyp = jnp.maximum(inv_centre[None] + offs[:, None, None], 1e-4)
-    hyp = 1.0 / inv_hyp
+    fine_step = jnp.broadcast_to(fine_span * inv_step / (num_fine - 1), (h, w))
+    if prior_depth is not None:
+        # around a prior the window is +-prior_span relative depth
+        fine_step = jnp.where(pv, 2.0 * prior_span * inv_centre / (num_fine - 1), fine_step)
+    offs = jnp.arange(num_fine, dtype=jnp.float32) - (num_fine - 1) / 2
+    inv_hyp = jnp.maximum(inv_centre[None] + offs[:, None, None] * fine_step[None], 1e-4)
     uv = _pixel_grid(w, h)
     a_f, b_f = [], []
     for s in range(num_src):
         a, b = _warp_terms(src_from_ref[s], ref_intrinsics, src_intrinsics[s], uv)
         a_f.append(a)
         b_f.append(b)
-    score_f, count_f, ref_std = _sweep(ref_g, src_g, a_f, b_f, hyp, radius)
-    j = jnp.argmax(score_f, axis=0)
-    s0 = jnp.max(score_f, axis=0)
-    jm = jnp.clip(j - 1, 0, num_fine - 1)
-    jp = jnp.clip(j + 1, 0, num_fine - 1)
-    sm = jnp.take_along_axis(score_f, jm[None], axis=0)[0]
-    sp = jnp.take_along_axis(score_f, jp[None], axis=0)[0]
-    interior = (j > 0) & (j < num_fine - 1)
-    denom = sm - 2.0 * s0 + sp
-    delta = jnp.where(interior & (denom < -1e-6), 0.5 * (sm - sp) / jnp.minimum(denom, -1e-6), 0.0)
-    delta = jnp.clip(delta, -0.5, 0.5)
-    inv_best = jnp.take_along_axis(inv_hyp, j[None], axis=0)[0] + delta * fine_step
-    inv_best = jnp.maximum(inv_best, 1e-4)
+
+    def refine(inv_hyp, step):
+        score_f, count_f, ref_std, worst_f = _sweep(ref_g, src_g, a_f, b_f, 1.0 / inv_hyp,
+                                                    radius, min_parallax)
+        j = jnp.argmax(score_f, axis=0)
+        s0 = jnp.max(score_f, axis=0)
+        sm = jnp.take_along_axis(score_f, jnp.clip(j - 1, 0, num_fine - 1)[None], axis=0)[0]
+        sp = jnp.take_along_axis(score_f, jnp.clip(j + 1, 0, num_fine - 1)[None], axis=0)[0]
+        interior = (j > 0) & (j < num_fine - 1)
+        denom = sm - 2.0 * s0 + sp
+        delta = jnp.where(interior & (denom < -1e-6),
+                          0.5 * (sm - sp) / jnp.minimum(denom, -1e-6), 0.0)
+        delta = jnp.clip(delta, -0.5, 0.5)
+        inv_best = jnp.take_along_axis(inv_hyp, j[None], axis=0)[0] + delta * step
+        inv_best = jnp.maximum(inv_best, 1e-4)
+        count = jnp.take_along_axis(count_f, j[None], axis=0)[0]
+        worst = jnp.take_along_axis(worst_f, j[None], axis=0)[0]
+        return inv_best, s0, interior, denom, count, ref_std, worst
+
+    inv_best, s0, interior, denom, best_count, ref_std, worst = refine(inv_hyp, fine_step)
+    step = fine_step
+    for _ in range(refine_passes - 1):
+        # a narrower pass around the estimate: the peak of the first pass stays covered
+        step = step * 2.0 / (num_fine - 1)
+        inv_k = jnp.maximum(inv_best[None] + offs[:, None, None] * step[None], 1e-4)
+        inv_best, s0, _, denom, best_count, ref_std, worst = refine(inv_k, step)
     depth = 1.0 / inv_best
 
     # ---- parallax of the best source at the chosen depth (px per unit log depth)
@@ -358,16 +418,15 @@ def plane_sweep_depth(
         motion = jnp.linalg.norm(uv1[0] - uv0[0], axis=-1) / jnp.log(1.01)
         par = jnp.maximum(par, jnp.where(ok, motion, 0.0))
 
-    best_count = jnp.take_along_axis(count_f, j[None], axis=0)[0]
     valid = (
         (s0 >= min_score)
         & (margin >= min_margin)
         & interior
         & (ref_std >= min_std)
         & (par >= min_parallax)
+        & (-denom >= min_sharpness)
+        & (worst >= min_source_score)
         & (best_count > 0)
-        & (depth >= min_depth * 0.5)
-        & (depth <= max_depth * 2.0)
         & jnp.isfinite(depth)
     )
     conf = jnp.clip((s0 - min_score) / (1.0 - min_score + 1e-6), 0.0, 1.0)
@@ -379,4 +438,7 @@ def plane_sweep_depth(
         valid=valid,
         score=jnp.where(jnp.isfinite(s0), s0, -1.0).astype(jnp.float32),
         parallax=par.astype(jnp.float32),
+        margin=jnp.where(jnp.isfinite(margin), margin, 2.0).astype(jnp.float32),
+        sharpness=(-denom).astype(jnp.float32),
+        worst_source=worst.astype(jnp.float32),
     )
