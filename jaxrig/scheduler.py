@@ -1,0 +1,236 @@
+"""Frequency-based keyframe scheduler (paper Sec. 3.3, Eq. 9–11), optax style.
+
+``scheduler = frequency_scheduler(SchedulerConfig(...))`` gives an `(init, add, update,
+sample)` tuple of pure functions with `SchedulerState` beside it:
+
+* ``state = scheduler.init(capacity, num_levels)``
+* ``state = scheduler.add(state, slot, gt_x)`` when a keyframe enters the buffer
+  (``gt_x = gt_spectral_pyramid(images, factors)``, its ground-truth spectra);
+* ``state = scheduler.update(state, slot, level, render_x)`` after every optimisation
+  step of that keyframe (``render_x = spectral_mass(renders)``, the step returns it);
+* ``slot = scheduler.sample(state, key)`` before every optimisation step.
+
+Spectral mass (Eq. 10–11). For an image ``I [h, w, 3]`` in [0, 1],
+``X(I) = (1 / (h w)) Σ_{i,j} ‖DFT(I)(i, j)‖₂`` where ``DFT = jnp.fft.fft2`` per colour
+channel (unnormalised, NumPy's convention) and ``‖·‖₂`` is the Euclidean norm of the
+three complex channel values at frequency ``(i, j)``. The ``1 / (h w)`` is ours: the
+paper sums without it, but our ratios compare images of different resolutions (a
+full-resolution ground truth with a render at a coarse LOD level), and with the mean
+the DC term (the image mean) weighs the same at every resolution. A keyframe's K
+cameras are pooled by summing their X (so ``r`` is per keyframe, as the paper samples
+keyframes).
+
+Which images enter the two ratios (the paper's notation leaves this open):
+
+* ``r = X(I) / X(Ĩ)`` (Eq. 9, the *sampling weight*): ``I`` is the keyframe's
+  ground truth at **full resolution** and ``Ĩ`` the render of the latest step at the
+  keyframe's **current LOD level** (the image the loss just saw; no extra render).
+  A keyframe that is still at a coarse level, or whose render is still blurry, lacks
+  spectral mass and gets a large ``r``; a converged full-resolution keyframe tends to
+  ``r ≈ 1``. So ``r`` measures "how much detail of this view the model is still
+  missing", which is what should attract iterations.
+* ``r′ = X(Iⁿ) / X(Ĩ)`` (the *LOD test*, the ratio right after Eq. 11, which the paper
+  gives Eq. 9's label again): ``Iⁿ`` is the ground truth downsampled by the current
+  level's factor ``n`` (the training target of that step), ``Ĩ`` the same render as
+  above. Both are at the same resolution, so ``r′`` tells
+  whether the render has caught up with the current level; when ``r′ < τ_f`` (2.0)
+  the keyframe moves one level finer (its next step trains at the next factor). Using
+  the full-resolution ``I`` here instead would make the test depend on the level
+  itself and never pass at coarse levels.
+
+Both are computed right after the step (the render comes from the step's forward
+pass, before the Adam update). A newly added keyframe has no render yet: its ``r``
+starts at ``initial_r`` (default: the largest ``r`` in the buffer, at least
+``2 τ_f``), so new keyframes are drawn soon.
+
+``scheduling=False`` is the ablation: uniform sampling over valid keyframes and a fixed
+LOD schedule (one level finer after every ``steps_per_level`` steps of that keyframe).
+
+Nothing is jitted here; ``update`` and ``sample`` are cheap enough to jit on their own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+__all__ = [
+    "FrequencyScheduler",
+    "SchedulerConfig",
+    "SchedulerState",
+    "downsample",
+    "frequency_scheduler",
+    "sampling_probabilities",
+    "gt_spectral_pyramid",
+    "spectral_mass",
+]
+
+
+def downsample(images: Array, factor: int) -> Array:
+    """Box (area-average) downsampling ``[..., H, W, C] -> [..., H // n, W // n, C]``.
+
+    The bottom/right remainder rows/columns are cropped, so with pixel centres at
+    +0.5 the intrinsics of the result are exactly ``scale_intrinsics(K, 1 / n)``.
+    """
+    n = int(factor)
+    if n == 1:
+        return images
+    h, w, c = images.shape[-3:]
+    hn, wn = h // n, w // n
+    x = images[..., : hn * n, : wn * n, :]
+    x = x.reshape(*images.shape[:-3], hn, n, wn, n, c)
+    return jnp.mean(x, axis=(-4, -2))
+
+
+def spectral_mass(images: Array) -> Array:
+    """``X`` of Eq. 10 per image: ``[..., h, w, 3] -> [...]`` (see the module docstring).
+
+    ``X(I) = mean_{i,j} ‖fft2(I)(i, j)‖₂`` with the norm over the colour channels.
+    """
+    x = jnp.asarray(images, jnp.float32)
+    h, w = x.shape[-3], x.shape[-2]
+    f = jnp.fft.fft2(jnp.moveaxis(x, -1, -3))  # [..., 3, h, w] complex
+    mag = jnp.sqrt(jnp.sum(jnp.real(f) ** 2 + jnp.imag(f) ** 2, axis=-3))
+    return jnp.sum(mag, axis=(-2, -1)) / (h * w)
+
+
+def gt_spectral_pyramid(images: Array, factors: tuple[int, ...]) -> Array:
+    """Ground-truth ``X`` of one keyframe at every LOD level, summed over cameras.
+
+    Args:
+      images: ``[K, H, W, 3]`` float in [0, 1], full resolution.
+      factors: downsampling factor per level, coarsest first (e.g. ``(4, 2, 1)``).
+
+    Returns:
+      ``[L + 1]``: ``X(Iⁿ)`` for each level, then ``X(I)`` at full resolution last.
+    """
+    xs = [jnp.sum(spectral_mass(downsample(images, n))) for n in factors]
+    xs.append(jnp.sum(spectral_mass(images)))
+    return jnp.stack(xs)
+
+
+@dataclasses.dataclass(frozen=True)
+class SchedulerConfig:
+    """Static scheduler settings."""
+
+    num_levels: int = 3
+    """Number of LOD levels (level 0 coarsest, ``num_levels - 1`` full resolution)."""
+    tau_f: float = 2.0
+    """LOD test: one level finer when ``r′ < tau_f``."""
+    scheduling: bool = True
+    """False: uniform sampling and the fixed LOD schedule (the ablation)."""
+    steps_per_level: int = 3
+    """Fixed schedule only: steps of a keyframe at a level before it moves finer."""
+    initial_r: float | None = None
+    """``r`` of a new keyframe; None = max(largest r in the buffer, 2 tau_f)."""
+
+
+class SchedulerState(eqx.Module):
+    """Per-keyframe-slot scheduler state (capacity C, padded with ``valid``).
+
+    Fields: ``gt_x [C, L + 1]`` ground-truth spectra per level (+ full res last),
+    ``r [C]`` sampling weights (Eq. 9), ``r_prime [C]`` last LOD-test ratio ``r′``,
+    ``level [C] int32`` current LOD level, ``steps [C] int32`` optimisation steps taken
+    by the keyframe (all levels), ``valid [C] bool`` slot in use.
+    """
+
+    gt_x: Array
+    r: Array
+    r_prime: Array
+    level: Array
+    steps: Array
+    valid: Array
+
+
+class FrequencyScheduler(NamedTuple):
+    """The scheduler's pure functions (see the module docstring)."""
+
+    init: object
+    add: object
+    update: object
+    sample: object
+    config: SchedulerConfig
+
+
+def frequency_scheduler(config: SchedulerConfig = SchedulerConfig()) -> FrequencyScheduler:
+    """Build the `(init, add, update, sample)` functions for ``config``."""
+    num_levels = int(config.num_levels)
+
+    def init(capacity: int) -> SchedulerState:
+        """Empty state for ``capacity`` keyframe slots."""
+        return SchedulerState(
+            gt_x=jnp.ones((capacity, num_levels + 1), jnp.float32),
+            r=jnp.zeros((capacity,), jnp.float32),
+            r_prime=jnp.zeros((capacity,), jnp.float32),
+            level=jnp.zeros((capacity,), jnp.int32),
+            steps=jnp.zeros((capacity,), jnp.int32),
+            valid=jnp.zeros((capacity,), bool),
+        )
+
+    def add(state: SchedulerState, slot, gt_x: Array) -> SchedulerState:
+        """Register keyframe ``slot`` with its ground-truth spectra ``gt_x [L + 1]``.
+
+        It starts at level 0 (coarsest) with ``r = initial_r``.
+        """
+        if config.initial_r is None:
+            rmax = jnp.max(jnp.where(state.valid, state.r, 0.0))
+            r0 = jnp.maximum(rmax, 2.0 * config.tau_f)
+        else:
+            r0 = jnp.asarray(config.initial_r, jnp.float32)
+        return SchedulerState(
+            gt_x=state.gt_x.at[slot].set(jnp.asarray(gt_x, jnp.float32)),
+            r=state.r.at[slot].set(r0),
+            r_prime=state.r_prime.at[slot].set(jnp.inf),
+            level=state.level.at[slot].set(0),
+            steps=state.steps.at[slot].set(0),
+            valid=state.valid.at[slot].set(True),
+        )
+
+    def update(state: SchedulerState, slot, level, render_x: Array) -> SchedulerState:
+        """After a step of keyframe ``slot`` at LOD ``level`` whose renders had ``render_x``.
+
+        Args:
+          render_x: ``[K]`` (or ``[]``) spectral mass of the step's renders
+            (`spectral_mass` of ``[K, h, w, 3]``), summed over cameras here.
+        """
+        xr = jnp.maximum(jnp.sum(jnp.asarray(render_x, jnp.float32)), 1e-12)
+        level = jnp.asarray(level, jnp.int32)
+        r = state.gt_x[slot, num_levels] / xr
+        r_prime = state.gt_x[slot, level] / xr
+        steps = state.steps[slot] + 1
+        if config.scheduling:
+            finer = r_prime < config.tau_f
+        else:
+            finer = steps >= (level + 1) * config.steps_per_level
+        new_level = jnp.minimum(level + finer.astype(jnp.int32), num_levels - 1)
+        return SchedulerState(
+            gt_x=state.gt_x,
+            r=state.r.at[slot].set(r),
+            r_prime=state.r_prime.at[slot].set(r_prime),
+            level=state.level.at[slot].set(new_level),
+            steps=state.steps.at[slot].set(steps),
+            valid=state.valid,
+        )
+
+    def sample(state: SchedulerState, key: Array) -> Array:
+        """Draw one keyframe slot ``[] int32``: ∝ ``r`` (scheduling) or uniform, valid only."""
+        if config.scheduling:
+            w = jnp.where(state.valid, jnp.maximum(state.r, 0.0), 0.0)
+        else:
+            w = state.valid.astype(jnp.float32)
+        logits = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
+        return jax.random.categorical(key, logits).astype(jnp.int32)
+
+    return FrequencyScheduler(init, add, update, sample, config)
+
+
+def sampling_probabilities(state: SchedulerState, scheduling: bool = True) -> Array:
+    """``[C]`` probabilities `sample` draws from (for tests and diagnostics)."""
+    w = jnp.where(state.valid, jnp.maximum(state.r, 0.0), 0.0) if scheduling else (
+        state.valid.astype(jnp.float32))
+    return w / jnp.maximum(jnp.sum(w), 1e-30)
