@@ -21,10 +21,10 @@ norm exceeds ``median + mad_k * MAD`` (floored at ``min_reject_px``), re-evaluat
 start of each of ``rounds`` LM rounds. Observations with non-positive depth are dropped.
 
 Gauge: callers pass a ``free`` mask over the camera-side tangent vector; fixed entries get
-zero update (first pose identity / fixed, central ``cam_from_central`` identity). The
-remaining scale gauge is held by LM damping during the solve and fixed afterwards by
-`normalize_scale` (mean step between consecutive central camera centres = ``0.1``, as the
-on-the-fly NVS peer does).
+zero update (first pose identity / fixed, central ``cam_from_central`` identity, and the
+dominant translation increment of the last pose, which removes the scale direction to
+first order). The scale is then set by `normalize_scale` (mean step between consecutive
+central camera centres = ``0.1``, as the on-the-fly NVS peer does).
 
 Conventions: OpenCV axes, ``a_from_b`` transforms, pixel centres at +0.5 (see
 `jaxrig.camera`), principal point ``(cx, cy)`` fixed, square pixels, no distortion.
@@ -551,7 +551,7 @@ def schur_lm(
             done = accept & ((cost - cost_new) <= cfg.rtol * cost)
             cams = jax.tree.map(lambda a, b: jnp.where(accept, a, b), cams_new, cams)
             points = jnp.where(accept, points_new, points)
-            lam = jnp.where(accept, jnp.maximum(lam / 3.0, 1e-9), lam * 4.0)
+            lam = jnp.where(accept, jnp.maximum(lam / 3.0, 1e-7), lam * 4.0)
             cost = jnp.where(accept, cost_new, cost)
             return cams, points, lam, cost, it + 1, done
 
@@ -598,13 +598,17 @@ def central_ba(
       principal: ``[2]`` principal point.
       fix_focal: keep the focal fixed.
 
-    Gauge: pose 0 fixed; scale left to damping (apply `normalize_scale` afterwards).
+    Gauge: pose 0 fixed, and the dominant component of the last pose's translation
+    increment (removes the scale direction to first order); apply `normalize_scale` after.
 
     Returns:
       ``(CentralCams, points [P, 3], LMInfo)``.
     """
     T = cams.num_frames
     free = jnp.ones((1 + 6 * T,), bool).at[1:7].set(False)
+    # Scale gauge: fix the dominant translation component of the last pose (first order).
+    i_s = jnp.argmax(jnp.abs(cams.cam_from_world.wxyz_xyz[T - 1, 4:]))
+    free = free.at[1 + 6 * (T - 1) + i_s].set(T < 2)
     if fix_focal:
         free = free.at[0].set(False)
     obs = {"frame": frame_idx, "uv": uv, "principal": principal,
@@ -629,7 +633,8 @@ def rig_ba(
 
     Observation ``o`` sees point ``pt_idx[o]`` in camera ``cam_idx[o]`` at timestep
     ``frame_idx[o]`` through ``cam_from_central[k] @ central_from_world[t]``.
-    Gauge: ``cam_from_central[central]`` and ``central_from_world[0]`` fixed.
+    Gauge: ``cam_from_central[central]`` and ``central_from_world[0]`` fixed, and the dominant
+    translation increment of ``central_from_world[T-1]`` (scale).
 
     Returns:
       ``(RigCams, points [P, 3], LMInfo)``.
@@ -639,6 +644,9 @@ def rig_ba(
     free = jnp.ones((7 * K + 6 * T,), bool)
     free = free.at[K + 6 * central : K + 6 * central + 6].set(False)
     free = free.at[7 * K : 7 * K + 6].set(False)
+    # Scale gauge: fix the dominant translation component of the last central pose.
+    i_s = jnp.argmax(jnp.abs(cams.central_from_world.wxyz_xyz[T - 1, 4:]))
+    free = free.at[7 * K + 6 * (T - 1) + i_s].set(T < 2)
     obs = {"cam": cam_idx, "frame": frame_idx, "uv": uv, "principal": principal,
            "cols": rig_cols(cam_idx, frame_idx, K)}
     return schur_lm(rig_residuals, cams, points, pt_idx, obs, mask, free, config,

@@ -102,9 +102,9 @@ class BootstrapConfig:
       min_parallax_px: median homography transfer error of the best pair below this →
         `Status.NEED_MORE_FRAMES`.
       focal_candidates: initial focal guesses, as fractions of the image width.
-      ba: LM settings of the central and rig BA.
-      screen_iters: LM iterations (one round) run for every focal candidate before the best
-        one gets the full central BA.
+      ba: LM settings of the central BA.
+      rig_ba: LM settings of the joint rig BA (the focal valley of a nearly straight
+        trajectory is long and flat: it gets more iterations).
       pnp_hypotheses, pnp_threshold_px, min_pnp_inliers: batched PnP RANSAC settings.
       cross_time_window: camera k's frame t is matched to its parent's frames
         ``|t - t'| <= window``.
@@ -119,10 +119,10 @@ class BootstrapConfig:
     min_features: int = 50
     max_tracks: int = 2000
     min_init_matches: int = 40
-    min_parallax_px: float = 1.0
+    min_parallax_px: float = 0.5
     focal_candidates: tuple[float, ...] = (0.6, 0.9, 1.4)
+    rig_ba: ba.LMConfig = ba.LMConfig(max_iters=100, rounds=2, rtol=1e-9)
     ba: ba.LMConfig = ba.LMConfig(max_iters=40, rounds=2, rtol=1e-6)
-    screen_iters: int = 10
     pnp_hypotheses: int = 512
     pnp_threshold_px: float = 3.0
     min_pnp_inliers: int = 20
@@ -415,7 +415,7 @@ def _central_ba_candidates(cams, points, pt_idx, frame_idx, uv, mask, principal,
         r, z = ba.central_residuals(c2, jnp.zeros((pt_idx.shape[0], 7)), p2[pt_idx],
                                     {"frame": frame_idx, "uv": uv, "principal": principal})
         e2 = jnp.sum(r**2, -1)
-        tcost = jnp.sum(jnp.where(mask, jnp.where(z > 0, jnp.minimum(e2, 16.0), 16.0), 0.0))
+        tcost = jnp.sum(jnp.where(mask, jnp.where(z > 0, jnp.minimum(e2, 4.0), 4.0), 0.0))
         return c2, p2, info, tcost
 
     return jax.vmap(one)(cams, points)
@@ -645,19 +645,18 @@ def bootstrap_from_features(
     tb = time.perf_counter()
     args = (jnp.asarray(pt_idx), jnp.asarray(fr_idx), jnp.asarray(uv), jnp.asarray(base_mask),
             principal)
-    if len(inits) > 1:
-        screen = dataclasses.replace(config.ba, rounds=1, max_iters=config.screen_iters)
-        cams_s, pts_s, _, tcost = _central_ba_candidates(cams_b, pts_b, *args, config=screen)
-        tcost = np.asarray(tcost)
-    else:
-        cams_s, pts_s, tcost = cams_b, pts_b, np.zeros(1)
+    # Full BA for every focal candidate at once (vmapped); the lowest truncated cost wins.
+    cams_s, pts_s, info_s, tcost = _central_ba_candidates(cams_b, pts_b, *args,
+                                                          config=config.ba)
+    tcost = np.asarray(tcost)
     best = int(np.argmin(tcost))
-    cams_c, points, info_c = _central_ba(jax.tree.map(lambda a: a[best], cams_s), pts_s[best],
-                                         *args, config=config.ba)
+    cams_c = jax.tree.map(lambda a: a[best], cams_s)
+    points = pts_s[best]
+    info_c = jax.tree.map(lambda a: a[best], info_s)
     timing["central_ba"] = time.perf_counter() - tb
     diag["central_ba_shapes"] = {"points": Pb, "observations": Ob, "candidates": len(inits)}
     diag["focal_candidates_px"] = [float(x[0]) for x in inits]
-    diag["focal_candidates_screened_px"] = np.exp(np.asarray(cams_s.log_focal)).tolist()
+    diag["focal_candidates_result_px"] = np.exp(np.asarray(cams_s.log_focal)).tolist()
     diag["focal_candidates_cost"] = tcost.tolist()
     inl_central = np.asarray(info_c.inlier)
     diag["central_rmse_px"] = float(info_c.rmse_px)
@@ -849,7 +848,7 @@ def bootstrap_from_features(
         rig_cams, points, info = _rig_ba(rig_cams, points, jnp.asarray(pad(op)),
                                          jnp.asarray(pad(oc)), jnp.asarray(pad(ot)),
                                          jnp.asarray(pad(ou)), jnp.asarray(mask), principal_all,
-                                         central=m, config=config.ba)
+                                         central=m, config=config.rig_ba)
         inl_all = np.asarray(info.inlier)[:n]
         timing["rig_ba"] = time.perf_counter() - tb
     else:
