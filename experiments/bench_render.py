@@ -25,8 +25,9 @@ _S320 = flags.DEFINE_string("street320", "/tmp/jaxrig_bench/street320", "320x240
 _S960 = flags.DEFINE_string("street960", "/tmp/jaxrig_bench/street960", "960x540 street scene")
 _CASES = flags.DEFINE_string("cases", "320x240_20k,320x240_100k,960x540_200k,320x240_street", "")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "timed runs per figure (min reported)")
-_CHUNK = flags.DEFINE_integer("chunk", 64, "render(chunk=)")
-_BATCH = flags.DEFINE_integer("batch", 16, "render(batch=)")
+_TILE = flags.DEFINE_integer("tile", 8, "render(tile_size=)")
+_CHUNK = flags.DEFINE_integer("chunk", 32, "render(chunk=)")
+_BATCH = flags.DEFINE_integer("batch", 32, "render(batch=)")
 
 # case: (scene flag, frames used for insertion (None: the rendered view only), N)
 _SPECS = {
@@ -120,9 +121,9 @@ def main(_):
         h, w = img.shape[:2]
         pose = jaxlie.SE3.from_matrix(jnp.asarray(np.linalg.inv(wfc), jnp.float32))
         intr, target = jnp.asarray(intr, jnp.float32), jnp.asarray(img, jnp.float32)
-        per_tile = count_intersections(g, pose, intr, w, h, per_tile=True)
+        per_tile = count_intersections(g, pose, intr, w, h, tile_size=_TILE.value, per_tile=True)
         need = int(jnp.sum(per_tile))
-        sizes = dict(chunk=_CHUNK.value, batch=_BATCH.value,
+        sizes = dict(tile_size=_TILE.value, chunk=_CHUNK.value, batch=_BATCH.value,
                      max_intersections=-(-int(need * 1.05 + 1) // 4096) * 4096)
         fwd = jax.jit(lambda g, p, k, s=sizes, w=w, h=h: render(g, p, k, w, h, **s))
 

@@ -30,6 +30,7 @@ __all__ = [
     "eval_sh",
     "num_sh_coeffs",
     "quat_to_rotmat",
+    "sh_basis",
     "sh_degree_of",
 ]
 
@@ -149,6 +150,36 @@ def covariances(log_scales: Array, quats: Array) -> Array:
     return m @ jnp.swapaxes(m, -1, -2)
 
 
+def sh_basis(degree: int, dirs: Array) -> Array:
+    """Real SH basis ``[..., (degree+1)^2]`` at unit directions ``dirs [..., 3]``."""
+    ones = jnp.ones(dirs.shape[:-1], dirs.dtype)
+    out = [_C0 * ones]
+    if degree >= 1:
+        x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+        out += [-_C1 * y, _C1 * z, -_C1 * x]
+    if degree >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        xy, yz, xz = x * y, y * z, x * z
+        out += [
+            _C2[0] * xy,
+            _C2[1] * yz,
+            _C2[2] * (2 * zz - xx - yy),
+            _C2[3] * xz,
+            _C2[4] * (xx - yy),
+        ]
+    if degree >= 3:
+        out += [
+            _C3[0] * y * (3 * xx - yy),
+            _C3[1] * xy * z,
+            _C3[2] * y * (4 * zz - xx - yy),
+            _C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+            _C3[4] * x * (4 * zz - xx - yy),
+            _C3[5] * z * (xx - yy),
+            _C3[6] * x * (xx - 3 * yy),
+        ]
+    return jnp.stack(out, axis=-1)
+
+
 def eval_sh(sh: Array, dirs: Array) -> Array:
     """Evaluate real SH colour ``[..., 3]`` (without the +0.5 offset or clamp).
 
@@ -156,33 +187,5 @@ def eval_sh(sh: Array, dirs: Array) -> Array:
       sh: ``[..., (d+1)^2, 3]`` coefficients, d in 0..3 read from the shape.
       dirs: ``[..., 3]`` unit view directions (camera centre → Gaussian, world frame).
     """
-    degree = sh_degree_of(sh.shape[-2])
-    out = _C0 * sh[..., 0, :]
-    if degree == 0:
-        return out
-    x, y, z = (dirs[..., i : i + 1] for i in range(3))
-    out = out - _C1 * y * sh[..., 1, :] + _C1 * z * sh[..., 2, :] - _C1 * x * sh[..., 3, :]
-    if degree == 1:
-        return out
-    xx, yy, zz = x * x, y * y, z * z
-    xy, yz, xz = x * y, y * z, x * z
-    out = (
-        out
-        + _C2[0] * xy * sh[..., 4, :]
-        + _C2[1] * yz * sh[..., 5, :]
-        + _C2[2] * (2 * zz - xx - yy) * sh[..., 6, :]
-        + _C2[3] * xz * sh[..., 7, :]
-        + _C2[4] * (xx - yy) * sh[..., 8, :]
-    )
-    if degree == 2:
-        return out
-    return (
-        out
-        + _C3[0] * y * (3 * xx - yy) * sh[..., 9, :]
-        + _C3[1] * xy * z * sh[..., 10, :]
-        + _C3[2] * y * (4 * zz - xx - yy) * sh[..., 11, :]
-        + _C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * sh[..., 12, :]
-        + _C3[4] * x * (4 * zz - xx - yy) * sh[..., 13, :]
-        + _C3[5] * z * (xx - yy) * sh[..., 14, :]
-        + _C3[6] * x * (xx - 3 * yy) * sh[..., 15, :]
-    )
+    basis = sh_basis(sh_degree_of(sh.shape[-2]), dirs).astype(sh.dtype)
+    return jnp.sum(basis[..., :, None] * sh, axis=-2)

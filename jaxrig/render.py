@@ -148,26 +148,29 @@ def project_gaussians(
     tan_y = 0.5 * height / fy
     tx = zs * jnp.clip(xs / zs, -(cx / fx + 0.3 * tan_x), (width - cx) / fx + 0.3 * tan_x)
     ty = zs * jnp.clip(ys / zs, -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y)
-    zero = jnp.zeros_like(zs)
-    jac = jnp.stack(
-        [
-            jnp.stack([fx / zs, zero, -fx * tx / (zs * zs)], -1),
-            jnp.stack([zero, fy / zs, -fy * ty / (zs * zs)], -1),
-        ],
-        -2,
-    )  # [N, 2, 3]
-    rs = rot[None] @ quat_to_rotmat(quats) * jnp.exp(log_scales)[:, None, :]  # R_cw R_q S
-    m = jac @ rs  # [N, 2, 3]
-    cov = m @ jnp.swapaxes(m, -1, -2)  # [N, 2, 2], before the low-pass
-    a = cov[:, 0, 0] + EPS2D
-    b = cov[:, 0, 1]
-    c = cov[:, 1, 1] + EPS2D
+    # Σ₂ = M Mᵀ with M = J R_cw R_q S, written out per entry ([N] arrays) so that XLA
+    # fuses it (batched 3x3 matmuls and their transposes are slow on CPU).
+    rq = quat_to_rotmat(quats)
+    scale = jnp.exp(log_scales)
+    rs = [
+        [sum(rot[i, k] * rq[:, k, j] for k in range(3)) * scale[:, j] for j in range(3)]
+        for i in range(3)
+    ]  # rs[i][j] = (R_cw R_q S)_ij
+    j00, j02 = fx / zs, -fx * tx / (zs * zs)
+    j11, j12 = fy / zs, -fy * ty / (zs * zs)
+    m0 = [j00 * rs[0][j] + j02 * rs[2][j] for j in range(3)]
+    m1 = [j11 * rs[1][j] + j12 * rs[2][j] for j in range(3)]
+    cov00 = m0[0] * m0[0] + m0[1] * m0[1] + m0[2] * m0[2]
+    cov11 = m1[0] * m1[0] + m1[1] * m1[1] + m1[2] * m1[2]
+    b = m0[0] * m1[0] + m0[1] * m1[1] + m0[2] * m1[2]
+    a = cov00 + EPS2D
+    c = cov11 + EPS2D
     det = a * c - b * b
     ok_det = det > 0
     det_s = jnp.where(ok_det, det, 1.0)
     opac = jax.nn.sigmoid(logits)
     if antialiased:
-        det0 = cov[:, 0, 0] * cov[:, 1, 1] - b * b
+        det0 = cov00 * cov11 - b * b
         ratio_ok = ok_det & (det0 > 0)
         ratio = jnp.where(ratio_ok, det0 / det_s, 1.0)
         opac = opac * jnp.where(ratio_ok, jnp.sqrt(ratio), 0.0)
@@ -216,7 +219,7 @@ def count_intersections(
     height: int,
     *,
     antialiased: bool = False,
-    tile_size: int = 16,
+    tile_size: int = 8,
     per_tile: bool = False,
 ) -> Array:
     """(tile, Gaussian) pairs an exact `render` of this view needs (cheap: no sort).
@@ -245,9 +248,9 @@ def render(
     *,
     antialiased: bool = False,
     pose_delta: Array | None = None,
-    tile_size: int = 16,
-    chunk: int = 64,
-    batch: int = 16,
+    tile_size: int = 8,
+    chunk: int = 32,
+    batch: int = 32,
     max_intersections: int | None = None,
 ) -> RenderResult:
     """Render one camera exactly (gsplat semantics, see the module docstring).
@@ -261,10 +264,13 @@ def render(
       antialiased: Mip-Splatting opacity compensation.
       pose_delta: optional ``[6]`` SE(3) tangent; the camera is
         ``SE3.exp(pose_delta) @ cam_from_world``. Differentiate w.r.t. it at zero.
-      tile_size, chunk, batch: static work-decomposition sizes (results do not depend
-        on them beyond float rounding).
+      tile_size, chunk, batch: static work decomposition (results do not depend on
+        them beyond float rounding): square tiles of ``tile_size`` pixels; each tile's
+        front-to-back list cut into units of ``chunk`` slots; ``batch`` units
+        composited together.
       max_intersections: static capacity of the (tile, Gaussian) list; default
-        ``max(8 N, 4 × tiles)`` capped at ``N × tiles``. Overflow is reported.
+        ``max(16 N, 65536)`` capped at ``N × tiles`` (the exact worst case). Overflow
+        is reported; size it with `count_intersections` (e.g. a power-of-two bucket).
 
     Returns:
       A `RenderResult`. Bad input (non-positive size or focal, non-finite pose)
@@ -278,7 +284,7 @@ def render(
     n = gaussians.capacity
     nt = (-(-width // tile_size)) * (-(-height // tile_size))
     if max_intersections is None:
-        max_intersections = min(max(8 * n, 4 * nt), max(n * nt, 1))
+        max_intersections = min(max(16 * n, 2**16), max(n * nt, 1))
     cfg = tiles.RasterConfig(
         width=width,
         height=height,

@@ -145,6 +145,14 @@ def test_forward_antialiased_and_odd_size():
     _assert_matches_reference(out, ref)
 
 
+def test_default_sizes_match_reference():
+    """The default work decomposition (8-pixel tiles, 32-slot units, 32-unit batches)."""
+    g = CASES["saturating_stack"]
+    out = jax.jit(lambda g: render(g, POSE, INTR, W, H, BG))(g)
+    assert int(out.overflow) == 0 and int(out.truncated_pixels) == 0
+    _assert_matches_reference(out, reference_render(g, POSE, INTR, W, H, BG))
+
+
 def test_crowded_tile_many_units_and_two_key_sort():
     """One tile crowded with 60 Gaussians (8 units of 8) and the two-key sort path."""
     n = 64
