@@ -17,8 +17,9 @@ Algorithm (all vectorised over pixels x depth hypotheses, no Python loop over pi
    where ``prior_valid``. Each pixel is warped at its own hypothesis, so a patch
    follows the prior surface rather than a fronto-parallel plane.
 3. **Cost**: zero-mean normalised cross-correlation (ZNCC) of grey ``(2r+1)^2``
-   patches, averaged over the sources in which the whole patch projects inside the
-   image in front of the camera. Sub-hypothesis precision by a parabola through the
+   patches, averaged over the sources in which the patch projects inside the image in
+   front of the camera, each weighted by its parallax (so a tiny rig baseline cannot
+   outvote a wide temporal one). Sub-hypothesis precision by a parabola through the
    best score and its two neighbours (in inverse depth).
 4. **Confidence** requires all of: aggregated ZNCC >= ``min_score``; a distinct coarse
    peak (best minus the best score more than two planes away >= ``min_margin``); a
@@ -27,7 +28,8 @@ Algorithm (all vectorised over pixels x depth hypotheses, no Python loop over pi
    source's pixel moves by >= ``min_parallax`` pixels per unit of log depth, so
    that a fraction of a pixel of matching error is a small relative depth error.
    Pixels near the epipole of a forward-moving camera or seen only across a tiny
-   rig baseline fail the last test.
+   rig baseline fail the last test. ``confidence`` grows with the score and the
+   parallax; the caller turns it into opacity.
 
 Frames and conventions are `jaxrig.camera`'s: OpenCV axes, pixel centres at +0.5,
 intrinsics ``(fx, fy, cx, cy)``, transforms ``a_from_b`` as ``[4, 4]`` matrices here
@@ -178,11 +180,15 @@ def _project_hyp(a: Array, b: Array, depth: Array) -> tuple[Array, Array]:
     return uv, z
 
 
-def zncc_volume(ref: Array, warped: Array, inside: Array, radius: int, eps: float = 1e-6):
+def zncc_volume(
+    ref: Array, warped: Array, inside: Array, radius: int, eps: float = 1e-6,
+    patch_inside: bool = False,
+):
     """ZNCC of ``(2r+1)^2`` patches of ``ref [H, W]`` against each ``warped [D, H, W]``.
 
     Returns ``(zncc [D, H, W], ok [D, H, W], ref_std [H, W])``; ``ok`` is True where every
-    tap of the warped patch was ``inside`` and both patches have non-zero variance.
+    tap of the warped patch was ``inside`` and both patches have non-zero variance. With
+    ``patch_inside=True`` the caller's ``inside`` already says that per patch (no box sum).
     """
     n = float((2 * radius + 1) ** 2)
     mr = _box_sum(ref, radius) / n
@@ -190,7 +196,10 @@ def zncc_volume(ref: Array, warped: Array, inside: Array, radius: int, eps: floa
     mw = _box_sum(warped, radius) / n
     vw = jnp.maximum(_box_sum(warped * warped, radius) / n - mw * mw, 0.0)
     cov = _box_sum(warped * ref[None], radius) / n - mw * mr[None]
-    full = _box_sum(inside.astype(jnp.float32), radius) > n - 0.5
+    if patch_inside:
+        full = inside
+    else:
+        full = _box_sum(inside.astype(jnp.float32), radius) > n - 0.5
     # border pixels whose patch leaves the reference image are not ok either
     hh, ww = ref.shape
     iy = jnp.arange(hh)[:, None]
@@ -217,9 +226,14 @@ def _sweep(ref, srcs, a_s, b_s, depth_hyp, radius, par_ref):
     for s in range(srcs.shape[0]):
         a, b = a_s[s], b_s[s]
         uv, z = _project_hyp(a, b, depth_hyp)
-        val, inside = _bilinear(srcs[s], uv)
-        inside = inside & (z > 1e-3)
-        zn, ok, ref_std = zncc_volume(ref, val, inside, radius)
+        val, _ = _bilinear(srcs[s], uv)
+        # the patch is inside when its centre is, with a margin of radius + 1 pixels
+        # (neighbouring pixels land about one pixel apart): saves a box sum
+        hs, ws = srcs.shape[1:]
+        m = radius + 1.0
+        inside = (z > 1e-3) & (uv[..., 0] >= m) & (uv[..., 1] >= m)
+        inside = inside & (uv[..., 0] <= ws - m) & (uv[..., 1] <= hs - m)
+        zn, ok, ref_std = zncc_volume(ref, val, inside, radius, patch_inside=True)
         cross = a[..., :2] * b[2] - b[None, None, :2] * a[..., 2:3]  # [H, W, 2]
         zs = jnp.where(z > 1e-3, z, 1e-3)
         par = depth_hyp * jnp.linalg.norm(cross, axis=-1)[None] / (zs * zs)
@@ -268,16 +282,18 @@ def plane_sweep_depth(
     radius: int = 3,
     coarse_radius: int = 3,
     coarse_factor: int = 2,
+    coarse_chunk_size: int = 8,
     coarse_sources: int | None = None,
     min_sharpness: float = 0.0,
     min_source_score: float = -1.0,
     fine_span: float = 3.0,
     refine_passes: int = 1,
-    prior_span: float = 0.1,
-    min_score: float = 0.7,
-    min_margin: float = 0.02,
+    prior_mode: str = "window",
+    prior_span: float = 0.25,
+    min_score: float = 0.5,
+    min_margin: float = 0.0,
     min_std: float = 0.01,
-    min_parallax: float = 8.0,
+    min_parallax: float = 3.0,
 ) -> DepthResult:
     """Depth and confidence of one reference view by a guided multi-view plane sweep.
 
@@ -291,20 +307,29 @@ def plane_sweep_depth(
       min_depth, max_depth: sweep range in metres (z-depth), e.g. from
         `depth_range_from_sparse` on triangulated keypoints.
       prior_depth: optional ``[H, W]`` z-depth prior (render depth where its alpha is
-        high, interpolated sparse depth); where ``prior_valid [H, W]`` it replaces the
-        coarse winner as the centre of the guided sweep.
+        high, interpolated sparse depth), used where ``prior_valid [H, W]``. With
+        ``prior_mode="window"`` (static) the coarse winner is searched only within
+        ``+-prior_span`` relative depth of the prior (it picks the right one of several
+        repetitive matches); with ``"centre"`` the prior replaces the coarse winner as the
+        centre of a ``+-prior_span`` guided window (the prior may lie outside the range).
       src_valid: optional ``[S]`` bool; a False source is ignored (padding, so a fixed
         S compiles once).
       num_depths, num_fine: coarse planes and guided hypotheses per pixel (static).
       radius, coarse_radius: ZNCC patch half-sizes at full and coarse resolution.
       coarse_factor: downsampling of the coarse sweep (static, divides H and W).
+      coarse_chunk_size: planes per `jax.lax.map` step of the coarse sweep (static).
       coarse_sources: use only the first this many sources in the coarse sweep (static;
         e.g. the previous keyframes, whose baselines are widest); None: all.
       fine_span: width of the guided window around the coarse winner, in coarse planes.
       refine_passes: guided passes (static); each further pass narrows the window to
         +-1 step of the previous one.
-      prior_span: half-width of the guided window around a prior, relative depth.
-      min_score, min_margin, min_std, min_parallax: confidence tests (module doc);
+      prior_span: half-width of the window around a prior, relative depth.
+      min_score, min_margin, min_std, min_parallax: confidence tests (module doc); the
+        defaults were chosen on street/front3 (frames 5, 12, 18) for coverage of textured
+        pixels at a median error well under 3 %; ``min_margin = 0`` disables the
+        distinctness test (0.02–0.05 halves coverage but also the share of outliers),
+        ``min_parallax = 3`` admits pixels whose depth is only good to ~10 % (their
+        confidence, hence opacity, is low: it scales with parallax / 16 px);
         min_sharpness (curvature of the guided score at its peak) and
         min_source_score (lowest ZNCC of any source with enough parallax) are optional
         extra tests, off by default.
@@ -341,13 +366,34 @@ def plane_sweep_depth(
     inv_planes = inv_lo + (inv_hi - inv_lo) * jnp.linspace(0.0, 1.0, num_depths)
     inv_step = (inv_hi - inv_lo) / (num_depths - 1)
     hyp_c = jnp.broadcast_to((1.0 / inv_planes)[:, None, None], (num_depths, h // cf, w // cf))
-    score_c, _, _, _ = _sweep(
-        _downsample(ref_g, cf), _downsample(src_g[:nc], cf), a_c[:nc], b_c[:nc], hyp_c,
-        coarse_radius, min_parallax / cf,
-    )
+    ref_c, src_c = _downsample(ref_g, cf), _downsample(src_g[:nc], cf)
+
+    def coarse_chunk(hyp):
+        return _sweep(ref_c, src_c, a_c[:nc], b_c[:nc], hyp, coarse_radius, min_parallax / cf)[0]
+
+    # planes in chunks (lax.map): the working set stays in cache, ~1.5x faster on CPU
+    chunk = coarse_chunk_size if num_depths % coarse_chunk_size == 0 else num_depths
+    score_c = jax.lax.map(
+        coarse_chunk, hyp_c.reshape(num_depths // chunk, chunk, *hyp_c.shape[1:])
+    ).reshape(hyp_c.shape)
+    idx = jnp.arange(num_depths)[:, None, None]
+    if prior_depth is not None:
+        pv = jnp.ones((h, w), bool) if prior_valid is None else prior_valid
+        pv = pv & jnp.isfinite(prior_depth) & (prior_depth > 0)
+        inv_prior = 1.0 / jnp.where(pv, prior_depth, 1.0)
+        if prior_mode == "window":
+            # coarse planes restricted to +-prior_span (relative) around the prior
+            o = cf // 2
+            pv_c = pv[o::cf, o::cf]
+            ip_c = inv_prior[o::cf, o::cf]
+            near = jnp.argmin(jnp.abs(inv_planes[:, None, None] - ip_c[None]), axis=0)
+            allowed = jnp.abs(inv_planes[:, None, None] - ip_c[None]) <= prior_span * ip_c[None]
+            allowed = allowed | (idx == near[None]) | ~pv_c[None]
+            score_c = jnp.where(allowed, score_c, -1.0)
+        elif prior_mode != "centre":
+            raise ValueError(f"plane_sweep_depth: prior_mode {prior_mode!r} not in window/centre")
     best_c = jnp.argmax(score_c, axis=0)
     best_score_c = jnp.max(score_c, axis=0)
-    idx = jnp.arange(num_depths)[:, None, None]
     far = jnp.abs(idx - best_c[None]) > 2
     second = jnp.max(jnp.where(far, score_c, -1.0), axis=0)
     margin_c = best_score_c - second
@@ -358,16 +404,13 @@ def plane_sweep_depth(
 
     inv_centre = up(inv_c)
     margin = up(margin_c)
-    if prior_depth is not None:
-        pv = jnp.ones((h, w), bool) if prior_valid is None else prior_valid
-        pv = pv & jnp.isfinite(prior_depth) & (prior_depth > 0)
-        inv_prior = 1.0 / jnp.where(pv, prior_depth, 1.0)
+    if prior_depth is not None and prior_mode == "centre":
         inv_centre = jnp.where(pv, inv_prior, inv_centre)
         margin = jnp.where(pv, jnp.inf, margin)
 
     # ---- guided sweep at full resolution, per-pixel hypotheses in inverse depth
     fine_step = jnp.broadcast_to(fine_span * inv_step / (num_fine - 1), (h, w))
-    if prior_depth is not None:
+    if prior_depth is not None and prior_mode == "centre":
         # around a prior the window is +-prior_span relative depth
         fine_step = jnp.where(pv, 2.0 * prior_span * inv_centre / (num_fine - 1), fine_step)
     offs = jnp.arange(num_fine, dtype=jnp.float32) - (num_fine - 1) / 2
@@ -430,7 +473,7 @@ def plane_sweep_depth(
         & jnp.isfinite(depth)
     )
     conf = jnp.clip((s0 - min_score) / (1.0 - min_score + 1e-6), 0.0, 1.0)
-    conf = conf * jnp.clip(par / (2.0 * min_parallax), 0.0, 1.0)
+    conf = conf * jnp.clip(par / 16.0, 0.0, 1.0)  # 16 px per log depth: full confidence
     conf = jnp.where(valid, jnp.maximum(conf, 1e-3), 0.0)
     return DepthResult(
         depth=jnp.where(valid, depth, 0.0).astype(jnp.float32),

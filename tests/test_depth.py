@@ -53,7 +53,7 @@ def _plane_view(ref, src_from_ref, depth=PLANE_Z):
 
 _sweep = jax.jit(D.plane_sweep_depth, static_argnames=(
     "num_depths", "num_fine", "radius", "coarse_radius", "coarse_factor", "coarse_sources",
-    "refine_passes"))
+    "refine_passes", "prior_mode"))
 
 
 def _two_source_case():
@@ -85,7 +85,8 @@ def test_prior_guides_the_sweep_outside_the_coarse_range():
     ref, srcs, rel = _two_source_case()
     prior = np.full((H, W), PLANE_Z * 1.03, np.float32)  # a 3 % off prior, e.g. a render
     res = _sweep(ref, K, srcs, np.stack([K, K]), rel, min_depth=10.0, max_depth=50.0,
-                 prior_depth=prior, prior_valid=np.ones((H, W), bool))
+                 prior_depth=prior, prior_valid=np.ones((H, W), bool), prior_mode="centre",
+                 prior_span=0.1)
     valid = np.asarray(res.valid)
     assert valid[4:-4, 4:-4].mean() > 0.5
     err = np.abs(np.asarray(res.depth)[valid] - PLANE_Z) / PLANE_Z
@@ -169,3 +170,19 @@ def test_relative_poses_and_sparse_range():
     assert lo < 2.0 and hi > 8.0
     with pytest.raises(ValueError, match="need >= 5"):
         D.depth_range_from_sparse(np.asarray([1.0, np.inf]))
+
+
+def test_prior_window_keeps_the_right_match_and_excludes_far_ones():
+    ref, srcs, rel = _two_source_case()
+    kw = dict(min_depth=1.0, max_depth=50.0, prior_valid=np.ones((H, W), bool))
+    near = _sweep(ref, K, srcs, np.stack([K, K]), rel,
+                  prior_depth=np.full((H, W), PLANE_Z * 0.9, np.float32), **kw)
+    valid = np.asarray(near.valid)
+    assert valid[4:-4, 4:-4].mean() > 0.4
+    err = np.abs(np.asarray(near.depth)[valid] - PLANE_Z) / PLANE_Z
+    assert np.median(err) < 0.005
+    # a prior twice too far: the true plane is outside the window, nothing near it is kept
+    wrong = _sweep(ref, K, srcs, np.stack([K, K]), rel,
+                   prior_depth=np.full((H, W), PLANE_Z * 2.0, np.float32), **kw)
+    d = np.asarray(wrong.depth)[np.asarray(wrong.valid)]
+    assert (np.abs(d - PLANE_Z) / PLANE_Z < 0.05).sum() <= 0.02 * H * W
