@@ -22,6 +22,7 @@ _N_INIT = flags.DEFINE_integer("n_init", 8, "timesteps used by the bootstrap")
 _STRIDE = flags.DEFINE_integer("stride", 1, "read every stride-th frame")
 _JSON = flags.DEFINE_bool("json", False, "print only the JSON line")
 _FEATURES = flags.DEFINE_enum("features", "sift", ["sift", "orb"], "feature extractor")
+_MAX_FEATURES = flags.DEFINE_integer("max_features", 1000, "keypoints per image")
 _TUM = flags.DEFINE_string("tum", "", "output TUM file (default: TMPDIR/<scene>_central.txt)")
 _WARM = flags.DEFINE_bool("warm", True, "run twice and report the second run as seconds_warm")
 _DROP = flags.DEFINE_bool("drop_unconnected", False, "drop cameras that overlap nothing")
@@ -67,7 +68,8 @@ def main(argv):
 
     scene = os.path.abspath(argv[1])
     images, names, stamps = read_frames(scene, _N_INIT.value, _STRIDE.value)
-    cfg = bs.BootstrapConfig(n_init=_N_INIT.value, features=ft.FeatureConfig(_FEATURES.value),
+    cfg = bs.BootstrapConfig(n_init=_N_INIT.value, features=ft.FeatureConfig(
+                                 _FEATURES.value, max_features=_MAX_FEATURES.value),
                              drop_unconnected=_DROP.value, seed=_SEED.value)
     t0 = time.perf_counter()
     res = bs.bootstrap(images, cfg, names)

@@ -28,7 +28,8 @@ buckets so a second run with similar sizes does not recompile):
    step between consecutive central camera centres is ``0.1`` (`jaxrig.ba.normalize_scale`).
 5. Every other camera k, layer by layer in tree order: its frames are matched against its
    parent's frames (all timesteps, so a side camera can reuse what the front camera saw
-   earlier), correspondences with already registered 3D points are kept, and the batched
+   earlier) and those of every other registered camera at neighbouring timesteps;
+   correspondences with already registered 3D points are kept, and the batched
    JAX PnP RANSAC with unknown focal (`jaxrig.ransac`) runs for all (camera, timestep)
    problems of the layer at once. The timestep with the lowest reprojection error (among
    those with enough inliers) gives the initial ``cam_from_central``, refined with the
@@ -115,9 +116,9 @@ class BootstrapConfig:
     """
 
     n_init: int = 8
-    features: ft.FeatureConfig = ft.FeatureConfig()
+    features: ft.FeatureConfig = ft.FeatureConfig(max_features=1000)
     min_features: int = 50
-    max_tracks: int = 2000
+    max_tracks: int = 1000
     min_init_matches: int = 40
     min_parallax_px: float = 0.5
     focal_candidates: tuple[float, ...] = (0.6, 0.9, 1.4)
@@ -126,7 +127,7 @@ class BootstrapConfig:
     pnp_hypotheses: int = 512
     pnp_threshold_px: float = 3.0
     min_pnp_inliers: int = 20
-    cross_time_window: int = 8
+    cross_time_window: int = 3
     joint_ba: bool = True
     drop_unconnected: bool = False
     target_step: float = 0.1
@@ -294,17 +295,23 @@ def _init_central(f, pair, Fmat, tracks, feats_t, w, h):
     has = np.zeros(ntr, bool)
 
     def tri_new():
-        reg = [t for t in range(T) if np.isfinite(Rt[t, 0, 0])]
+        """Triangulate every untriangulated track seen by >= 2 registered frames (batched)."""
+        reg = np.array([t for t in range(T) if np.isfinite(Rt[t, 0, 0])])
         seen = ~np.isnan(uv_of[:, reg, 0])
         cand = np.nonzero(~has & (seen.sum(1) >= 2))[0]
-        for j in cand:
-            ts = [reg[i] for i in np.nonzero(seen[j])[0]]
-            t1, t2 = ts[0], ts[-1]
-            Xj = _triangulate(Km @ Rt[t1], Km @ Rt[t2], uv_of[j, t1][None], uv_of[j, t2][None])
-            e1, z1 = _reproj(Km, Rt[t1], Xj, uv_of[j, t1][None])
-            e2, z2 = _reproj(Km, Rt[t2], Xj, uv_of[j, t2][None])
-            if z1[0] > 0 and z2[0] > 0 and e1[0] < 4.0 and e2[0] < 4.0:
-                X[j], has[j] = Xj[0], True
+        if cand.size == 0:
+            return
+        s = seen[cand]
+        first = reg[np.argmax(s, axis=1)]
+        last = reg[len(reg) - 1 - np.argmax(s[:, ::-1], axis=1)]
+        for t1, t2 in {(int(a), int(b)) for a, b in zip(first, last, strict=True)}:
+            sel = cand[(first == t1) & (last == t2)]
+            Xj = _triangulate(Km @ Rt[t1], Km @ Rt[t2], uv_of[sel, t1], uv_of[sel, t2])
+            e1, z1 = _reproj(Km, Rt[t1], Xj, uv_of[sel, t1])
+            e2, z2 = _reproj(Km, Rt[t2], Xj, uv_of[sel, t2])
+            ok = (z1 > 0) & (z2 > 0) & (e1 < 4.0) & (e2 < 4.0) & np.all(np.isfinite(Xj), 1)
+            X[sel[ok]] = Xj[ok]
+            has[sel[ok]] = True
 
     tri_new()
     while True:
@@ -693,11 +700,13 @@ def bootstrap_from_features(
         corr = {}
         for k in cams_layer:
             p = tree.parent[k]
+            # The parent across time, and every other registered camera at nearby timesteps.
+            others = [j for j in range(K) if 0 <= tree.layer[j] < layer and j != p]
             for t in range(T):
                 votes: dict[int, dict[int, int]] = {}
-                for t2 in range(T):
-                    if abs(t - t2) > config.cross_time_window:
-                        continue
+                srcs = [(p, t2) for t2 in range(T) if abs(t - t2) <= config.cross_time_window]
+                srcs += [(j, t2) for j in others for t2 in range(max(0, t - 1), min(T, t + 2))]
+                for p, t2 in srcs:
                     pm = ft.match_pair(feats[k][t], feats[p][t2], config.features)
                     if pm.num_verified == 0:
                         continue
