@@ -15,10 +15,12 @@ JSON lines (one per figure):
                test itself, i.e. the pixels insertion wants) with finite GT depth; also
                the coverage on textured pixels that also have 2-D structure (smallest
                structure-tensor eigenvalue over the 7x7 patch >= 1e-3: not an edge along
-               which stereo is ambiguous), and the share of confident pixels off by > 10 %.
+               which stereo is ambiguous), and the share of confident pixels off by > 10 %;
+               ``*_from_t2``: only keyframes that have all their temporal sources.
   gaussians    alive Gaussians after the sequence with and without merging; reduction.
   timing       warm per camera-keyframe: depth_ms, insert_ms (sampling + merging, one
-               timestep / K) and their sum: min and median over keyframes, with `uptime`.
+               timestep / K) and their sum: min and median over keyframes (wall), the
+               process CPU time (both cores summed: steadier on a shared machine), `uptime`.
 """
 
 from __future__ import annotations
@@ -97,6 +99,8 @@ def main(argv):
 
     sweep = jax.jit(D.plane_sweep_depth)
     n_src = _PREV.value + ncam - 1
+    depth_cpu_ms = []
+    full = [0, 0, []]
     depth_ms, errs, cov_tex, cov_2d, n_conf, n_tex, n_2d, n_bad = [], [], 0, 0, 0, 0, 0, 0
     log_prob = jax.jit(S.log_probability)
     depths = {}
@@ -115,11 +119,12 @@ def main(argv):
             sk = np.stack([intr[names.index(a)] for a, _ in srcs])
             rel = np.stack([cfw[a][i] @ np.linalg.inv(cfw[c][t]) for a, i in srcs])
             args = (image(c, t), intr[k], si, sk, rel.astype(np.float32))
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = jax.block_until_ready(sweep(*args, src_valid=np.asarray(valid)))
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             if t > 0 or k > 0:
                 depth_ms.append(dt * 1e3)
+                depth_cpu_ms.append(dc * 1e3)
             depths[t, k] = res
             g = gt.depth(c, t)
             fin = np.isfinite(g)
@@ -133,6 +138,10 @@ def main(argv):
             tex2 = tex & (_min_eig(np.asarray(D.to_gray(image(c, t)))) >= 1e-3)
             cov_tex += int((tex & v).sum())
             n_tex += int(tex.sum())
+            if t >= _PREV.value:  # all temporal sources exist
+                full[0] += int((tex & v).sum())
+                full[1] += int(tex.sum())
+                full[2].append(e)
             cov_2d += int((tex2 & v).sum())
             n_2d += int(tex2.sum())
     assert len(depth_ms) == frames * ncam - 1
@@ -144,13 +153,15 @@ def main(argv):
         "confident_over_10pct": round(n_bad / max(n_conf, 1), 4),
         "coverage_textured": round(cov_tex / max(n_tex, 1), 4),
         "coverage_textured_2d": round(cov_2d / max(n_2d, 1), 4),
+        "coverage_textured_from_t2": round(full[0] / max(full[1], 1), 4),
+        "median_abs_rel_err_from_t2": round(float(np.median(np.concatenate(full[2]))), 4),
         "textured_px_per_view": round(n_tex / (frames * ncam), 1),
         "confident_px_fraction": round(n_conf / (frames * ncam * w * h), 4),
     }), flush=True)
 
     ren = jax.jit(render, static_argnames=("width", "height"))
     ins = jax.jit(S.insert_timestep, static_argnames=("config",))
-    results, ins_ms = {}, []
+    results, ins_ms, ins_cpu_ms = {}, [], []
     for merge in (True, False):
         c_cfg = S.InsertConfig(max_samples=cfg.max_samples, merge=merge)
         g = Gaussians.empty(4 * cfg.max_samples * ncam)
@@ -169,15 +180,16 @@ def main(argv):
                     np.stack([np.asarray(x.confidence) for x in dk]),
                     np.stack([np.asarray(x.valid) for x in dk]))
             cap = g.capacity
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             g, cnt = S.insert_with_growth(
                 functools.partial(ins, config=c_cfg), g, *args, num_cameras=ncam,
                 max_samples=cfg.max_samples,
             )
             jax.block_until_ready(g)
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             if merge and t > 0 and g.capacity == cap:
                 ins_ms.append(dt * 1e3 / ncam)
+                ins_cpu_ms.append(dc * 1e3 / ncam)
             for f in ("candidates", "no_depth", "capped", "sampled", "merged", "replaced",
                       "rejected_tau_d", "inserted", "dropped_capacity"):
                 totals[f] = totals.get(f, 0) + int(np.asarray(getattr(cnt, f)).sum())
@@ -201,6 +213,8 @@ def main(argv):
         "total_ms_per_camera_keyframe_min": round(float(dm.min() + im.min()), 1)
         if len(im) else None,
         "total_ms_median": round(float(np.median(tot)), 1),
+        "depth_cpu_ms_min": round(float(min(depth_cpu_ms)), 1),
+        "insert_cpu_ms_per_camera_min": round(float(min(ins_cpu_ms)), 1) if ins_cpu_ms else None,
         "uptime": _load(),
     }), flush=True)
 

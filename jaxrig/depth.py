@@ -220,6 +220,7 @@ def _sweep(ref, srcs, a_s, b_s, depth_hyp, radius, par_ref):
     """
     total = jnp.zeros(depth_hyp.shape, jnp.float32)
     worst = jnp.ones(depth_hyp.shape, jnp.float32)
+    per_src = []
     wsum = jnp.zeros(depth_hyp.shape, jnp.float32)
     count = jnp.zeros(depth_hyp.shape, jnp.float32)
     ref_std = None
@@ -239,11 +240,13 @@ def _sweep(ref, srcs, a_s, b_s, depth_hyp, radius, par_ref):
         par = depth_hyp * jnp.linalg.norm(cross, axis=-1)[None] / (zs * zs)
         wgt = jnp.where(ok, jnp.clip(par / par_ref, 0.05, 1.0), 0.0)
         total = total + wgt * zn
-        worst = jnp.where(ok & (par >= par_ref), jnp.minimum(worst, zn), worst)
+        informative = ok & (par >= par_ref)
+        worst = jnp.where(informative, jnp.minimum(worst, zn), worst)
+        per_src.append(jnp.where(informative, zn, -2.0))
         wsum = wsum + wgt
         count = count + ok.astype(jnp.float32)
     mean = jnp.where(count > 0, total / jnp.maximum(wsum, 1e-6), -1.0)
-    return mean, count, ref_std, worst
+    return mean, count, ref_std, worst, per_src
 
 
 def _downsample(x: Array, f: int) -> Array:
@@ -286,14 +289,15 @@ def plane_sweep_depth(
     coarse_sources: int | None = None,
     min_sharpness: float = 0.0,
     min_source_score: float = -1.0,
+    check_agreement: bool = False,
     fine_span: float = 3.0,
     refine_passes: int = 1,
     prior_mode: str = "window",
     prior_span: float = 0.25,
-    min_score: float = 0.5,
+    min_score: float = 0.45,
     min_margin: float = 0.0,
     min_std: float = 0.01,
-    min_parallax: float = 3.0,
+    min_parallax: float = 2.0,
 ) -> DepthResult:
     """Depth and confidence of one reference view by a guided multi-view plane sweep.
 
@@ -328,11 +332,14 @@ def plane_sweep_depth(
         defaults were chosen on street/front3 (frames 5, 12, 18) for coverage of textured
         pixels at a median error well under 3 %; ``min_margin = 0`` disables the
         distinctness test (0.02–0.05 halves coverage but also the share of outliers),
-        ``min_parallax = 3`` admits pixels whose depth is only good to ~10 % (their
+        ``min_parallax = 2`` admits pixels whose depth is only good to ~10 % (their
         confidence, hence opacity, is low: it scales with parallax / 16 px);
         min_sharpness (curvature of the guided score at its peak) and
         min_source_score (lowest ZNCC of any source with enough parallax) are optional
         extra tests, off by default.
+      check_agreement: (off by default: on street it cuts outliers 19 -> 15 % but coverage
+        80 -> 57 %) require every source with enough parallax to peak within one
+        guided step of the joint peak (static; catches repetitive-texture mismatches).
 
     Returns:
       A `DepthResult`; never NaN/inf; ``depth = 0`` and ``confidence = 0`` where invalid.
@@ -423,8 +430,9 @@ def plane_sweep_depth(
         b_f.append(b)
 
     def refine(inv_hyp, step):
-        score_f, count_f, ref_std, worst_f = _sweep(ref_g, src_g, a_f, b_f, 1.0 / inv_hyp,
-                                                    radius, min_parallax)
+        score_f, count_f, ref_std, worst_f, per_src = _sweep(
+            ref_g, src_g, a_f, b_f, 1.0 / inv_hyp, radius, min_parallax
+        )
         j = jnp.argmax(score_f, axis=0)
         s0 = jnp.max(score_f, axis=0)
         sm = jnp.take_along_axis(score_f, jnp.clip(j - 1, 0, num_fine - 1)[None], axis=0)[0]
@@ -438,6 +446,12 @@ def plane_sweep_depth(
         inv_best = jnp.maximum(inv_best, 1e-4)
         count = jnp.take_along_axis(count_f, j[None], axis=0)[0]
         worst = jnp.take_along_axis(worst_f, j[None], axis=0)[0]
+        # every source with enough parallax must peak within one step of the joint peak
+        agree = jnp.ones(j.shape, bool)
+        for zs in per_src:
+            informative = jnp.max(zs, axis=0) > -1.5
+            agree = agree & ~(informative & (jnp.abs(jnp.argmax(zs, axis=0) - j) > 1))
+        worst = jnp.where(agree, worst, -1.5) if check_agreement else worst
         return inv_best, s0, interior, denom, count, ref_std, worst
 
     inv_best, s0, interior, denom, best_count, ref_std, worst = refine(inv_hyp, fine_step)
@@ -469,6 +483,7 @@ def plane_sweep_depth(
         & (par >= min_parallax)
         & (-denom >= min_sharpness)
         & (worst >= min_source_score)
+        & (worst > -1.5)
         & (best_count > 0)
         & jnp.isfinite(depth)
     )
