@@ -301,9 +301,9 @@ def _render_cfg(gaussians, cam_from_world, intrinsics, bg, cfg, antialiased) -> 
     params, radii, visible, valid = project_gaussians(
         gaussians, cam_from_world, intrinsics, cfg.width, cfg.height, antialiased
     )
+    p_sg = jax.lax.stop_gradient(params)
     binning = tiles.bin_gaussians(
-        cfg, jax.lax.stop_gradient(params[:, :2]), radii, jax.lax.stop_gradient(params[:, 9]),
-        visible,
+        cfg, p_sg[:, :2], radii, p_sg[:, 9], visible, conics=p_sg[:, 2:5], opacities=p_sg[:, 5]
     )
     rgbd, trans = tiles.composite(cfg, binning, params)
     alpha = 1.0 - trans

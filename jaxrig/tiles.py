@@ -173,8 +173,49 @@ def tile_counts(tiles_x: int, tiles_y: int, x0, x1, y0, y1) -> Array:
     return jnp.cumsum(jnp.cumsum(diff, axis=0), axis=1)[:tiles_y, :tiles_x]
 
 
+def _tile_reaches(cfg: RasterConfig, tile: Array, mxy: Array, conic: Array, opac: Array):
+    """Whether a Gaussian can reach ``α >= 1/255`` anywhere in its tile.
+
+    ``tile [M]``, ``mxy [M, 2]``, ``conic [M, 3]``, ``opac [M]``. α >= 1/255 needs
+    ``σ <= ln(255 o)``; the minimum of the convex ``σ`` over the rectangle spanned by
+    the tile's pixel centres is a lower bound of its minimum over those pixels, so
+    dropping the pair when that minimum exceeds the threshold (with a margin) never
+    drops a contribution.
+    """
+    ts = cfg.tile
+    f = mxy.dtype
+    ox = ((tile % cfg.tiles_x) * ts).astype(f)
+    oy = ((tile // cfg.tiles_x) * ts).astype(f)
+    # d = mean − pixel over the rectangle of pixel centres.
+    dx0, dx1 = mxy[:, 0] - (ox + ts - 0.5), mxy[:, 0] - (ox + 0.5)
+    dy0, dy1 = mxy[:, 1] - (oy + ts - 0.5), mxy[:, 1] - (oy + 0.5)
+    a, b, c = conic[:, 0], conic[:, 1], conic[:, 2]
+    a_s = jnp.where(a > 0, a, 1.0)
+    c_s = jnp.where(c > 0, c, 1.0)
+
+    def sig(dx, dy):
+        return 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
+
+    best = []
+    for dx in (dx0, dx1):  # vertical edges: minimise over dy
+        best.append(sig(dx, jnp.clip(-b * dx / c_s, dy0, dy1)))
+    for dy in (dy0, dy1):  # horizontal edges: minimise over dx
+        best.append(sig(jnp.clip(-b * dy / a_s, dx0, dx1), dy))
+    inside = (dx0 <= 0) & (dx1 >= 0) & (dy0 <= 0) & (dy1 >= 0)
+    smin = jnp.where(inside, 0.0, jnp.minimum(jnp.minimum(best[0], best[1]),
+                                              jnp.minimum(best[2], best[3])))
+    thresh = jnp.log(jnp.maximum(opac, ALPHA_MIN) * 255.0)
+    return smin <= thresh * (1 + 1e-3) + 1e-3
+
+
 def bin_gaussians(
-    cfg: RasterConfig, means2d: Array, radii: Array, depths: Array, visible: Array
+    cfg: RasterConfig,
+    means2d: Array,
+    radii: Array,
+    depths: Array,
+    visible: Array,
+    conics: Array | None = None,
+    opacities: Array | None = None,
 ) -> Binning:
     """Build the front-to-back work units of every tile.
 
@@ -184,6 +225,9 @@ def bin_gaussians(
       radii: ``[N, 2]`` int32 screen radii ``(rx, ry)`` in pixels.
       depths: ``[N]`` float camera depth, the sort key (ties keep index order).
       visible: ``[N]`` bool; invisible Gaussians are not binned.
+      conics, opacities: optional ``[N, 3]`` / ``[N]``; when given, (tile, Gaussian)
+        pairs of the bounding box whose tile the ellipse cannot reach with
+        ``α >= 1/255`` are dropped (exact: they would contribute nothing).
     """
     n = means2d.shape[0]
     ts, tx, ty, nt = cfg.tile, cfg.tiles_x, cfg.tiles_y, cfg.num_tiles
@@ -197,7 +241,12 @@ def bin_gaussians(
     csum = jnp.cumsum(cnt)
     gstart = csum - cnt
     total = csum[-1]
-    true_count = tile_counts(tx, ty, x0, x1, y0, y1).reshape(nt)
+    # Tiles that lose pairs when the capacity overflows: those of every Gaussian whose
+    # range of the depth-major expansion crosses the capacity (its pairs are dropped).
+    lost = vis & (csum > m_cap)
+    lost_tiles = tile_counts(
+        tx, ty, x0, jnp.where(lost, x1, x0), y0, jnp.where(lost, y1, y0)
+    ).reshape(nt)
 
     # Expand: slot m belongs to the (rank-ordered) Gaussian whose range holds m.
     slots = jnp.arange(m_cap, dtype=jnp.int32)
@@ -209,6 +258,11 @@ def bin_gaussians(
     wr = jnp.maximum(w[rank], 1)
     tile = (y0[rank] + local // wr) * tx + x0[rank] + local % wr
     slot_ok = slots < total
+    if conics is not None:
+        g_sorted = order[rank]
+        slot_ok &= _tile_reaches(
+            cfg, tile, means2d[g_sorted], conics[g_sorted], opacities[g_sorted]
+        )
     if cfg.packed_key:
         rb = cfg.rank_bits
         key = jnp.where(slot_ok, (tile << rb) | rank, _INT32_MAX)
@@ -228,7 +282,7 @@ def bin_gaussians(
     tid = jnp.arange(nt, dtype=jnp.int32)
     pw = jnp.minimum(ts, cfg.width - (tid % tx) * ts)
     ph = jnp.minimum(ts, cfg.height - (tid // tx) * ts)
-    truncated = jnp.sum(jnp.where(true_count > tcount, pw * ph, 0)).astype(jnp.int32)
+    truncated = jnp.sum(jnp.where(lost_tiles > 0, pw * ph, 0)).astype(jnp.int32)
 
     # Work units.
     tunits = (tcount + c - 1) // c
