@@ -234,7 +234,8 @@ def _camera_samples(image, render, depth, conf, valid, intr, world_from_cam, cfg
     f = 0.5 * (fx + fy)
     scale = dist / (2.0 * jnp.sqrt(p) * f)
     p_world = jnp.einsum("ij,mj->mi", world_from_cam[:3, :3], p_cam) + world_from_cam[None, :3, 3]
-    rgb = blur(image, cfg.sigma).reshape(h * w, 3)[idx]
+    clean = jnp.where(jnp.isfinite(image), image, 0.0)
+    rgb = jnp.clip(blur(clean, cfg.sigma).reshape(h * w, 3)[idx], 0.0, 1.0)
     opac = cfg.min_opacity + (cfg.max_opacity - cfg.min_opacity) * jnp.clip(c, 0.0, 1.0)
     sel = sel & jnp.all(jnp.isfinite(p_world), -1) & jnp.isfinite(scale) & (scale > 0)
     counts = dict(

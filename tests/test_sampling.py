@@ -140,6 +140,16 @@ def test_nan_inf_depth_never_becomes_a_gaussian():
     assert alive.sum() == int(((p > 0.2)[4:, 2 * W // 3 :]).sum())
 
 
+def test_nan_image_pixels_never_give_non_finite_gaussians():
+    img = _photo()[:, :W].copy()
+    img[10:20, 10:30] = np.nan
+    img[30:34, 40:50, 1] = np.inf
+    g, c = _one_cam(img)
+    alive = np.asarray(g.alive)
+    assert alive.sum() > 0
+    assert bool(np.asarray(g.finite_mask())[alive].all())
+
+
 def _two_cams_on_plane(depth1_factor=1.0, shift=4, merge=True, tau_d=0.1):
     """Camera 1 is camera 0 moved by ``shift`` pixels' worth along x in front of a plane."""
     d = 5.0
