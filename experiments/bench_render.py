@@ -9,7 +9,10 @@ image as the SH DC term, degree 3; scale from depth/focal and the sample spacing
 random orientation; opacity ~0.5). Fields: case, width, height, n_gaussians, fwd_ms,
 fwd_bwd_ms (value_and_grad of an L1 loss w.r.t. all Gaussian fields and the pose),
 compile_s (fwd+bwd), temp_mib (XLA temp of fwd+bwd), truncated_pixels, plus the
-intersection count and the machine load. Times are the min over ``--repeats`` runs.
+bounding-box intersection count (the capacity needed), the busiest tile and the machine
+load. Times are the min over ``--repeats`` runs, as wall time and as this process's CPU
+time (``*_cpu_ms``; XLA runs these loops on one thread, so on a machine shared with other
+jobs the CPU time is the better estimate of the unloaded wall time).
 """
 
 import json
@@ -94,12 +97,13 @@ def _time(fn, *args):
     import jax
 
     out = jax.block_until_ready(fn(*args))
-    best = np.inf
+    best, cpu = np.inf, np.inf
     for _ in range(_REPEATS.value):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn(*args))
         best = min(best, time.perf_counter() - t)
-    return best * 1e3, out
+        cpu = min(cpu, time.process_time() - c)
+    return best * 1e3, cpu * 1e3, out
 
 
 def main(_):
@@ -136,11 +140,12 @@ def main(_):
         compiled = jax.jit(lambda *a, vg=vg: vg(*a)).lower(*args).compile()
         compile_s = time.perf_counter() - t0
         temp = compiled.memory_analysis().temp_size_in_bytes / 2**20
-        fwd_ms, out = _time(fwd, g, pose, intr)
-        fb_ms, _ = _time(compiled, *args)
+        fwd_ms, fwd_cpu, out = _time(fwd, g, pose, intr)
+        fb_ms, fb_cpu, _ = _time(compiled, *args)
         print(json.dumps(dict(
             case=case, width=w, height=h, n_gaussians=int(g.capacity), fwd_ms=round(fwd_ms, 1),
-            fwd_bwd_ms=round(fb_ms, 1), compile_s=round(compile_s, 1), temp_mib=round(temp, 1),
+            fwd_bwd_ms=round(fb_ms, 1), fwd_cpu_ms=round(fwd_cpu, 1),
+            fwd_bwd_cpu_ms=round(fb_cpu, 1), compile_s=round(compile_s, 1), temp_mib=round(temp, 1),
             truncated_pixels=int(out.truncated_pixels), intersections=need,
             visible=int(out.visible.sum()), max_tile=int(jnp.max(per_tile)),
             load=round(os.getloadavg()[0], 2))), flush=True)

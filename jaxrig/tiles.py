@@ -579,22 +579,38 @@ def _composite_bwd(cfg, res, cts):
     a_b = a_start[wk.perm].reshape(nb, b, npx)
     g_b = g_u[wk.perm].reshape(nb, b, 4, npx)
 
+    # Pixel-centre moments (1, x, y, x², xy, y²) in tile-local coordinates: the
+    # per-slot sums Σ_p dσ·(dx, dy, dx², dx dy, dy²) with dx = m_x − p_x are
+    # polynomials in the local mean of six matmul moments Σ_p dσ·p^k.
+    lx = jnp.tile(jnp.arange(ts, dtype=f), ts) + 0.5
+    ly = jnp.repeat(jnp.arange(ts, dtype=f), ts) + 0.5
+    moments = jnp.stack([jnp.ones_like(lx), lx, ly, lx * lx, lx * ly, ly * ly], axis=1)  # [P, 6]
+
     def body(i, grads):
         tab = wk.table[i]
-        dx, dy, e, g, alpha = _alpha_block(tab, wk.px[i], wk.py[i])
+        pxi, pyi = wk.px[i], wk.py[i]
+        _, _, e, g, alpha = _alpha_block(tab, pxi, pyi)
         gi = g_b[i]  # [B, 4, P]
-        gdot = jnp.einsum("bcp,kcb->kbp", gi, tab[:, 6:10, :])
+        gdot = sum(gi[None, :, k, :] * tab[:, 6 + k, :, None] for k in range(4))
         wgt, d_alpha = _backward_slots(alpha, gdot, t_in_b[i], a_b[i], wk.kmax[i])
         d_g = jnp.where(g < ALPHA_MAX, d_alpha, 0.0)
         d_sigma = -d_g * g
-        ca, cb, cc = (tab[:, j, :, None] for j in (2, 3, 4))
+        s = jnp.einsum("kbp,pm->mkb", d_sigma, moments)  # [6, C, B]
+        mx = tab[:, 0, :] - (pxi[:, 0] - 0.5)[None, :]  # local mean [C, B]
+        my = tab[:, 1, :] - (pyi[:, 0] - 0.5)[None, :]
+        sdx = mx * s[0] - s[1]
+        sdy = my * s[0] - s[2]
+        sdxx = mx * mx * s[0] - 2.0 * mx * s[1] + s[3]
+        sdxy = mx * my * s[0] - mx * s[2] - my * s[1] + s[4]
+        sdyy = my * my * s[0] - 2.0 * my * s[2] + s[5]
+        ca, cb, cc = tab[:, 2, :], tab[:, 3, :], tab[:, 4, :]
         geo = jnp.stack(
             [
-                jnp.sum(d_sigma * (ca * dx + cb * dy), axis=2),
-                jnp.sum(d_sigma * (cc * dy + cb * dx), axis=2),
-                jnp.sum(d_sigma * (0.5 * dx * dx), axis=2),
-                jnp.sum(d_sigma * (dx * dy), axis=2),
-                jnp.sum(d_sigma * (0.5 * dy * dy), axis=2),
+                ca * sdx + cb * sdy,
+                cc * sdy + cb * sdx,
+                0.5 * sdxx,
+                sdxy,
+                0.5 * sdyy,
                 jnp.sum(d_g * e, axis=2),
             ],
             axis=1,
