@@ -50,6 +50,7 @@ __all__ = [
     "depth_range_from_sparse",
     "plane_sweep_depth",
     "relative_poses",
+    "splat_sparse_depth",
     "to_gray",
     "zncc_volume",
 ]
@@ -103,6 +104,32 @@ def depth_range_from_sparse(
         raise ValueError(f"depth_range_from_sparse: need >= 5 positive depths, got {z.size}")
     lo, hi = np.percentile(z, [lo_pct, hi_pct])
     return float(lo / widen), float(hi * widen)
+
+
+def splat_sparse_depth(
+    uv: Array, z: Array, valid: Array, width: int, height: int, radius: int = 4
+) -> tuple[Array, Array]:
+    """A depth prior from sparse keypoints: ``(prior [H, W], prior_valid [H, W])``.
+
+    Each valid keypoint (pixel coordinates ``uv [P, 2]``, centres at +0.5, camera z-depth
+    ``z [P]``) is written to its pixel, keeping the nearest depth where several land,
+    then spread to the ``(2 radius + 1)^2`` neighbourhood by a min filter (the nearer
+    surface wins). Feed it to `plane_sweep_depth` as ``prior_depth``/``prior_valid``
+    (window mode) so that triangulated points guide the sweep.
+    """
+    ok = valid & jnp.isfinite(z) & (z > 0) & jnp.all(jnp.isfinite(uv), axis=-1)
+    x = jnp.floor(jnp.where(ok, uv[:, 0], -1.0)).astype(jnp.int32)
+    y = jnp.floor(jnp.where(ok, uv[:, 1], -1.0)).astype(jnp.int32)
+    ok = ok & (x >= 0) & (y >= 0) & (x < width) & (y < height)
+    lin = jnp.where(ok, y * width + x, height * width)
+    img = jnp.full((height * width,), jnp.inf, jnp.float32)
+    img = img.at[lin].min(jnp.where(ok, z, jnp.inf).astype(jnp.float32), mode="drop")
+    img = img.reshape(height, width)
+    k = 2 * radius + 1
+    img = jax.lax.reduce_window(img, jnp.inf, jax.lax.min, (k, k), (1, 1),
+                                [(radius, radius), (radius, radius)])
+    pv = jnp.isfinite(img)
+    return jnp.where(pv, img, 0.0), pv
 
 
 # --------------------------------------------------------------------------- helpers
@@ -390,9 +417,11 @@ def plane_sweep_depth(
         inv_prior = 1.0 / jnp.where(pv, prior_depth, 1.0)
         if prior_mode == "window":
             # coarse planes restricted to +-prior_span (relative) around the prior
-            o = cf // 2
-            pv_c = pv[o::cf, o::cf]
-            ip_c = inv_prior[o::cf, o::cf]
+            # coarse pixel prior: the nearest valid prior of its cf x cf block
+            blk = jnp.where(pv, inv_prior, 0.0).reshape(h // cf, cf, w // cf, cf)
+            ip_c = blk.max(axis=(1, 3))
+            pv_c = ip_c > 0
+            ip_c = jnp.where(pv_c, ip_c, 1.0)
             near = jnp.argmin(jnp.abs(inv_planes[:, None, None] - ip_c[None]), axis=0)
             allowed = jnp.abs(inv_planes[:, None, None] - ip_c[None]) <= prior_span * ip_c[None]
             allowed = allowed | (idx == near[None]) | ~pv_c[None]
@@ -411,9 +440,11 @@ def plane_sweep_depth(
 
     inv_centre = up(inv_c)
     margin = up(margin_c)
+    coarse_seen = up(best_score_c > -1.0 + 1e-6)  # some plane (in the window) was seen
     if prior_depth is not None and prior_mode == "centre":
         inv_centre = jnp.where(pv, inv_prior, inv_centre)
         margin = jnp.where(pv, jnp.inf, margin)
+        coarse_seen = coarse_seen | pv
 
     # ---- guided sweep at full resolution, per-pixel hypotheses in inverse depth
     fine_step = jnp.broadcast_to(fine_span * inv_step / (num_fine - 1), (h, w))
@@ -484,6 +515,7 @@ def plane_sweep_depth(
         & (-denom >= min_sharpness)
         & (worst >= min_source_score)
         & (worst > -1.5)
+        & coarse_seen
         & (best_count > 0)
         & jnp.isfinite(depth)
     )

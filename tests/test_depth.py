@@ -186,3 +186,25 @@ def test_prior_window_keeps_the_right_match_and_excludes_far_ones():
                    prior_depth=np.full((H, W), PLANE_Z * 2.0, np.float32), **kw)
     d = np.asarray(wrong.depth)[np.asarray(wrong.valid)]
     assert (np.abs(d - PLANE_Z) / PLANE_Z < 0.05).sum() <= 0.02 * H * W
+
+
+def test_sparse_keypoints_as_prior():
+    rng = np.random.default_rng(3)
+    uv = rng.uniform([0, 0], [W, H], size=(80, 2)).astype(np.float32)
+    z = np.full(80, PLANE_Z, np.float32)
+    z[0] = np.nan
+    z[1] = -1.0
+    prior, pv = D.splat_sparse_depth(jnp.asarray(uv), jnp.asarray(z), jnp.ones(80, bool), W, H, 3)
+    prior, pv = np.asarray(prior), np.asarray(pv)
+    assert pv.mean() > 0.5 and np.isfinite(prior).all()
+    np.testing.assert_allclose(prior[pv], PLANE_Z)
+    # nearest depth wins where two points share a pixel
+    p2, _ = D.splat_sparse_depth(jnp.asarray([[5.5, 5.5], [5.7, 5.2]]), jnp.asarray([3.0, 2.0]),
+                                 jnp.ones(2, bool), W, H, 0)
+    assert float(np.asarray(p2)[5, 5]) == 2.0
+    ref, srcs, rel = _two_source_case()
+    res = _sweep(ref, K, srcs, np.stack([K, K]), rel, prior_depth=prior, prior_valid=pv)
+    valid = np.asarray(res.valid) & pv  # where the keypoints guide the sweep
+    err = np.abs(np.asarray(res.depth)[valid] - PLANE_Z) / PLANE_Z
+    assert valid.mean() > 0.25 and np.median(err) < 0.015
+    assert (err > 0.3).mean() < 0.02  # the window excludes gross mismatches
