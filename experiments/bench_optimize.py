@@ -1,0 +1,336 @@
+"""Benchmark of the joint optimisation and the frequency scheduler (issue 7).
+
+Prints one JSON line per figure. Figures:
+
+* ``step_time``: 10 iterations of one 3-camera keyframe at full resolution, warm, min of
+  repeats (``uptime`` load included).
+* ``scheduler_update_time``: one `scheduler.update` (jitted) per keyframe.
+* ``on_the_fly``: known (GT) poses, keyframes streamed in order, insertion then
+  ``iters`` steps per keyframe (one step = all K cameras of one keyframe), scheduler
+  on and off at the same number of steps; PSNR on held-out timesteps (every 8th, offset 4).
+* ``ceiling``: the same keyframes all inserted, then optimised offline at full
+  resolution with uniform sampling for ``ceiling_factor`` × the on-the-fly budget.
+* ``pose_refinement``: central poses and relative transforms perturbed by 1° and 5 cm
+  at start, on-the-fly with pose optimisation; mean pose error before and after.
+
+Initial Gaussians: ``jaxrig.sampling.insert_timestep`` (the insertion issue's LoG
+insertion + merging) fed with the generator's GT depth (sky pixels, depth inf, get a
+dome at ``sky_depth`` metres) behind `_insert` — swap in `jaxrig.depth` later.
+
+Usage: ``python -m experiments.bench_optimize --scene_dir DIR [--frames 24] ...``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+from PIL import Image
+
+from experiments.common import setup_jax
+from jaxrig import optimize as opt
+from jaxrig import sampling
+from jaxrig import scheduler as sch
+from jaxrig.gaussians import Gaussians
+from jaxrig.render import render_rig
+
+
+def _emit(**kw):
+    kw["uptime"] = os.getloadavg()[0]
+    print(json.dumps(kw), flush=True)
+
+
+def _load(scene_dir: str, frames: int):
+    rig = json.load(open(os.path.join(scene_dir, "gt", "rig.json")))
+    intr_all = json.load(open(os.path.join(scene_dir, "gt", "intrinsics.json")))
+    intr_all = intr_all.get("cameras", intr_all)
+    names = sorted(rig["cameras"], key=lambda s: int(s[3:]))
+    central = int(rig["central_index"])
+    images, depths, poses = [], [], []
+    for n in names:
+        imgs = [np.asarray(Image.open(os.path.join(scene_dir, n, f"{t:06d}.png")).convert("RGB"))
+                for t in range(frames)]
+        deps = [np.load(os.path.join(scene_dir, "gt", "depth", n, f"{t:06d}.npy"))
+                for t in range(frames)]
+        tum = np.loadtxt(os.path.join(scene_dir, "gt", f"{n}.txt"))[:frames]
+        wfc = [jaxlie.SE3(jnp.asarray(np.r_[r[7], r[4:7], r[1:4]], jnp.float32))
+               for r in tum]  # TUM: t x y z qx qy qz qw -> wxyz_xyz
+        images.append(np.stack(imgs))
+        depths.append(np.stack(deps))
+        poses.append(np.stack([np.asarray(p.inverse().wxyz_xyz) for p in wfc]))
+    intr = np.array([[intr_all[n][k] for k in ("fx", "fy", "cx", "cy")] for n in names],
+                    np.float32)
+    images = np.stack(images, 1)  # [T, K, H, W, 3] uint8
+    depths = np.stack(depths, 1).astype(np.float32)  # [T, K, H, W]
+    cam_from_world = np.stack(poses, 1)  # [T, K, 7]
+    c_from_w = cam_from_world[:, central]
+    rel = []
+    for k in range(len(names)):  # cam_from_central from timestep 0 (rigid rig)
+        r = jaxlie.SE3(jnp.asarray(cam_from_world[0, k])) @ jaxlie.SE3(
+            jnp.asarray(c_from_w[0])).inverse()
+        rel.append(np.asarray(r.wxyz_xyz))
+    rel = np.stack(rel)
+    rel[central] = [1, 0, 0, 0, 0, 0, 0]
+    return images, depths, c_from_w, rel, intr, central, cam_from_world
+
+
+def _mat(p7):
+    return np.asarray(jaxlie.SE3(jnp.asarray(p7)).as_matrix())
+
+
+def _insert_fn(max_samples):
+    cfg = sampling.InsertConfig(max_samples=max_samples)
+    return jax.jit(lambda g, *a: sampling.insert_timestep(g, *a, config=cfg))
+
+
+def _insert(insert_fn, state, slot, images_u8, depth, max_samples, sky_depth, render_fn):
+    """Insert keyframe ``slot``'s Gaussians (swap point for the real depth module)."""
+    kf = state.keyframes
+    cams = opt.camera_poses(state.params, kf, slot)
+    mats = jnp.stack([jnp.asarray(_mat(c)) for c in cams])
+    renders = render_fn(state.params, state.alive, kf, jnp.asarray(slot))
+    img = jnp.asarray(images_u8, jnp.float32) / 255.0
+    d = np.where(np.isfinite(depth), depth, sky_depth).astype(np.float32)
+    conf = np.ones_like(d)
+    g, cnt = sampling.insert_with_growth(
+        insert_fn, state.gaussians(), img, mats, kf.intrinsics, jnp.clip(renders, 0, 1),
+        jnp.asarray(d), jnp.asarray(conf), num_cameras=img.shape[0], max_samples=max_samples)
+    return opt.set_gaussians(state, g), int(jnp.sum(cnt.inserted))
+
+
+def _psnr_test(state, test_poses, test_images, intr, render_test):
+    vals = []
+    for poses, imgs in zip(test_poses, test_images, strict=True):
+        rgb = render_test(state.gaussians(), jnp.asarray(poses), jnp.asarray(intr))
+        gt = imgs.astype(np.float32) / 255.0
+        mse = np.mean((np.clip(np.asarray(rgb), 0, 1) - gt) ** 2, axis=(1, 2, 3))
+        vals.extend(-10 * np.log10(mse))
+    return float(np.mean(vals))
+
+
+def run(args):
+    setup_jax()
+    images, depths, c_from_w, rel, intr, central, cam_from_world = _load(
+        args.scene_dir, args.frames)
+    t_all = np.arange(args.frames)
+    test_t = t_all[t_all % 8 == 4]
+    train_t = t_all[t_all % 8 != 4]
+    _, k, h, w, _ = images.shape
+    steps = np.linalg.norm(np.diff(np.asarray(
+        [jaxlie.SE3(jnp.asarray(p)).inverse().translation() for p in c_from_w]), axis=0), axis=1)
+    scene_scale = float(steps.mean() / 0.1)
+    base = opt.OptimConfig(scene_scale=scene_scale, lod_factors=(4, 2, 1),
+                           optimize_poses=False, prune_every=50, prune_max_radius=0.5 * w,
+                           background=(0.0, 0.0, 0.0))
+    cap_kf = int(2 ** np.ceil(np.log2(len(train_t))))
+    insert_fn = _insert_fn(args.max_samples)
+    step = jax.jit(opt.optimize_step)
+
+    @jax.jit
+    def render_fn(params, alive, kf, slot):
+        c = dict(params)
+        return opt.render_keyframe(c, alive, kf, slot, 2, base)[0]
+
+    @jax.jit
+    def render_test(g, poses, intr_):
+        return render_rig(g, jaxlie.SE3(poses), intr_, w, h).rgb
+
+    test_poses = [cam_from_world[t] for t in test_t]
+    test_images = [images[t] for t in test_t]
+
+    def fresh(config, perturb=None):
+        g = Gaussians.empty(args.capacity, 0)
+        rel_ = rel if perturb is None else perturb["rel"]
+        return opt.init_state(g, cap_kf, (k, h, w), jnp.asarray(rel_), jnp.asarray(intr),
+                              central, config)
+
+    def stream(config, scheduling, seed, perturb=None):
+        s = sch.frequency_scheduler(sch.SchedulerConfig(
+            num_levels=3, scheduling=scheduling, steps_per_level=args.steps_per_level))
+        upd = jax.jit(s.update)
+        sample = jax.jit(s.sample)
+        st = fresh(config, perturb)
+        ss = s.init(cap_kf)
+        key = jax.random.PRNGKey(seed)
+        t0 = time.time()
+        nsteps = 0
+        for slot, t in enumerate(train_t):
+            pose = c_from_w[t] if perturb is None else perturb["central"][slot]
+            st = opt.add_keyframe(st, slot, images[t], pose)
+            st, _ = _insert(insert_fn, st, slot, images[t], depths[t], args.max_samples,
+                            args.sky_depth, render_fn)
+            ss = s.add(ss, slot, sch.gt_spectral_pyramid(
+                jnp.asarray(images[t], jnp.float32) / 255.0, (4, 2, 1)))
+            for _ in range(args.iters):
+                key, sk = jax.random.split(key)
+                kf = int(sample(ss, sk))
+                lvl = int(ss.level[kf])
+                st, m = step(st, opt.Batch(jnp.asarray(kf, jnp.int32), lvl))
+                ss = upd(ss, kf, lvl, m["render_x"])
+                nsteps += 1
+        return st, ss, nsteps, time.time() - t0
+
+    # ---- timings
+    if "timing" in args.figures:
+        st = fresh(base)
+        st = opt.add_keyframe(st, 0, images[0], c_from_w[0])
+        st, _ = _insert(insert_fn, st, 0, images[0], depths[0], args.max_samples,
+                        args.sky_depth, render_fn)
+        b = opt.Batch(jnp.asarray(0, jnp.int32), 2)
+        t0 = time.time()
+        st1, m = step(st, b)
+        jax.block_until_ready(m["loss"])
+        compile_s = time.time() - t0
+        reps = []
+        for _ in range(3):
+            t0 = time.time()
+            s2 = st1
+            for _ in range(10):
+                s2, m = step(s2, b)
+            jax.block_until_ready(m["loss"])
+            reps.append(time.time() - t0)
+        cams = opt.camera_poses(st.params, st.keyframes, 0)
+
+        @jax.jit
+        def fb(g):
+            return jax.value_and_grad(
+                lambda gg: jnp.mean(render_rig(gg, jaxlie.SE3(cams), st.keyframes.intrinsics,
+                                               w, h).rgb))(g)
+
+        jax.block_until_ready(fb(st.gaussians()))
+        t0 = time.time()
+        for _ in range(10):
+            out = fb(st.gaussians())
+        jax.block_until_ready(out)
+        render_only = time.time() - t0
+        _emit(figure="step_time", what="10 steps, 1 keyframe x 3 cams, 320x240 full res",
+              render_fwd_bwd_only_10x_s=render_only,
+              num_gaussians=int(jnp.sum(st.alive)), capacity=st.alive.shape[0],
+              seconds_min=min(reps), seconds_all=reps, first_call_s=compile_s)
+        s = sch.frequency_scheduler()
+        ss = s.add(s.init(cap_kf), 0, jnp.ones(4))
+        upd = jax.jit(s.update)
+        x = m["render_x"]
+        jax.block_until_ready(upd(ss, 0, 2, x).r)
+        reps = []
+        for _ in range(5):
+            t0 = time.time()
+            for _ in range(100):
+                ss = upd(ss, 0, 2, x)
+            jax.block_until_ready(ss.r)
+            reps.append((time.time() - t0) / 100)
+        gt = jnp.asarray(images[0], jnp.float32) / 255.0
+        xr = jax.jit(sch.spectral_mass)
+        jax.block_until_ready(xr(gt))
+        t0 = time.time()
+        for _ in range(20):
+            jax.block_until_ready(xr(gt))
+        _emit(figure="scheduler_update_time", update_ms_min=1e3 * min(reps),
+              spectral_mass_3cams_full_res_ms=1e3 * (time.time() - t0) / 20,
+              note="update uses render_x computed inside the jitted step (its FFT is in "
+                   "the step time); spectral_mass ms = the FFT of 3 full-res images alone")
+
+    results = {}
+    if "onthefly" in args.figures:
+        for sched in (True, False):
+            st, ss, n, secs = stream(base, sched, args.seed)
+            p = _psnr_test(st, test_poses, test_images, intr, render_test)
+            results[sched] = (st, n)
+            _emit(figure="on_the_fly", scheduling=sched, frames=args.frames,
+                  keyframes=len(train_t), test_views=len(test_t) * k, steps=n,
+                  iters_per_keyframe=args.iters, psnr_test=p,
+                  num_gaussians=int(jnp.sum(st.alive)), capacity=int(st.alive.shape[0]),
+                  levels=np.bincount(np.asarray(ss.level)[: len(train_t)], minlength=3).tolist(),
+                  seconds=secs, step_compiles=step._cache_size())
+    if "ceiling" in args.figures:
+        st = fresh(base)
+        for slot, t in enumerate(train_t):
+            st = opt.add_keyframe(st, slot, images[t], c_from_w[t])
+            st, _ = _insert(insert_fn, st, slot, images[t], depths[t], args.max_samples,
+                            args.sky_depth, render_fn)
+        n = args.ceiling_factor * args.iters * len(train_t)
+        t0 = time.time()
+        chunk = args.iters * len(train_t)
+        for c in range(args.ceiling_factor):
+            st, _ = opt.refine(step, st, chunk, jax.random.PRNGKey(100 + c))
+            p = _psnr_test(st, test_poses, test_images, intr, render_test)
+            _emit(figure="ceiling", factor_done=c + 1, factor_target=args.ceiling_factor,
+                  steps=(c + 1) * chunk, psnr_test=p, num_gaussians=int(jnp.sum(st.alive)),
+                  seconds=time.time() - t0, total_steps_target=n)
+    if "pose" in args.figures:
+        rng = np.random.default_rng(args.seed)
+
+        def perturb_pose(p7):
+            ax = rng.normal(size=3)
+            ax /= np.linalg.norm(ax)
+            dt = rng.normal(size=3)
+            dt /= np.linalg.norm(dt)
+            d = jaxlie.SE3.exp(jnp.asarray(np.r_[0.05 * dt, np.deg2rad(1.0) * ax], jnp.float32))
+            return np.asarray((d @ jaxlie.SE3(jnp.asarray(p7))).wxyz_xyz)
+
+        pert = {"central": [perturb_pose(c_from_w[t]) for t in train_t],
+                "rel": np.stack([rel[i] if i == central else perturb_pose(rel[i])
+                                 for i in range(k)])}
+        cfg = opt.OptimConfig(**{**base.__dict__, "optimize_poses": True,
+                                 "lr_pose_rot": args.lr_pose_rot,
+                                 "lr_rel_rot": args.lr_pose_rot,
+                                 "lr_pose_trans": args.lr_pose_trans,
+                                 "lr_rel_trans": args.lr_pose_trans})
+
+        def errors(st):
+            rot, tr = [], []
+            for slot, t in enumerate(train_t):
+                cams = opt.camera_poses(st.params, st.keyframes, slot)
+                for i in range(k):
+                    gt_i = jaxlie.SE3(jnp.asarray(cam_from_world[t, i]))
+                    e = jaxlie.SE3(cams[i]) @ gt_i.inverse()
+                    e_w = (jaxlie.SE3(cams[i]).inverse().translation()
+                           - gt_i.inverse().translation())
+                    rot.append(float(jnp.linalg.norm(e.rotation().log())))
+                    tr.append(float(jnp.linalg.norm(e_w)))
+            return float(np.rad2deg(np.mean(rot))), float(100 * np.mean(tr))
+
+        st0 = fresh(cfg, pert)
+        for slot, t in enumerate(train_t):
+            st0 = opt.add_keyframe(st0, slot, images[t], pert["central"][slot])
+        before = errors(st0)
+        st, ss, n, secs = stream(cfg, True, args.seed, perturb=pert)
+        after = errors(st)
+        p = _psnr_test(st, test_poses, test_images, intr, render_test)
+        _emit(figure="pose_refinement", steps=n, rot_err_deg_before=before[0],
+              trans_err_cm_before=before[1], rot_err_deg_after=after[0],
+              trans_err_cm_after=after[1], psnr_test_gt_poses=p, seconds=secs,
+              lr_pose_rot=args.lr_pose_rot, lr_pose_trans_scene_units=args.lr_pose_trans,
+              scene_scale=scene_scale)
+    _emit(figure="meta", uptime_str=subprocess.run(["uptime"], capture_output=True,
+                                                   text=True).stdout.strip(),
+          step_compiles_total=step._cache_size(), frames=args.frames, width=w, height=h,
+          scene_scale=scene_scale, max_samples=args.max_samples)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scene_dir", required=True)
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--max_samples", type=int, default=1024)
+    ap.add_argument("--capacity", type=int, default=65536)
+    ap.add_argument("--sky_depth", type=float, default=300.0)
+    ap.add_argument("--steps_per_level", type=int, default=3)
+    ap.add_argument("--ceiling_factor", type=int, default=20)
+    ap.add_argument("--lr_pose_rot", type=float, default=1e-3)
+    ap.add_argument("--lr_pose_trans", type=float, default=4e-4)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--figures", default="timing,onthefly,ceiling,pose")
+    run(ap.parse_args())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,269 @@
+"""Tests of the joint optimisation step on tiny synthetic Gaussian scenes (48x32)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+import pytest
+from skimage.metrics import structural_similarity
+
+from jaxrig import optimize as opt
+from jaxrig.gaussians import Gaussians
+from jaxrig.render import render, render_rig
+
+W, H, K, CENTRAL = 48, 32, 3, 1
+C0, C1 = 0.28209479177387814, 0.4886025119029199
+
+
+def _se3(rot_y_deg=0.0, t=(0.0, 0.0, 0.0), rot_x_deg=0.0):
+    r = jaxlie.SO3.from_y_radians(np.deg2rad(rot_y_deg)) @ jaxlie.SO3.from_x_radians(
+        np.deg2rad(rot_x_deg))
+    return jaxlie.SE3.from_rotation_and_translation(r, jnp.asarray(t, jnp.float32))
+
+
+def _rig():
+    """3 cameras: central looking +z, the others yawed by ±12° and shifted by ±0.2 m."""
+    rel = [_se3(12.0, (0.2, 0.0, 0.0)), _se3(), _se3(-12.0, (-0.2, 0.0, 0.0))]
+    return jnp.stack([r.wxyz_xyz for r in rel])
+
+
+def _gaussians(n=300, seed=0, sh_degree=0, capacity=None):
+    rng = np.random.default_rng(seed)
+    cap = capacity or n
+    means = np.zeros((cap, 3), np.float32)
+    means[:n] = np.stack(
+        [rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(4, 8, n)], -1)
+    g = Gaussians.empty(cap, sh_degree)
+    sh = np.zeros(g.sh.shape, np.float32)
+    sh[:n, 0] = rng.uniform(-1.5, 1.5, (n, 3))
+    if sh_degree > 0:
+        sh[:n, 1:] = rng.normal(0, 1.0, (n, sh.shape[1] - 1, 3))
+    alive = np.arange(cap) < n
+    return Gaussians(
+        means=jnp.asarray(means),
+        log_scales=jnp.full((cap, 3), np.log(0.15), jnp.float32),
+        quats=g.quats,
+        opacity_logits=jnp.full((cap,), 1.0, jnp.float32),
+        sh=jnp.asarray(sh),
+        alive=jnp.asarray(alive),
+    )
+
+
+def _intrinsics():
+    return jnp.tile(jnp.array([[40.0, 40.0, W / 2, H / 2]], jnp.float32), (K, 1))
+
+
+def _central_poses(num):
+    return [_se3(3.0 * t, (0.3 * t, 0.0, -0.2 * t)).wxyz_xyz for t in range(num)]
+
+
+def _gt_images(g, central7, rel7):
+    cams = jnp.stack([(jaxlie.SE3(r) @ jaxlie.SE3(central7)).wxyz_xyz for r in rel7])
+    res = render_rig(g, jaxlie.SE3(cams), _intrinsics(), W, H)
+    return np.asarray(jnp.clip(res.rgb, 0, 1))
+
+
+def _state(g_true, g_init, num_kf=2, capacity=4, config=opt.OptimConfig(lod_factors=(2, 1))):
+    rel = _rig()
+    st = opt.init_state(g_init, capacity, (K, H, W), rel, _intrinsics(), CENTRAL, config)
+    for t, c in enumerate(_central_poses(num_kf)):
+        st = opt.add_keyframe(st, t, _gt_images(g_true, c, rel), c)
+    return st
+
+
+def test_dssim_equals_skimage():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 1, (H, W, 3)).astype(np.float32)
+    b = np.clip(a + rng.normal(0, 0.1, a.shape), 0, 1).astype(np.float32)
+    _, smap = structural_similarity(a, b, channel_axis=-1, gaussian_weights=True, sigma=1.5,
+                                    use_sample_covariance=False, data_range=1.0, full=True)
+    np.testing.assert_allclose(float(opt.dssim(a, b)), 1.0 - smap.mean(), atol=1e-5)
+    l1 = np.abs(a - b).mean()
+    np.testing.assert_allclose(float(opt.photometric_loss(a, b)),
+                               0.8 * l1 + 0.2 * (1.0 - smap.mean()), atol=1e-5)
+
+
+def _grads(st, slot=0, level=1):
+    def f(p):
+        return opt._loss(p, st.alive, st.keyframes, jnp.asarray(slot), level, st.config)[0]
+
+    return jax.jit(jax.grad(f))(st.params)
+
+
+def test_camera_gradients_reach_cam_from_central_only():
+    g = _gaussians()
+    g_init = dataclasses.replace(g, means=g.means + 0.02)
+    st = _state(g, g_init)
+    gr = _grads(st, slot=0)
+    # parameters: one central delta per keyframe slot, one relative delta per camera;
+    # there is no per-timestep pose of a non-central camera to receive a gradient.
+    cam_keys = {k: v.shape for k, v in st.params.items() if k not in opt.GAUSSIAN_KEYS}
+    assert cam_keys == {"central_delta": (4, 6), "rel_delta": (K, 6), "exposure": (4, K, 3, 4)}
+    rel = np.asarray(gr["rel_delta"])
+    assert np.all(np.abs(rel[[0, 2]]).max(axis=1) > 0)  # non-central cameras
+    assert np.all(rel[CENTRAL] == 0)  # the central camera has no relative transform
+    cen = np.asarray(gr["central_delta"])
+    assert np.abs(cen[0]).max() > 0 and np.all(cen[1:] == 0)  # only the batch's keyframe
+    # Oracle: a left delta on cam_from_central_k is a left delta on that camera's
+    # cam_from_world, so its gradient equals render's own pose_delta gradient.
+    cams = opt.camera_poses(st.params, st.keyframes, 0)
+    gt = st.keyframes.images[0].astype(jnp.float32) / 255.0
+
+    def via_render(d):
+        res = render_rig(st.gaussians(), jaxlie.SE3(cams), _intrinsics(), W, H, pose_delta=d)
+        return jnp.mean(opt.photometric_loss(res.rgb, gt))
+
+    ref = np.asarray(jax.jit(jax.grad(via_render))(jnp.zeros((K, 6))))
+    np.testing.assert_allclose(rel[[0, 2]], ref[[0, 2]], rtol=2e-3, atol=1e-6)
+
+
+def test_sh_detached_from_camera_update():
+    g = _gaussians(sh_degree=1)
+    g_init = dataclasses.replace(g, means=g.means + 0.02, sh=g.sh * 0.8)
+    st = _state(g, g_init)
+    gr = _grads(st, slot=0)
+    cams = opt.camera_poses(st.params, st.keyframes, 0)
+    gt = st.keyframes.images[0].astype(jnp.float32) / 255.0
+    gi = st.gaussians()
+
+    # Oracle 1 (camera path): each camera renders degree-0 Gaussians whose colour was
+    # evaluated in NumPy at that camera's (constant) centre: camera gradients that do
+    # not flow through SH at all.
+    def baked_np(pose7):
+        campos = np.asarray(jaxlie.SE3(pose7).inverse().translation(), np.float64)
+        d = np.asarray(gi.means, np.float64) - campos[None]
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        sh = np.asarray(gi.sh, np.float64)
+        rgb = C0 * sh[:, 0] - C1 * d[:, 1:2] * sh[:, 1] + C1 * d[:, 2:3] * sh[:, 2] \
+            - C1 * d[:, 0:1] * sh[:, 3]
+        rgb = np.maximum(rgb + 0.5, 0.0)
+        return jnp.asarray(((rgb - 0.5) / C0)[:, None, :], jnp.float32)
+
+    baked = [baked_np(cams[k]) for k in range(K)]
+
+    def camera_path(rel_delta):
+        p = dict(st.params, rel_delta=rel_delta)
+        poses = opt.camera_poses(p, st.keyframes, 0)
+        loss = 0.0
+        for k in range(K):
+            gk = Gaussians(gi.means, gi.log_scales, gi.quats, gi.opacity_logits, baked[k],
+                           gi.alive)
+            res = render(gk, jaxlie.SE3(poses[k]), _intrinsics()[k], W, H)
+            loss = loss + opt.photometric_loss(res.rgb, gt[k]) / K
+        return loss
+
+    ref_cam = np.asarray(jax.jit(jax.grad(camera_path))(st.params["rel_delta"]))
+    np.testing.assert_allclose(np.asarray(gr["rel_delta"]), ref_cam, rtol=2e-3, atol=1e-6)
+
+    # The plain (non-detached) camera gradient differs: the test above is sensitive.
+    def plain(rel_delta):
+        p = dict(st.params, rel_delta=rel_delta)
+        poses = opt.camera_poses(p, st.keyframes, 0)
+        res = render_rig(gi, jaxlie.SE3(poses), _intrinsics(), W, H)
+        return jnp.mean(opt.photometric_loss(res.rgb, gt))
+
+    ref_plain = np.asarray(jax.jit(jax.grad(plain))(st.params["rel_delta"]))
+    agree = np.abs(np.asarray(gr["rel_delta"]) - ref_cam).max()
+    assert np.abs(ref_plain - ref_cam).max() > 10 * agree
+
+    # Oracle 2 (Gaussian path): SH gradients are those of the plain loss with cameras
+    # held fixed; the camera path adds nothing to them.
+    def sh_plain(sh_dc, sh_rest):
+        gg = dataclasses.replace(gi, sh=jnp.concatenate([sh_dc, sh_rest], 1))
+        res = render_rig(gg, jaxlie.SE3(cams), _intrinsics(), W, H)
+        return jnp.mean(opt.photometric_loss(res.rgb, gt))
+
+    dc, rest = jax.jit(jax.grad(sh_plain, argnums=(0, 1)))(st.params["sh_dc"], st.params["sh_rest"])
+    np.testing.assert_allclose(np.asarray(gr["sh_dc"]), np.asarray(dc), rtol=2e-3, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(gr["sh_rest"]), np.asarray(rest), rtol=2e-3,
+                               atol=1e-7)
+    # and the camera path's own SH gradient is exactly zero
+    # (the camera path's own SH gradient is zero by construction: its colours are
+    # constants, so there is no SH input to differentiate.)
+
+
+def test_second_step_same_bucket_does_not_recompile():
+    g = _gaussians()
+    st = _state(g, dataclasses.replace(g, means=g.means + 0.02))
+    traces = []
+
+    def counted(s, b):
+        traces.append(b.level)
+        return opt.optimize_step(s, b)
+
+    step = jax.jit(counted)
+    st, _ = step(st, opt.Batch(jnp.asarray(0, jnp.int32), 0))
+    st, _ = step(st, opt.Batch(jnp.asarray(1, jnp.int32), 0))  # other keyframe, same level
+    st, _ = step(st, opt.Batch(jnp.asarray(0, jnp.int32), 0))
+    assert traces == [0]
+    st, _ = step(st, opt.Batch(jnp.asarray(1, jnp.int32), 1))  # new level: one new trace
+    st, _ = step(st, opt.Batch(jnp.asarray(0, jnp.int32), 1))
+    assert traces == [0, 1]
+    assert step._cache_size() == 2
+
+
+def test_loss_decreases_on_tiny_scene():
+    g = _gaussians(n=250)
+    rng = np.random.default_rng(3)
+    g_init = dataclasses.replace(
+        g,
+        means=g.means + jnp.asarray(rng.normal(0, 0.05, g.means.shape), jnp.float32),
+        sh=g.sh + jnp.asarray(rng.normal(0, 0.3, g.sh.shape), jnp.float32),
+        opacity_logits=g.opacity_logits - 1.0,
+    )
+    cfg = opt.OptimConfig(lod_factors=(2, 1), lr_means=1e-3, lr_sh_dc=2e-2)
+    st = _state(g, g_init, config=cfg)
+    step = jax.jit(opt.optimize_step)
+    losses = []
+    for i in range(40):
+        st, m = step(st, opt.Batch(jnp.asarray(i % 2, jnp.int32), 1))
+        losses.append(float(m["loss"]))
+    assert np.all(np.isfinite(losses))
+    assert np.mean(losses[-4:]) < 0.6 * np.mean(losses[:2]), losses
+
+
+def test_pruning_at_cadence_and_exposure_gradient():
+    g = _gaussians(n=200)
+    faint = g.opacity_logits.at[:20].set(-9.0)  # opacity ~1e-4 < 5e-3
+    g_init = dataclasses.replace(g, opacity_logits=faint)
+    cfg = opt.OptimConfig(lod_factors=(2, 1), prune_every=2, exposure=True)
+    st = _state(g, g_init, config=cfg)
+    step = jax.jit(opt.optimize_step)
+    st1, m1 = step(st, opt.Batch(jnp.asarray(0, jnp.int32), 1))
+    assert int(m1["pruned"]) == 0 and int(m1["num_alive"]) == 200  # not at the cadence
+    st2, m2 = step(st1, opt.Batch(jnp.asarray(0, jnp.int32), 1))
+    assert int(m2["pruned"]) == 20 and not np.any(np.asarray(st2.alive[:20]))
+    ex0 = np.asarray(st.params["exposure"])
+    ex2 = np.asarray(st2.params["exposure"])
+    assert np.abs(ex2[0] - ex0[0]).max() > 0  # trained keyframe's exposure moved
+    assert np.all(ex2[1] == ex0[1])  # the other keyframe's did not
+
+
+def test_set_gaussians_grows_and_resets_moments():
+    g = _gaussians(n=100, capacity=128)
+    st = _state(g, g)
+    step = jax.jit(opt.optimize_step)
+    st, _ = step(st, opt.Batch(jnp.asarray(0, jnp.int32), 1))
+    big = _gaussians(n=150, capacity=256, seed=0)
+    big = dataclasses.replace(big, means=big.means.at[:100].set(st.params["means"][:100]))
+    st2 = opt.set_gaussians(st, big)
+    mu = st2.opt_state[0].mu["means"]
+    assert mu.shape == (256, 3)
+    np.testing.assert_array_equal(np.asarray(mu[:100]),
+                                  np.asarray(st.opt_state[0].mu["means"][:100]))
+    assert np.all(np.asarray(mu[100:]) == 0)
+    st3, m = step(st2, opt.Batch(jnp.asarray(0, jnp.int32), 1))
+    assert np.isfinite(float(m["loss"])) and int(m["num_alive"]) == 150
+
+
+@pytest.mark.parametrize("level", [0])
+def test_lod_level_renders_downsampled(level):
+    g = _gaussians()
+    st = _state(g, g)
+    rgb, _ = opt.render_keyframe(st.params, st.alive, st.keyframes, 0, level, st.config)
+    assert rgb.shape == (K, H // 2, W // 2, 3)
+    # the coarse render of the true model is close to the box-downsampled ground truth
+    gt = opt._gt_at_level(st.keyframes, 0, 2)
+    assert float(jnp.mean(jnp.abs(jnp.clip(rgb, 0, 1) - gt))) < 0.1
