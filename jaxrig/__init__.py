@@ -9,9 +9,11 @@ from jaxrig import camera as camera
 from jaxrig import depth as depth
 from jaxrig import features as features
 from jaxrig import metrics as metrics
+from jaxrig import optimize as optimize
 from jaxrig import ransac as ransac
 from jaxrig import rig as rig
 from jaxrig import sampling as sampling
+from jaxrig import scheduler as scheduler
 from jaxrig.gaussians import Gaussians as Gaussians
 from jaxrig.render import render as render
 from jaxrig.render import render_rig as render_rig
