@@ -19,7 +19,8 @@ buckets so a second run with similar sizes does not recompile):
    ``max_tracks`` longest kept.
 4. Initialisation: the frame pair with the largest parallax (median homography transfer
    error of its verified matches, among pairs with enough matches; below
-   ``min_parallax_px`` the status is `Status.NEED_MORE_FRAMES`), two-view pose from
+   ``max(min_parallax_px, min_parallax_ratio · epipolar error)`` the status is
+   `Status.NEED_MORE_FRAMES`), two-view pose from
    ``E = Kᵀ F K`` for each focal candidate (``focal_candidates`` · image width), then
    resection of the other frames (``cv2.solvePnPRansac`` at that focal) and linear
    triangulation. The BA (`jaxrig.ba.central_ba`: focal, poses, points; Schur; Huber +
@@ -100,8 +101,9 @@ class BootstrapConfig:
       min_features: fewer keypoints than this in a camera frame is an error.
       max_tracks: central-camera tracks kept (longest first).
       min_init_matches: verified matches needed for an initialisation pair.
-      min_parallax_px: median homography transfer error of the best pair below this →
-        `Status.NEED_MORE_FRAMES`.
+      min_parallax_px, min_parallax_ratio: the best pair's median homography transfer
+        error must exceed ``max(min_parallax_px, min_parallax_ratio * median epipolar
+        error)``, else `Status.NEED_MORE_FRAMES`.
       focal_candidates: initial focal guesses, as fractions of the image width.
       ba: LM settings of the central BA.
       rig_ba: LM settings of the joint rig BA (the focal valley of a nearly straight
@@ -109,6 +111,8 @@ class BootstrapConfig:
       pnp_hypotheses, pnp_threshold_px, min_pnp_inliers: batched PnP RANSAC settings.
       cross_time_window: camera k's frame t is matched to its parent's frames
         ``|t - t'| <= window``.
+      match_all_registered: also match against every registered camera (not only the
+        parent) at neighbouring timesteps.
       joint_ba: run the final joint rig BA.
       drop_unconnected: drop cameras that overlap nothing (with a warning) instead of raising.
       target_step: scale gauge, mean step between consecutive central camera centres.
@@ -116,18 +120,20 @@ class BootstrapConfig:
     """
 
     n_init: int = 8
-    features: ft.FeatureConfig = ft.FeatureConfig(max_features=1000)
+    features: ft.FeatureConfig = ft.FeatureConfig()
     min_features: int = 50
-    max_tracks: int = 1000
+    max_tracks: int = 2000
     min_init_matches: int = 40
-    min_parallax_px: float = 0.5
+    min_parallax_px: float = 0.3
+    min_parallax_ratio: float = 2.5
     focal_candidates: tuple[float, ...] = (0.6, 0.9, 1.4)
     rig_ba: ba.LMConfig = ba.LMConfig(max_iters=100, rounds=2, rtol=1e-9)
     ba: ba.LMConfig = ba.LMConfig(max_iters=40, rounds=2, rtol=1e-6)
     pnp_hypotheses: int = 512
     pnp_threshold_px: float = 3.0
     min_pnp_inliers: int = 20
-    cross_time_window: int = 3
+    cross_time_window: int = 8
+    match_all_registered: bool = False
     joint_ba: bool = True
     drop_unconnected: bool = False
     target_step: float = 0.1
@@ -247,15 +253,23 @@ def _tracks(feats_t: list[ft.Features], pairs: dict, max_tracks: int):
     return tracks[:max_tracks]
 
 
-def _parallax(pm: ft.PairMatch, fa: ft.Features, fb: ft.Features) -> float:
-    """Median homography transfer error (pixels) of a pair's verified matches."""
+def _parallax(pm: ft.PairMatch, fa: ft.Features, fb: ft.Features) -> tuple[float, float]:
+    """Median homography transfer error and median epipolar distance (pixels) of a pair.
+
+    Without parallax (static camera, pure rotation, or a planar scene) a homography
+    explains the matches as well as the fundamental matrix does.
+    """
     pa = fa.uv[pm.idx[:, 0]].astype(np.float64)
     pb = fb.uv[pm.idx[:, 1]].astype(np.float64)
     Hm, _ = cv2.findHomography(pa, pb, cv2.RANSAC, 2.0)
     if Hm is None:
-        return float("inf")
+        return float("inf"), 0.0
     q = np.c_[pa, np.ones(len(pa))] @ Hm.T
-    return float(np.median(np.linalg.norm(q[:, :2] / q[:, 2:] - pb, axis=1)))
+    h_err = float(np.median(np.linalg.norm(q[:, :2] / q[:, 2:] - pb, axis=1)))
+    lines = np.c_[pa, np.ones(len(pa))] @ pm.model.T
+    d = np.abs(np.sum(lines * np.c_[pb, np.ones(len(pb))], 1))
+    f_err = float(np.median(d / np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-12)))
+    return h_err, f_err
 
 
 def _triangulate(P1, P2, x1, x2):
@@ -493,9 +507,10 @@ def _camera_tree(feats, nm, config):
     k = len(feats)
     dist, _ = ft.match_distance_matrix([cam[0] for cam in feats], config.features)
     if k == 1:
-        return rig_mod.build_tree(dist, names=nm), dist
+        return rig_mod.build_tree(dist, names=nm), dist, set()
     overlap = np.isfinite(dist) & ~np.eye(k, dtype=bool)
     lonely = [i for i in range(k) if not overlap[i].any()]
+    cross = set(lonely)
     if lonely:
         # A camera that overlaps nobody at t = 0 may overlap somebody across time.
         others = [i for i in range(k) if i not in lonely] or list(range(k))
@@ -508,10 +523,12 @@ def _camera_tree(feats, nm, config):
         # get cross-time distances before giving up.
         central = rig_mod.central_camera(dist)
         reach = _reachable(dist, central)
-        extra = _cross_time_dist(feats, [i for i in range(k) if i not in reach], reach, config)
+        unreached = [i for i in range(k) if i not in reach]
+        cross |= set(unreached)
+        extra = _cross_time_dist(feats, unreached, reach, config)
         dist = np.where(np.isfinite(dist), dist, extra)
         tree = rig_mod.build_tree(dist, names=nm, drop_unconnected=config.drop_unconnected)
-    return tree, dist
+    return tree, dist, cross
 
 
 def _reachable(dist, c):
@@ -563,7 +580,7 @@ def bootstrap_from_features(
     diag["timing"] = timing
 
     # 2. Central camera and tree.
-    tree, dist = _camera_tree(feats, nm, config)
+    tree, dist, cross_time_cams = _camera_tree(feats, nm, config)
     m = tree.central
     diag["match_distance"] = dist.tolist()
     w, h = image_sizes[m]
@@ -588,15 +605,17 @@ def bootstrap_from_features(
     need = max(config.min_init_matches, int(0.25 * nmax))
     elig = [(ab, p) for ab, p in pairs.items() if p.num_verified >= need and p.model is not None]
     par = {ab: _parallax(p, fm[ab[0]], fm[ab[1]]) for ab, p in elig}
-    pair = max(par, key=par.get)
+    pair = max(par, key=lambda ab: par[ab][0])
+    h_err, f_err = par[pair]
     diag["init_pair"] = list(pair)
-    diag["init_parallax_px"] = par[pair]
-    if par[pair] < config.min_parallax_px:
+    diag["init_parallax_px"] = h_err
+    diag["init_epipolar_px"] = f_err
+    if h_err < max(config.min_parallax_px, config.min_parallax_ratio * f_err):
         return BootstrapResult(
             Status.NEED_MORE_FRAMES, None, tree,
             f"central camera {nm[m]}: no parallax over frames 0..{T - 1} (best pair {pair}: "
-            f"median homography transfer error {par[pair]:.2f} px < {config.min_parallax_px}); "
-            "static or purely rotating: wait for more frames", diag)
+            f"median homography transfer error {h_err:.2f} px vs epipolar error "
+            f"{f_err:.2f} px); static, purely rotating or planar: wait for more frames", diag)
 
     inits = []
     for frac in config.focal_candidates:
@@ -701,10 +720,13 @@ def bootstrap_from_features(
         for k in cams_layer:
             p = tree.parent[k]
             # The parent across time, and every other registered camera at nearby timesteps.
-            others = [j for j in range(K) if 0 <= tree.layer[j] < layer and j != p]
+            others = [j for j in range(K) if 0 <= tree.layer[j] < layer and j != p
+                      and config.match_all_registered]
             for t in range(T):
                 votes: dict[int, dict[int, int]] = {}
-                srcs = [(p, t2) for t2 in range(T) if abs(t - t2) <= config.cross_time_window]
+                # Cameras that only overlap across time match their parent at every timestep.
+                win = T if k in cross_time_cams else config.cross_time_window
+                srcs = [(p, t2) for t2 in range(T) if abs(t - t2) <= win]
                 srcs += [(j, t2) for j in others for t2 in range(max(0, t - 1), min(T, t + 2))]
                 for p, t2 in srcs:
                     pm = ft.match_pair(feats[k][t], feats[p][t2], config.features)

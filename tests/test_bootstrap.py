@@ -75,6 +75,7 @@ def evaluate(res, gt):
     return e["focal_rel_err"], e["rot_err_deg"], e["centre_err_rel"]
 
 
+@pytest.mark.slow
 def test_three_camera_rig_from_synthetic_tracks():
     feats, gt = make_rig_tracks()
     cfg = bs.BootstrapConfig()
@@ -152,3 +153,22 @@ def test_camera_overlapping_nobody_raises_or_is_dropped():
     focal = np.asarray(res.state.rig.focal)
     assert np.isnan(focal[2])
     np.testing.assert_allclose(focal[:2], [240.0, 260.0], rtol=0.01)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="the tree is found through cross-time matches, but the rear camera "
+                   "only shares ground points with the front one: the DLT P6P needs "
+                   "non-coplanar points (a planar-safe minimal solver is missing)", strict=False)
+def test_rear_camera_registers_through_cross_time_matches():
+    # Front and rear cameras share no point at t = 0; the rear camera sees later what the
+    # front camera saw earlier, so the tree must come from cross-time matches.
+    feats, gt = make_rig_tracks(yaws=(0.0, 180.0), focals=(240.0, 220.0), n_points=4000,
+                                speed=3.0)
+    dist0, _ = ft.match_distance_matrix([feats[0][0], feats[1][0]])
+    assert dist0[0, 1] == np.inf
+    res = bs.bootstrap_from_features(feats, [(W, H)] * 2, bs.BootstrapConfig(),
+                                     names=["front", "rear"])
+    assert res.status == bs.Status.OK
+    assert res.tree.parent in ((-1, 0), (1, -1))
+    f_err, r_err, c_err = evaluate(res, gt)
+    assert np.all(f_err < 0.01) and np.all(r_err < 0.5) and np.all(c_err < 0.01)
