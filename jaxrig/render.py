@@ -62,13 +62,16 @@ class RenderResult(eqx.Module):
     alpha: Array
     """``[H, W]`` float accumulated opacity ``1 − T_final``."""
     visible: Array
-    """``[N]`` bool, the Gaussian passed every cull and was binned into some tile."""
+    """``[N]`` bool, the Gaussian passed every cull (alive and finite, in front of the
+    near plane, ``det Σ₂ > 0``, ``o >= 1/255``, its box overlaps the image)."""
     radius: Array
     """``[N]`` int32 screen radius in pixels, ``max(rx, ry)`` (0 when not visible)."""
     means2d: Array
     """``[N, 2]`` float projected centres in pixels (0 when not visible)."""
     num_intersections: Array
-    """``[]`` int32 (tile, Gaussian) pairs needed for an exact render."""
+    """``[]`` int32 (tile, Gaussian) bounding-box pairs: the ``max_intersections``
+    capacity an exact render needs (pairs whose tile the ellipse cannot reach are
+    dropped after that, before sorting)."""
     overflow: Array
     """``[]`` int32 pairs dropped because ``max_intersections`` was too small."""
     truncated_pixels: Array
