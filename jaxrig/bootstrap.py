@@ -970,7 +970,9 @@ def rig_errors(state: BootstrapState, gt_world_from_cam: np.ndarray, gt_focal) -
                         np.float64)
         gt_rel = np.linalg.inv(gt[k, 0]) @ gt[m, 0]
         Rd = ck[:3, :3].T @ gt_rel[:3, :3]
-        rot_err.append(np.degrees(np.arccos(np.clip((np.trace(Rd) - 1) / 2, -1, 1))))
+        # Angle from the skew part and the trace together: accurate for small angles too.
+        s_ = np.linalg.norm([Rd[2, 1] - Rd[1, 2], Rd[0, 2] - Rd[2, 0], Rd[1, 0] - Rd[0, 1]])
+        rot_err.append(np.degrees(np.arctan2(0.5 * s_, 0.5 * (np.trace(Rd) - 1))))
         errs = []
         for t in range(T):
             c_est = (wfc[t] @ np.linalg.inv(ck))[:3, 3]
