@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import subprocess
+import sys
 import time
 
 import jax
@@ -175,6 +176,8 @@ def run(args):
                 st, m = step(st, opt.Batch(jnp.asarray(kf, jnp.int32), lvl))
                 ss = upd(ss, kf, lvl, m["render_x"])
                 nsteps += 1
+            print(f"keyframe {slot} t={t} steps={nsteps} {time.time() - t0:.0f}s "
+                  f"psnr={float(m['psnr']):.2f} level={lvl}", file=sys.stderr, flush=True)
         return st, ss, nsteps, time.time() - t0
 
     # ---- timings
