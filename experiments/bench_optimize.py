@@ -42,6 +42,8 @@ from jaxrig import scheduler as sch
 from jaxrig.gaussians import Gaussians
 from jaxrig.render import render_rig
 
+FILL_STRIDE = 5
+
 
 def _emit(**kw):
     kw["uptime"] = os.getloadavg()[0]
@@ -96,14 +98,57 @@ def _insert(insert_fn, state, slot, images_u8, depth, max_samples, sky_depth, re
     kf = state.keyframes
     cams = opt.camera_poses(state.params, kf, slot)
     mats = jnp.stack([jnp.asarray(_mat(c)) for c in cams])
-    renders = render_fn(state.params, state.alive, kf, jnp.asarray(slot))
+    renders, alpha = render_fn(state.params, state.alive, kf, jnp.asarray(slot))
     img = jnp.asarray(images_u8, jnp.float32) / 255.0
     d = np.where(np.isfinite(depth), depth, sky_depth).astype(np.float32)
     conf = np.ones_like(d)
     g, cnt = sampling.insert_with_growth(
         insert_fn, state.gaussians(), img, mats, kf.intrinsics, jnp.clip(renders, 0, 1),
         jnp.asarray(d), jnp.asarray(conf), num_cameras=img.shape[0], max_samples=max_samples)
-    return opt.set_gaussians(state, g), int(jnp.sum(cnt.inserted))
+    g, nfill = _fill(g, images_u8, depth, np.asarray(cams), kf.intrinsics, alpha,
+                     FILL_STRIDE, sky_depth)
+    return opt.set_gaussians(state, g), int(jnp.sum(cnt.inserted)) + nfill
+
+
+def _fill(g, images_u8, depth, cams7, intr, alpha, stride, sky_depth):
+    """Host-side fill: one Gaussian per ``stride``-th pixel the current render leaves
+    uncovered (``alpha < 0.5``), unprojected with GT depth (sky: ``sky_depth``), DC
+    colour from the image, isotropic scale ``z·stride / (2 f)``, opacity 0.5."""
+    k, h, w = depth.shape
+    means, cols, scales = [], [], []
+    for i in range(k):
+        ys, xs = np.mgrid[stride // 2 : h : stride, stride // 2 : w : stride]
+        sel = np.asarray(alpha[i])[ys, xs] < 0.5
+        ys, xs = ys[sel], xs[sel]
+        z = depth[i, ys, xs]
+        z = np.where(np.isfinite(z), z, sky_depth)
+        fx, fy, cx, cy = np.asarray(intr[i], np.float64)
+        pc = np.stack([(xs + 0.5 - cx) / fx * z, (ys + 0.5 - cy) / fy * z, z], -1)
+        wfc = np.asarray(jaxlie.SE3(jnp.asarray(cams7[i])).inverse().as_matrix(), np.float64)
+        means.append(pc @ wfc[:3, :3].T + wfc[:3, 3][None, :])
+        cols.append(images_u8[i, ys, xs].astype(np.float32) / 255.0)
+        scales.append(z / fx * stride * 0.5)
+    means, cols, scales = (np.concatenate(a) for a in (means, cols, scales))
+    alive = np.asarray(g.alive)
+    free = np.flatnonzero(~alive)
+    if free.size < means.shape[0]:
+        cap = int(2 ** np.ceil(np.log2(alive.sum() + means.shape[0])))
+        g = sampling.grow(g, cap)
+        alive = np.asarray(g.alive)
+        free = np.flatnonzero(~alive)
+    idx = free[: means.shape[0]]
+    sh = np.asarray(g.sh).copy()
+    sh[idx, 0] = (cols - 0.5) / 0.28209479177387814
+    g = Gaussians(
+        means=g.means.at[idx].set(jnp.asarray(means, jnp.float32)),
+        log_scales=g.log_scales.at[idx].set(
+            jnp.asarray(np.log(np.repeat(scales[:, None], 3, 1)), jnp.float32)),
+        quats=g.quats.at[idx].set(jnp.array([1.0, 0, 0, 0])),
+        opacity_logits=g.opacity_logits.at[idx].set(0.0),
+        sh=jnp.asarray(sh),
+        alive=g.alive.at[idx].set(True),
+    )
+    return g, int(idx.size)
 
 
 def _psnr_test(state, test_poses, test_images, intr, render_test):
@@ -117,6 +162,8 @@ def _psnr_test(state, test_poses, test_images, intr, render_test):
 
 
 def run(args):
+    global FILL_STRIDE
+    FILL_STRIDE = args.fill_stride
     setup_jax()
     images, depths, c_from_w, rel, intr, central, cam_from_world = _load(
         args.scene_dir, args.frames)
@@ -137,7 +184,8 @@ def run(args):
     @jax.jit
     def render_fn(params, alive, kf, slot):
         c = dict(params)
-        return opt.render_keyframe(c, alive, kf, slot, 2, base)[0]
+        rgb, res = opt.render_keyframe(c, alive, kf, slot, 2, base)
+        return rgb, res.alpha
 
     @jax.jit
     def render_test(g, poses, intr_):
@@ -325,6 +373,7 @@ def main():
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--max_samples", type=int, default=1024)
     ap.add_argument("--capacity", type=int, default=65536)
+    ap.add_argument("--fill_stride", type=int, default=5)
     ap.add_argument("--sky_depth", type=float, default=300.0)
     ap.add_argument("--steps_per_level", type=int, default=3)
     ap.add_argument("--ceiling_factor", type=int, default=20)
