@@ -29,6 +29,7 @@ import subprocess
 import sys
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jaxlie
@@ -249,9 +250,9 @@ def run(args):
             reps.append(time.time() - t0)
         cams = opt.camera_poses(st.params, st.keyframes, 0)
 
-        @jax.jit
+        @eqx.filter_jit
         def fb(g):
-            return jax.value_and_grad(
+            return eqx.filter_value_and_grad(
                 lambda gg: jnp.mean(render_rig(gg, jaxlie.SE3(cams), st.keyframes.intrinsics,
                                                w, h).rgb))(g)
 
