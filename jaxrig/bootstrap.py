@@ -176,6 +176,19 @@ def _bucket(n: int, lo: int = 64) -> int:
     return max(lo, 1 << int(np.ceil(np.log2(max(n, 1)))))
 
 
+def _pad(values, size: int, dtype) -> np.ndarray:
+    """``values [n, ...]`` zero-padded along axis 0 to ``[size, ...]`` (a capacity bucket)."""
+    values = np.asarray(values, dtype)
+    out = np.zeros((size,) + values.shape[1:], dtype)
+    out[: len(values)] = values
+    return out
+
+
+def _valid_mask(n: int, size: int) -> np.ndarray:
+    """``[size]`` bool, True for the first ``n`` (real) entries of a padded bucket."""
+    return np.arange(size) < n
+
+
 def _k_matrix(f: float, w: int, h: int) -> np.ndarray:
     return np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
 
@@ -641,14 +654,10 @@ def bootstrap_from_features(
             obs_uv.append(fm[t].uv[i])
     n_obs = len(obs_p)
     Pb, Ob = _bucket(P), _bucket(n_obs)
-    pt_idx = np.zeros(Ob, np.int32)
-    pt_idx[:n_obs] = obs_p
-    fr_idx = np.zeros(Ob, np.int32)
-    fr_idx[:n_obs] = obs_t
-    uv = np.zeros((Ob, 2), np.float32)
-    uv[:n_obs] = obs_uv
-    base_mask = np.zeros(Ob, bool)
-    base_mask[:n_obs] = True
+    pt_idx = _pad(obs_p, Ob, np.int32)
+    fr_idx = _pad(obs_t, Ob, np.int32)
+    uv = _pad(np.reshape(obs_uv, (n_obs, 2)), Ob, np.float32)
+    base_mask = _valid_mask(n_obs, Ob)
     cams_l, pts_l, masks = [], [], []
     for f0, Rt, X, has in inits:
         pts = np.zeros((Pb, 3), np.float32)
@@ -808,14 +817,10 @@ def bootstrap_from_features(
             kp_all = np.concatenate(kp_o)
             n = len(ps_all)
             Nb = _bucket(n)
-            Xo = np.zeros((Nb, 3), np.float32)
-            Xo[:n] = points_np[ps_all]
-            Fo = np.zeros(Nb, np.int32)
-            Fo[:n] = fr_all
-            Uo = np.zeros((Nb, 2), np.float32)
-            Uo[:n] = uv_all
-            Mo = np.zeros(Nb, bool)
-            Mo[:n] = True
+            Xo = _pad(points_np[ps_all], Nb, np.float32)
+            Fo = _pad(fr_all, Nb, np.int32)
+            Uo = _pad(np.reshape(uv_all, (n, 2)), Nb, np.float32)
+            Mo = _valid_mask(n, Nb)
             pk = jnp.asarray(np.array([image_sizes[k][0] / 2, image_sizes[k][1] / 2],
                                       np.float32))
             tb = time.perf_counter()
