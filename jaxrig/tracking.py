@@ -1,0 +1,1484 @@
+"""Online rig tracking (paper §3.1, "Subsequent Pose Estimation", Eq. 2–3).
+
+After the bootstrap (`jaxrig.bootstrap`), every new rig timestep t gets the pose of every
+camera from feature matches alone:
+
+1. **Features** of each camera's frame (`jaxrig.features.extract`, host, one thread per
+   camera). A missing frame (``None``) or one with too few keypoints (blocked, black)
+   gives that camera weight 0 for this timestep, with a warning naming camera and frame.
+2. **Prediction**: constant velocity on ``central_from_world``.
+3. **Per-camera 2D–3D matching** (`guided_match`): each camera k matches its keypoints
+   only against its own point subset ``subset[k]`` (capped at ``subset_size`` points,
+   refreshed at every keyframe from the points visible in camera k, its own points
+   first), searching a window of ``search_radius_px`` around each point's predicted
+   projection. The correspondences are padded to a power-of-two bucket ``[K, N]`` so the
+   solve compiles a handful of times per run.
+4. **Rig BA (Eq. 3)**, `rig_pose_lm`: only ``central_from_world(t)`` is solved for; camera
+   k is ``cam_from_central[k] @ central_from_world(t)`` with ``cam_from_central`` held
+   fixed. Levenberg–Marquardt through optimistix on the 6-dof left tangent delta, in
+   ``rounds`` IRLS rounds (Huber weights and a median + ``mad_k``·MAD rejection
+   recomputed at the current estimate before each). Per-camera weights:
+
+   * *balancing* — each camera's robust weight is capped at the median camera's:
+     ``b_k = min(1, n_med / n_k)`` with ``n_k`` camera k's inliers and ``n_med`` the median
+     of ``n_k`` over the cameras with at least ``min_camera_obs`` inliers (cameras below
+     that get ``b_k = 0``). A camera with 10× more points than the others then pulls
+     like the median camera, not like ten of them; cameras with few points keep their
+     natural (smaller) weight. (The paper defers its rule to an appendix we do not
+     have; this is ours.)
+   * *consistency (desync)* — from the second round on, camera k's median inlier error
+     ``e_k`` is compared with the median over cameras ``e_ref``; above
+     ``max(desync_ratio · e_ref, desync_min_px)`` the camera is down-weighted by
+     ``(desync_ratio · e_ref / e_k)²`` and reported (a desynchronised or mis-calibrated
+     camera has residuals no rigid pose can explain).
+
+   Option ``random_camera_grad`` (the paper's speed-up): each LM iteration linearises a
+   randomly chosen camera's residuals only, while the step is accepted on the cost over
+   all cameras (`rig_pose_random_camera`).
+5. **Fallback**: when the predicted start yields too few inliers, each camera's keypoints
+   are matched globally (no window) against the points of recent keyframes, the batched
+   JAX PnP RANSAC (`jaxrig.ransac`) runs for all cameras at once, the camera with the
+   most inliers gives the start, and steps 3–4 run again. If that fails too the timestep
+   is *lost*: the output is the prediction (never NaN) and tracking continues.
+6. **Keyframes**: a timestep becomes a keyframe for the whole rig when the median
+   displacement of its matched keypoints against their positions in the last keyframe
+   exceeds ``max(keyframe_disp_frac · W, keyframe_disp_px)`` (the on-the-fly NVS peer's
+   rule, NOTES.md) and at least ``keyframe_min_matches`` inliers remain — or when the
+   tracked inliers fall below ``keyframe_min_tracked_frac`` of those at the last keyframe
+   (so the map is refreshed before tracking starves).
+7. **Triangulation** at keyframes (`jaxrig.triangulate`): new points for each camera from
+   its previous keyframes (across time) and from overlapping cameras of the same
+   timestep (rig stereo, the baseline known from ``cam_from_central``); matches are
+   restricted by the epipolar (Sampson) distance of the known poses, points must pass
+   parallax, positive-depth and reprojection checks.
+8. Optional **windowed refinement** (``window_ba``): after each keyframe, a rig BA
+   (`jaxrig.ba.schur_lm`) over the last ``window_keyframes`` keyframes' central poses
+   and the points they observe (``cam_from_central`` fixed, or slowly refined with
+   ``refine_rig``); the oldest two keyframes of the window are held fixed (gauge and
+   scale).
+
+Ablation ``single_ba=True``: each camera is tracked on its own (same matching and solver
+with K = 1 per camera, vmapped), with no rig constraint: the paper's "Single BA" row. The
+outputs' ``cam_from_world[k]`` are then the cameras' own estimates and
+``central_from_world`` is the central camera's.
+
+State lives on the host (`TrackState`, a dataclass of NumPy arrays: picklable); the
+numeric kernels are pure JAX functions (`rig_pose_lm`, `single_pose_lm`), jitted here at
+the driver level with static shapes.
+
+Conventions: OpenCV axes, ``a_from_b`` transforms as ``[4, 4]`` float64 matrices on the
+host (jaxlie ``SE3`` inside the kernels), pixel centres at +0.5, world = the bootstrap's
+(central camera at t = 0, scaled so the mean step is 0.1).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import functools
+import time
+import warnings
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+import optimistix as optx
+from jax import Array
+
+from jaxrig import ba, ransac
+from jaxrig import features as ft
+from jaxrig import triangulate as tri
+
+__all__ = [
+    "KeyframeView",
+    "PointMap",
+    "RigPoseResult",
+    "TrackConfig",
+    "TrackOutput",
+    "TrackState",
+    "TrackingError",
+    "TrackingWarning",
+    "guided_match",
+    "init_tracking",
+    "rig_pose_lm",
+    "rig_pose_random_camera",
+    "single_pose_lm",
+    "track_timestep",
+]
+
+
+class TrackingError(ValueError):
+    """Tracking cannot use an input (message names camera and frame)."""
+
+
+class TrackingWarning(UserWarning):
+    """A recoverable problem with one camera or timestep (message names them)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackConfig:
+    """Settings of the tracker (static; hashable).
+
+    Attributes:
+      features: extraction settings (the map's descriptors come from the same extractor).
+      min_features: a camera frame with fewer keypoints is treated as blocked (weight 0).
+      subset_size: points per camera subset (the fixed Jacobian size per camera).
+      subset_max_age: subset candidates must have been seen within this many timesteps.
+      search_radius_px: guided-matching window around each predicted projection.
+      wide_radius_px: second, wider window when the first gives too few matches.
+      ratio: Lowe ratio test inside the window.
+      max_desc_dist: L2 distance of unit SIFT descriptors above which no match is made.
+      huber_px, rounds, max_steps, mad_k, min_reject_px: robust LM of the rig pose.
+      balance: inter-camera balancing (see module docstring).
+      min_camera_obs: a camera needs this many inliers to count in the rig solve.
+      desync_ratio, desync_min_px: per-camera consistency down-weighting (0 disables).
+      random_camera_grad: the paper's per-iteration random-camera linearisation.
+      min_inliers: fewer inliers in total → the prediction failed (fallback / lost).
+      pnp_hypotheses, pnp_threshold_px: fallback batched PnP RANSAC.
+      reloc_keyframes: recent keyframes whose points the fallback matches against.
+      keyframe_disp_frac, keyframe_disp_px, keyframe_min_matches,
+      keyframe_min_tracked_frac: the keyframe rule (module docstring).
+      keep_keyframes: keyframe views (features + associations) kept in the state.
+      tri_keyframes: previous keyframes of the same camera triangulated against.
+      tri_max_reproj_px, tri_min_parallax_deg, tri_max_sampson_px: triangulation checks.
+      stereo: rig-stereo triangulation between overlapping cameras of one timestep.
+      window_ba: windowed refinement after each keyframe.
+      window_keyframes: keyframes in the window.
+      refine_rig: let the window BA refine ``cam_from_central`` (damped, slow).
+      single_ba: ablation, each camera tracked independently (no rig constraint).
+      feature_threads: threads extracting the K cameras' features.
+      seed: PRNG seed (RANSAC, random-camera choice).
+    """
+
+    features: ft.FeatureConfig = ft.FeatureConfig()
+    min_features: int = 30
+    subset_size: int = 768
+    subset_max_age: int = 40
+    search_radius_px: float = 16.0
+    wide_radius_px: float = 48.0
+    ratio: float = 0.85
+    max_desc_dist: float = 0.7
+    huber_px: float = 1.5
+    rounds: int = 3
+    max_steps: int = 20
+    mad_k: float = 4.0
+    min_reject_px: float = 2.0
+    balance: bool = True
+    min_camera_obs: int = 8
+    desync_ratio: float = 3.0
+    desync_min_px: float = 1.5
+    random_camera_grad: bool = False
+    min_inliers: int = 20
+    pnp_hypotheses: int = 256
+    pnp_threshold_px: float = 4.0
+    reloc_keyframes: int = 4
+    keyframe_disp_frac: float = 0.03
+    keyframe_disp_px: float = 12.0
+    keyframe_min_matches: int = 30
+    keyframe_min_tracked_frac: float = 0.6
+    keep_keyframes: int = 8
+    tri_keyframes: int = 2
+    tri_max_reproj_px: float = 2.0
+    tri_min_parallax_deg: float = 1.0
+    tri_max_sampson_px: float = 1.5
+    stereo: bool = True
+    window_ba: bool = False
+    window_keyframes: int = 6
+    refine_rig: bool = False
+    single_ba: bool = False
+    feature_threads: int = 2
+    seed: int = 0
+
+
+# ----------------------------------------------------------------------------- host SE3
+
+
+def _inv(M: np.ndarray) -> np.ndarray:
+    """Inverse of rigid ``[..., 4, 4]`` transforms."""
+    R = M[..., :3, :3]
+    t = M[..., :3, 3]
+    out = np.zeros_like(M)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _to_wxyz_xyz(M: np.ndarray) -> np.ndarray:
+    """``[..., 4, 4]`` → ``[..., 7]`` float32 jaxlie ``wxyz_xyz``."""
+    from jaxrig.io.tum import matrix_to_quat_xyzw
+
+    q = matrix_to_quat_xyzw(M[..., :3, :3])
+    return np.concatenate([q[..., 3:4], q[..., :3], M[..., :3, 3]], -1).astype(np.float32)
+
+
+def _from_wxyz_xyz(v: np.ndarray) -> np.ndarray:
+    """``[..., 7]`` jaxlie ``wxyz_xyz`` → ``[..., 4, 4]`` float64."""
+    from jaxrig.io.tum import quat_xyzw_to_matrix
+
+    v = np.asarray(v, np.float64)
+    out = np.zeros(v.shape[:-1] + (4, 4))
+    out[..., :3, :3] = quat_xyzw_to_matrix(np.concatenate([v[..., 1:4], v[..., 0:1]], -1))
+    out[..., :3, 3] = v[..., 4:]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _rot_angle_deg(R: np.ndarray) -> float:
+    c = (np.trace(R) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+# ----------------------------------------------------------------------------- JAX kernels
+
+
+class RigPoseResult(eqx.Module):
+    """Result of the rig pose solve.
+
+    Attributes:
+      central_from_world: SE3 ``[]`` (``[K]`` in the single-camera vmapped form).
+      inlier: ``[K, N]`` bool, observations kept in the last round.
+      error_px: ``[K, N]`` reprojection error norms at the solution.
+      num_inliers: ``[K]`` int32.
+      median_error_px: ``[K]`` median inlier error per camera (nan without inliers).
+      balance_weight: ``[K]`` balancing factor ``b_k`` of the last round.
+      desync_weight: ``[K]`` consistency factor of the last round (1 = consistent).
+    """
+
+    central_from_world: jaxlie.SE3
+    inlier: Array
+    error_px: Array
+    num_inliers: Array
+    median_error_px: Array
+    balance_weight: Array
+    desync_weight: Array
+
+
+def _rig_errors(central_from_world, cam_from_central, focal, principal, points, uv):
+    """``(residual [K, N, 2], depth [K, N])`` of camera k seeing ``points[k]``."""
+    cfw = jax.vmap(lambda a: a @ central_from_world)(cam_from_central)
+    pc = jax.vmap(ba.se3_apply_one)(cfw, points)
+    z = pc[..., 2]
+    zs = jnp.where(jnp.abs(z) < 1e-6, 1e-6, z)
+    proj = focal[:, None, None] * pc[..., :2] / zs[..., None] + principal[:, None, :]
+    return proj - uv, z
+
+
+def _nanmedian_rows(x: Array, keep: Array) -> Array:
+    return jnp.nanmedian(jnp.where(keep, x, jnp.nan), axis=-1)
+
+
+def _weights(e, valid, thr, camera_weight, use_desync, *, huber, balance, min_camera_obs,
+             desync_ratio, desync_min_px):
+    """Per-observation sqrt-weights ``[K, N]`` and the per-camera factors of one round."""
+    inl = valid & (e <= thr)
+    n_k = jnp.sum(inl, axis=1)
+    has = (n_k >= min_camera_obs) & (camera_weight > 0)
+    n_med = jnp.nanmedian(jnp.where(has, n_k.astype(e.dtype), jnp.nan))
+    b = jnp.where(has, jnp.minimum(1.0, n_med / jnp.maximum(n_k, 1)), 0.0) if balance else \
+        jnp.where(has, 1.0, 0.0)
+    b = jnp.where(jnp.isfinite(b), b, 0.0)
+    e_k = _nanmedian_rows(e, inl)
+    e_ref = jnp.nanmedian(jnp.where(has, e_k, jnp.nan))
+    lim = jnp.maximum(desync_ratio * e_ref, desync_min_px)
+    d = jnp.where(has & (e_k > lim), (lim / jnp.maximum(e_k, 1e-9)) ** 2, 1.0)
+    d = jnp.where(use_desync & (desync_ratio > 0) & jnp.isfinite(d), d, 1.0)
+    w = camera_weight * b * d
+    sw = jnp.sqrt(w)[:, None] * jnp.sqrt(jnp.where(inl, ba.huber_weights(e, huber), 0.0))
+    return sw, inl, n_k, e_k, b, d
+
+
+def _threshold(e, valid, mad_k, min_reject_px):
+    ev = jnp.where(valid, e, jnp.nan)
+    med = jnp.nanmedian(ev)
+    mad = jnp.nanmedian(jnp.abs(ev - med))
+    thr = jnp.maximum(med + mad_k * mad, min_reject_px)
+    return jnp.where(jnp.isfinite(thr), thr, min_reject_px)
+
+
+def rig_pose_lm(
+    central_from_world: jaxlie.SE3,
+    cam_from_central: jaxlie.SE3,
+    focal: Array,
+    principal: Array,
+    points: Array,
+    uv: Array,
+    mask: Array,
+    camera_weight: Array,
+    *,
+    huber: float = 1.5,
+    rounds: int = 3,
+    max_steps: int = 20,
+    mad_k: float = 4.0,
+    min_reject_px: float = 2.0,
+    balance: bool = True,
+    min_camera_obs: int = 8,
+    desync_ratio: float = 3.0,
+    desync_min_px: float = 1.5,
+) -> RigPoseResult:
+    """Rig BA of Eq. 3: the central pose only, every camera through its fixed rig transform.
+
+    Minimises ``Σ_k Σ_j w_k ρ(‖π_k(cam_from_central[k] · T · X_kj) − x_kj‖)`` over ``T =
+    central_from_world`` with optimistix's Levenberg–Marquardt on the left tangent delta
+    (``T ← exp(δ) T``), in ``rounds`` IRLS rounds (see the module docstring for ρ, the
+    rejection, the balancing ``b_k`` and the consistency factor).
+
+    Args:
+      central_from_world: SE3 ``[]`` initial guess (world → central camera).
+      cam_from_central: SE3 batch ``[K]`` (fixed).
+      focal: ``[K]`` pixels; principal: ``[K, 2]`` pixels.
+      points: ``[K, N, 3]`` world points matched in camera k (padding anywhere finite).
+      uv: ``[K, N, 2]`` their observed pixels; mask: ``[K, N]`` bool, real correspondences.
+      camera_weight: ``[K]`` prior weight per camera in [0, 1] (0: missing / blocked).
+
+    Returns:
+      `RigPoseResult`.
+    """
+    T = central_from_world
+    K = points.shape[0]
+    solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
+    kw = dict(huber=huber, balance=balance, min_camera_obs=min_camera_obs,
+              desync_ratio=desync_ratio, desync_min_px=desync_min_px)
+    b = jnp.zeros((K,), points.dtype)
+    d = jnp.ones((K,), points.dtype)
+    for r in range(rounds):
+        res, z = _rig_errors(T, cam_from_central, focal, principal, points, uv)
+        e = jnp.sqrt(jnp.sum(res**2, -1) + 1e-20)
+        valid = mask & (z > 1e-6) & jnp.isfinite(e)
+        thr = _threshold(e, valid, mad_k, min_reject_px)
+        sw, inl, _, _, b, d = _weights(e, valid, thr, camera_weight, r > 0, **kw)
+
+        def fn(y, T0, sw=sw):
+            Tn = jaxlie.SE3.exp(y) @ T0
+            r_, _ = _rig_errors(Tn, cam_from_central, focal, principal, points, uv)
+            return r_ * sw[..., None]
+
+        sol = optx.least_squares(fn, solver, jnp.zeros((6,), points.dtype), args=T,
+                                 max_steps=max_steps, throw=False)
+        y = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, 0.0)
+        T = jaxlie.SE3.exp(y) @ T
+    res, z = _rig_errors(T, cam_from_central, focal, principal, points, uv)
+    e = jnp.sqrt(jnp.sum(res**2, -1) + 1e-20)
+    valid = mask & (z > 1e-6) & jnp.isfinite(e)
+    thr = _threshold(e, valid, mad_k, min_reject_px)
+    inl = valid & (e <= thr)
+    n_k = jnp.sum(inl, axis=1).astype(jnp.int32)
+    return RigPoseResult(T, inl, e, n_k, _nanmedian_rows(e, inl), b, d)
+
+
+def rig_pose_random_camera(
+    key: Array,
+    central_from_world: jaxlie.SE3,
+    cam_from_central: jaxlie.SE3,
+    focal: Array,
+    principal: Array,
+    points: Array,
+    uv: Array,
+    mask: Array,
+    camera_weight: Array,
+    *,
+    huber: float = 1.5,
+    rounds: int = 3,
+    max_steps: int = 20,
+    mad_k: float = 4.0,
+    min_reject_px: float = 2.0,
+    balance: bool = True,
+    min_camera_obs: int = 8,
+    desync_ratio: float = 3.0,
+    desync_min_px: float = 1.5,
+) -> RigPoseResult:
+    """`rig_pose_lm` with the paper's speed-up: each LM iteration linearises the residuals
+    of one randomly chosen camera (among those with weight), while the damped step is
+    accepted or rejected on the weighted cost over all cameras. Same arguments plus a PRNG
+    ``key``; a hand-written LM loop (optimistix has no hook for a per-step residual
+    subset)."""
+    T = central_from_world
+    K = points.shape[0]
+    kw = dict(huber=huber, balance=balance, min_camera_obs=min_camera_obs,
+              desync_ratio=desync_ratio, desync_min_px=desync_min_px)
+    b = jnp.zeros((K,), points.dtype)
+    d = jnp.ones((K,), points.dtype)
+    for r in range(rounds):
+        res, z = _rig_errors(T, cam_from_central, focal, principal, points, uv)
+        e = jnp.sqrt(jnp.sum(res**2, -1) + 1e-20)
+        valid = mask & (z > 1e-6) & jnp.isfinite(e)
+        thr = _threshold(e, valid, mad_k, min_reject_px)
+        sw, inl, _, _, b, d = _weights(e, valid, thr, camera_weight, r > 0, **kw)
+        cam_w = jnp.sum(sw, axis=1)
+        logits = jnp.where(cam_w > 0, 0.0, -jnp.inf)
+
+        def resid(y, T0, sw=sw):
+            Tn = jaxlie.SE3.exp(y) @ T0
+            r_, _ = _rig_errors(Tn, cam_from_central, focal, principal, points, uv)
+            return r_ * sw[..., None]  # [K, N, 2]
+
+        def body(i, s, resid=resid, logits=logits):
+            T0, lam, cost, k = s
+            k, sub = jax.random.split(k)
+            c = jax.random.categorical(sub, logits)
+            y0 = jnp.zeros((6,), points.dtype)
+            J = jax.jacfwd(lambda y: resid(y, T0)[c])(y0).reshape(-1, 6)
+            rc = resid(y0, T0)[c].reshape(-1)
+            H = J.T @ J
+            H = H + lam * jnp.diag(jnp.diagonal(H)) + 1e-9 * jnp.eye(6, dtype=H.dtype)
+            dy = jnp.linalg.solve(H, -J.T @ rc)
+            dy = jnp.where(jnp.all(jnp.isfinite(dy)), dy, 0.0)
+            cost_new = jnp.sum(resid(dy, T0) ** 2)
+            better = cost_new < cost
+            Tn = jaxlie.SE3.exp(dy) @ T0
+            T1 = jax.tree.map(lambda a, b_: jnp.where(better, a, b_), Tn, T0)
+            lam = jnp.where(better, lam * 0.3, lam * 10.0)
+            return T1, lam, jnp.where(better, cost_new, cost), k
+
+        key, sub = jax.random.split(key)
+        cost0 = jnp.sum(resid(jnp.zeros((6,), points.dtype), T) ** 2)
+        T, _, _, _ = jax.lax.fori_loop(0, max_steps, body,
+                                       (T, jnp.asarray(1e-3, points.dtype), cost0, sub))
+    res, z = _rig_errors(T, cam_from_central, focal, principal, points, uv)
+    e = jnp.sqrt(jnp.sum(res**2, -1) + 1e-20)
+    valid = mask & (z > 1e-6) & jnp.isfinite(e)
+    thr = _threshold(e, valid, mad_k, min_reject_px)
+    inl = valid & (e <= thr)
+    n_k = jnp.sum(inl, axis=1).astype(jnp.int32)
+    return RigPoseResult(T, inl, e, n_k, _nanmedian_rows(e, inl), b, d)
+
+
+def single_pose_lm(
+    cam_from_world: jaxlie.SE3,
+    focal: Array,
+    principal: Array,
+    points: Array,
+    uv: Array,
+    mask: Array,
+    camera_weight: Array,
+    **kwargs,
+) -> RigPoseResult:
+    """Ablation ("Single BA"): every camera's pose solved on its own, no rig constraint.
+
+    Args:
+      cam_from_world: SE3 batch ``[K]`` initial guesses; other arguments as `rig_pose_lm`.
+
+    Returns:
+      `RigPoseResult` whose ``central_from_world`` is the SE3 batch ``[K]`` of
+      ``cam_from_world`` and whose per-camera fields are ``[K, N]`` / ``[K]``.
+    """
+    ident = jaxlie.SE3.identity()
+    one = jaxlie.SE3(ident.wxyz_xyz[None, :])
+
+    def solve(T, f, p, X, u, m, w):
+        out = rig_pose_lm(T, one, f[None], p[None], X[None], u[None], m[None], w[None],
+                          **kwargs)
+        return jax.tree.map(lambda a: a, out)
+
+    out = jax.vmap(solve)(cam_from_world, focal, principal, points, uv, mask, camera_weight)
+    sq = lambda a: a[:, 0]  # noqa: E731
+    return RigPoseResult(out.central_from_world, sq(out.inlier), sq(out.error_px),
+                         sq(out.num_inliers), sq(out.median_error_px),
+                         sq(out.balance_weight), sq(out.desync_weight))
+
+
+_SOLVER_KEYS = ("huber", "rounds", "max_steps", "mad_k", "min_reject_px", "balance",
+                "min_camera_obs", "desync_ratio", "desync_min_px")
+
+
+def _solver_kwargs(config: TrackConfig) -> dict:
+    return {"huber": config.huber_px, "rounds": config.rounds, "max_steps": config.max_steps,
+            "mad_k": config.mad_k, "min_reject_px": config.min_reject_px,
+            "balance": config.balance, "min_camera_obs": config.min_camera_obs,
+            "desync_ratio": config.desync_ratio, "desync_min_px": config.desync_min_px}
+
+
+@functools.partial(jax.jit, static_argnames=_SOLVER_KEYS)
+def _rig_pose_jit(T, cfc, focal, principal, points, uv, mask, w, **kw):
+    return rig_pose_lm(T, cfc, focal, principal, points, uv, mask, w, **kw)
+
+
+@functools.partial(jax.jit, static_argnames=_SOLVER_KEYS)
+def _rig_pose_random_jit(key, T, cfc, focal, principal, points, uv, mask, w, **kw):
+    return rig_pose_random_camera(key, T, cfc, focal, principal, points, uv, mask, w, **kw)
+
+
+@functools.partial(jax.jit, static_argnames=_SOLVER_KEYS)
+def _single_pose_jit(T, focal, principal, points, uv, mask, w, **kw):
+    return single_pose_lm(T, focal, principal, points, uv, mask, w, **kw)
+
+
+@functools.partial(jax.jit, static_argnames=("num_hypotheses", "threshold_px"))
+def _pnp_jit(key, points, uv, valid, principal, num_hypotheses, threshold_px):
+    return ransac.pnp_ransac_batched(key, points, uv, valid, principal,
+                                     num_hypotheses=num_hypotheses, threshold_px=threshold_px,
+                                     min_inliers=12)
+
+
+# ----------------------------------------------------------------------------- host state
+
+
+@dataclasses.dataclass
+class PointMap:
+    """The 3D points of the map (host, capacity grows by concatenation).
+
+    Attributes:
+      xyz: ``[P, 3]`` float64 world points.
+      desc: ``[P, D]`` descriptor of each point's latest keyframe observation.
+      seen_by: ``[P]`` int64 bitmask of the cameras that observed the point.
+      last_seen: ``[P]`` int64 last timestep the point was an inlier.
+      num_obs: ``[P]`` int32 number of keyframe observations.
+      alive: ``[P]`` bool.
+    """
+
+    xyz: np.ndarray
+    desc: np.ndarray
+    seen_by: np.ndarray
+    last_seen: np.ndarray
+    num_obs: np.ndarray
+    alive: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+    def add(self, xyz, desc, cam_mask, t) -> np.ndarray:
+        """Append ``n`` points; returns their ids ``[n]``."""
+        n = len(xyz)
+        ids = np.arange(len(self), len(self) + n)
+        self.xyz = np.concatenate([self.xyz, np.asarray(xyz, np.float64).reshape(n, 3)])
+        self.desc = np.concatenate([self.desc, np.asarray(desc, self.desc.dtype)])
+        self.seen_by = np.concatenate([self.seen_by, np.asarray(cam_mask, np.int64)])
+        self.last_seen = np.concatenate([self.last_seen, np.full(n, t, np.int64)])
+        self.num_obs = np.concatenate([self.num_obs, np.full(n, 2, np.int32)])
+        self.alive = np.concatenate([self.alive, np.ones(n, bool)])
+        return ids
+
+
+@dataclasses.dataclass
+class KeyframeView:
+    """One keyframe timestep: per camera its features and their point associations.
+
+    Attributes:
+      t: timestep.
+      cam_from_world: ``[K, 4, 4]`` camera poses at the keyframe.
+      uv: per camera ``[N_k, 2]`` keypoints (``[0, 2]`` for a missing camera).
+      desc: per camera ``[N_k, D]`` descriptors.
+      pid: per camera ``[N_k]`` int64 point id of each keypoint (-1: none).
+    """
+
+    t: int
+    cam_from_world: np.ndarray
+    uv: list
+    desc: list
+    pid: list
+
+
+@dataclasses.dataclass
+class TrackState:
+    """Everything needed to continue tracking (host NumPy; picklable).
+
+    Attributes:
+      names: camera names.
+      central: central camera index.
+      focal: ``[K]`` pixels; principal: ``[K, 2]``; image_sizes: ``(W, H)`` per camera.
+      cam_from_central: ``[K, 4, 4]`` (fixed unless ``refine_rig``).
+      points: the `PointMap`.
+      subset: ``[K, subset_size]`` int64 point ids of each camera's subset (-1 padding).
+      keyframes: recent `KeyframeView` s (at most ``keep_keyframes``), oldest first.
+      keyframe_timesteps: every keyframe timestep so far (the bootstrap's included).
+      timesteps: every timestep tracked (bootstrap ones included), in order.
+      central_from_world: per timestep ``[4, 4]`` (list, aligned with ``timesteps``).
+      cam_from_world: per timestep ``[K, 4, 4]`` (rig: derived; single_ba: own).
+      lost: per timestep bool.
+      last_kf_inliers: inliers per camera at the last keyframe ``[K]``.
+      camera_status: per camera, the last reported condition ("ok", "missing", ...).
+      step: number of `track_timestep` calls (PRNG stream).
+    """
+
+    names: tuple
+    central: int
+    focal: np.ndarray
+    principal: np.ndarray
+    image_sizes: tuple
+    cam_from_central: np.ndarray
+    points: PointMap
+    subset: np.ndarray
+    keyframes: list
+    keyframe_timesteps: list
+    timesteps: list
+    central_from_world: list
+    cam_from_world: list
+    lost: list
+    last_kf_inliers: np.ndarray
+    camera_status: list
+    step: int = 0
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.names)
+
+    def points_world(self) -> tuple[np.ndarray, np.ndarray]:
+        """Alive map points ``[P, 3]`` (world) and ``[K, P]`` bool: which cameras saw each."""
+        a = self.points.alive
+        bits = self.points.seen_by[a]
+        seen = np.stack([(bits >> k) & 1 for k in range(self.num_cameras)]).astype(bool)
+        return self.points.xyz[a].copy(), seen
+
+    def camera_points(self, k: int) -> np.ndarray:
+        """World points ``[n, 3]`` of camera k's current subset."""
+        ids = self.subset[k]
+        return self.points.xyz[ids[ids >= 0]].copy()
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(timesteps [T], central_from_world [T, 4, 4], cam_from_world [T, K, 4, 4])``."""
+        return (np.asarray(self.timesteps), np.stack(self.central_from_world),
+                np.stack(self.cam_from_world))
+
+
+@dataclasses.dataclass
+class TrackOutput:
+    """Per-timestep output.
+
+    Attributes:
+      central_from_world: ``[4, 4]``.
+      cam_from_world: ``[K, 4, 4]`` (= ``cam_from_central[k] @ central_from_world``, exactly,
+        unless ``single_ba``).
+      is_keyframe: the timestep became a keyframe.
+      lost: the pose is the constant-velocity prediction (tracking failed); never NaN.
+      camera_weight: ``[K]`` weight each camera had in the solve (0 missing / blocked,
+        < 1 down-weighted as inconsistent, e.g. desynchronised).
+      ms: wall milliseconds per stage (features, matching, ransac, ba, triangulation,
+        window_ba, total).
+      info: per-camera ``num_keypoints``, ``num_matches``, ``num_inliers``,
+        ``median_error_px``, ``balance_weight``; ``warnings`` (list of str); ``fallback``.
+    """
+
+    central_from_world: np.ndarray
+    cam_from_world: np.ndarray
+    is_keyframe: bool
+    lost: bool
+    camera_weight: np.ndarray
+    ms: dict
+    info: dict
+
+
+# ----------------------------------------------------------------------------- matching
+
+
+def _desc_dist2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared descriptor distances ``[Na, Nb]`` (SIFT: L2 of unit vectors; ORB: Hamming/256
+    mapped to the same scale)."""
+    if a.dtype == np.uint8:
+        x = np.bitwise_xor(a[:, None, :], b[None, :, :])
+        ham = np.unpackbits(x, axis=2).sum(2) / (8.0 * a.shape[1])
+        return (2.0 * ham).astype(np.float32) ** 2
+    return np.maximum(2.0 - 2.0 * (a @ b.T), 0.0)
+
+
+def _best_two(dd: np.ndarray):
+    if dd.shape[1] == 0:
+        n = dd.shape[0]
+        return np.zeros(n, np.int64), np.full(n, np.inf), np.full(n, np.inf)
+    j = np.argmin(dd, axis=1)
+    rows = np.arange(dd.shape[0])
+    b1 = dd[rows, j]
+    if dd.shape[1] > 1:
+        part = np.partition(dd, 1, axis=1)
+        b2 = part[:, 1]
+    else:
+        b2 = np.full(dd.shape[0], np.inf)
+    return j, b1, b2
+
+
+def _unique_by_cost(i, j, cost):
+    """Keep, for each ``j``, the pair with the lowest cost (pairs ``i``, ``j`` ``[n]``)."""
+    order = np.argsort(cost, kind="stable")
+    _, first = np.unique(j[order], return_index=True)
+    keep = order[first]
+    keep.sort()
+    return i[keep], j[keep]
+
+
+def guided_match(
+    uv_pred: np.ndarray,
+    valid: np.ndarray,
+    desc_pts: np.ndarray,
+    uv_kp: np.ndarray,
+    desc_kp: np.ndarray,
+    radius_px: float,
+    ratio: float = 0.85,
+    max_desc_dist: float = 0.7,
+) -> tuple[np.ndarray, np.ndarray]:
+    """2D–3D matches: each point's best keypoint inside a window around its prediction.
+
+    Args:
+      uv_pred: ``[N, 2]`` predicted pixels of the subset's points; valid: ``[N]`` bool.
+      desc_pts: ``[N, D]`` the points' descriptors.
+      uv_kp: ``[M, 2]`` keypoints; desc_kp: ``[M, D]``.
+      radius_px: window radius (``inf``: global matching).
+      ratio: best / second-best descriptor distance inside the window.
+      max_desc_dist: absolute descriptor distance limit.
+
+    Returns:
+      ``(point_index [n], keypoint_index [n])``, each keypoint used at most once.
+    """
+    if len(uv_kp) == 0 or not valid.any():
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    iv = np.nonzero(valid)[0]
+    dd = _desc_dist2(desc_pts[iv], desc_kp)
+    if np.isfinite(radius_px):
+        d2 = np.sum((uv_pred[iv, None, :] - uv_kp[None, :, :]) ** 2, -1)
+        dd = np.where(d2 <= radius_px**2, dd, np.inf)
+    j, b1, b2 = _best_two(dd)
+    ok = np.isfinite(b1) & (b1 <= max_desc_dist**2) & (b1 < ratio**2 * b2)
+    pi, kj = _unique_by_cost(iv[ok], j[ok], b1[ok])
+    return pi, kj
+
+
+def _epipolar_match(fa, fb, cam_a, cam_b, f_a, f_b, p_a, p_b, config: TrackConfig):
+    """Mutual descriptor matches between keypoint sets constrained by the known epipolar
+    geometry. ``fa``/``fb``: ``(uv [Na, 2], desc [Na, D])``. Returns ``(ia [n], ib [n])``."""
+    (ua, da), (ub, db) = fa, fb
+    if len(ua) < 2 or len(ub) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    F = tri._fundamental(cam_a, cam_b, f_a, f_b, p_a, p_b)
+    s = np.linalg.norm(F)
+    if not np.isfinite(s) or s < 1e-15:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    F = F / s
+    xa = np.c_[ua.astype(np.float64), np.ones(len(ua))]
+    xb = np.c_[ub.astype(np.float64), np.ones(len(ub))]
+    Fxa = xa @ F.T  # [Na, 3]
+    Ftxb = xb @ F  # [Nb, 3]
+    num = (xb @ F @ xa.T).T ** 2  # [Na, Nb]
+    den = (Fxa[:, 0] ** 2 + Fxa[:, 1] ** 2)[:, None] + (Ftxb[:, 0] ** 2 + Ftxb[:, 1] ** 2)[None]
+    samp = np.sqrt(num / np.maximum(den, 1e-30))
+    dd = _desc_dist2(da, db)
+    dd = np.where(samp <= config.tri_max_sampson_px, dd, np.inf)
+    j, b1, b2 = _best_two(dd)
+    i2, b1t, b2t = _best_two(dd.T)
+    ia = np.arange(len(ua))
+    ok = np.isfinite(b1) & (b1 <= config.max_desc_dist**2) & (b1 < config.ratio**2 * b2)
+    mutual = i2[j] == ia
+    ok &= mutual & (b1t[j] < config.ratio**2 * b2t[j])
+    return ia[ok], j[ok]
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _bucket(n: int, lo: int = 64) -> int:
+    return max(lo, 1 << int(np.ceil(np.log2(max(n, 1)))))
+
+
+_EXECUTOR: concurrent.futures.ThreadPoolExecutor | None = None
+
+
+def _extract_many(images, config: TrackConfig) -> list:
+    global _EXECUTOR
+    todo = [(k, img) for k, img in enumerate(images) if img is not None]
+    out: list = [None] * len(images)
+    if config.feature_threads > 1 and len(todo) > 1:
+        if _EXECUTOR is None:
+            _EXECUTOR = concurrent.futures.ThreadPoolExecutor(config.feature_threads)
+        res = list(_EXECUTOR.map(lambda a: ft.extract(a[1], config.features), todo))
+    else:
+        res = [ft.extract(img, config.features) for _, img in todo]
+    for (k, _), f in zip(todo, res, strict=True):
+        out[k] = f
+    return out
+
+
+def _sanitize(img, k, t, names, size):
+    """Validate one frame; returns the image or raises `TrackingError` naming it."""
+    if img is None:
+        return None
+    a = np.asarray(img)
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3, 4)):
+        raise TrackingError(f"camera {names[k]}, frame {t}: image of shape {a.shape} is not "
+                            "[H, W] or [H, W, 3]")
+    if (a.shape[1], a.shape[0]) != tuple(size):
+        raise TrackingError(f"camera {names[k]}, frame {t}: image is {a.shape[1]}x{a.shape[0]}"
+                            f" but the camera was bootstrapped at {size[0]}x{size[1]}")
+    if a.dtype != np.uint8:
+        a = np.nan_to_num(a.astype(np.float32), nan=0.0, posinf=1.0, neginf=0.0)
+        if a.ndim == 3 and a.shape[2] == 1:
+            a = a[..., 0]
+    elif a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    return a
+
+
+def _predict(state: TrackState) -> np.ndarray:
+    """Constant-velocity prediction of ``central_from_world`` (``[4, 4]``)."""
+    c = state.central_from_world
+    if len(c) < 2:
+        return c[-1].copy()
+    delta = c[-1] @ _inv(c[-2])
+    return delta @ c[-1]
+
+
+def _predict_cams(state: TrackState) -> np.ndarray:
+    """Per-camera constant-velocity prediction ``[K, 4, 4]`` (single_ba)."""
+    c = state.cam_from_world
+    if len(c) < 2:
+        return c[-1].copy()
+    return np.einsum("kij,kjl,klm->kim", c[-1], _inv(c[-2]), c[-1])
+
+
+def _project(cam_from_world, X, f, p):
+    pc = X @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = f * pc[:, :2] / z[:, None] + p[None]
+    return uv, z
+
+
+def _in_view(uv, z, size, margin=0.0):
+    w, h = size
+    return (z > 1e-3) & np.isfinite(uv).all(1) & (uv[:, 0] >= -margin) & \
+        (uv[:, 0] < w + margin) & (uv[:, 1] >= -margin) & (uv[:, 1] < h + margin)
+
+
+def _refresh_subsets(state: TrackState, cam_from_world: np.ndarray, t: int,
+                     config: TrackConfig) -> None:
+    """Each camera's subset: alive, recent points in its view; its own points first."""
+    pm = state.points
+    K = state.num_cameras
+    cap = config.subset_size
+    sub = np.full((K, cap), -1, np.int64)
+    cand = np.nonzero(pm.alive & (pm.last_seen >= t - config.subset_max_age))[0]
+    for k in range(K):
+        if len(cand) == 0:
+            break
+        uv, z = _project(cam_from_world[k], pm.xyz[cand], state.focal[k], state.principal[k])
+        vis = cand[_in_view(uv, z, state.image_sizes[k])]
+        own = ((pm.seen_by[vis] >> k) & 1).astype(np.int64)
+        # Priority: own points, then recency, then observation count.
+        score = own * 10**9 + pm.last_seen[vis] * 1000 + np.minimum(pm.num_obs[vis], 999)
+        order = np.argsort(-score, kind="stable")[:cap]
+        sub[k, : len(order)] = vis[order]
+    state.subset = sub
+
+
+def _warn(msgs: list, msg: str) -> None:
+    msgs.append(msg)
+    warnings.warn(msg, TrackingWarning, stacklevel=3)
+
+
+# ----------------------------------------------------------------------------- init
+
+
+def init_tracking(boot, images: Sequence[Sequence[np.ndarray]],
+                  config: TrackConfig = TrackConfig(),
+                  names: Sequence[str] | None = None) -> TrackState:
+    """Tracking state from a bootstrap and the frames it saw.
+
+    The bootstrap's points carry no descriptors, so each bootstrap frame's features are
+    re-extracted (same extractor as tracking) and every bootstrap point is associated with
+    the keypoint nearest to its reprojection (within 1.5 px, mutual) in each camera that
+    observed it; points never associated are dropped. Every bootstrap timestep is a
+    keyframe. New points are then triangulated between the last bootstrap keyframe and
+    earlier ones (across time, per camera) and across overlapping cameras (rig stereo).
+
+    Args:
+      boot: `jaxrig.bootstrap.BootstrapResult` (status OK) or its `BootstrapState`.
+      images: ``images[k][t]`` for the bootstrap timesteps ``t = 0 .. n_init - 1``.
+      config: `TrackConfig`.
+      names: camera names for messages (default ``cam0..``).
+
+    Returns:
+      `TrackState` positioned after timestep ``n_init - 1``.
+    """
+    st = getattr(boot, "state", boot)
+    if st is None:
+        raise TrackingError("bootstrap has no state (status not OK): cannot start tracking")
+    names = tuple(names) if names is not None else tuple(f"cam{k}" for k in range(len(images)))
+    K = int(np.asarray(st.rig.focal).shape[0])
+    if len(images) != K:
+        raise TrackingError(f"init_tracking: {len(images)} image streams for a rig of {K} "
+                            "cameras")
+    cfc = _from_wxyz_xyz(np.asarray(st.rig.cam_from_central.wxyz_xyz))
+    cw = _from_wxyz_xyz(np.asarray(st.central_from_world.wxyz_xyz))
+    T0 = cw.shape[0]
+    focal = np.asarray(st.rig.focal, np.float64)
+    principal = np.asarray(st.rig.principal, np.float64)
+    for k in range(K):
+        if len(images[k]) < T0:
+            raise TrackingError(f"camera {names[k]}: {len(images[k])} bootstrap frames given, "
+                                f"the bootstrap used {T0}")
+    sizes = tuple((int(np.asarray(images[k][0]).shape[1]), int(np.asarray(images[k][0]).shape[0]))
+                  for k in range(K))
+    dropped = [k for k in range(K) if not np.isfinite(focal[k])]
+    feats = [[None] * T0 for _ in range(K)]
+    for t in range(T0):
+        imgs = [None if k in dropped else _sanitize(images[k][t], k, t, names, sizes[k])
+                for k in range(K)]
+        fs = _extract_many(imgs, config)
+        for k in range(K):
+            feats[k][t] = fs[k]
+    X = np.asarray(st.points, np.float64)
+    P = X.shape[0]
+    pc_mask = np.asarray(st.point_cams, bool)
+    D = 128 if config.features.method == "sift" else 32
+    ddt = np.float32 if config.features.method == "sift" else np.uint8
+    desc = np.zeros((P, D), ddt)
+    has_desc = np.zeros(P, bool)
+    seen = np.zeros(P, np.int64)
+    last = np.full(P, -1, np.int64)
+    nobs = np.zeros(P, np.int32)
+    cam_from_world = np.einsum("kij,tjl->tkil", cfc, cw)  # [T, K, 4, 4]
+    views = []
+    for t in range(T0):
+        uvs, dss, pids = [], [], []
+        for k in range(K):
+            f = feats[k][t]
+            if f is None:
+                uvs.append(np.zeros((0, 2), np.float32))
+                dss.append(np.zeros((0, D), ddt))
+                pids.append(np.zeros(0, np.int64))
+                continue
+            pid = np.full(len(f), -1, np.int64)
+            ids = np.nonzero(pc_mask[k])[0]
+            if len(ids) and len(f):
+                uv, z = _project(cam_from_world[t, k], X[ids], focal[k], principal[k])
+                inv = _in_view(uv, z, sizes[k], 2.0)
+                ids, uv = ids[inv], uv[inv]
+                if len(ids):
+                    d2 = np.sum((uv[:, None, :] - f.uv[None, :, :].astype(np.float64)) ** 2, -1)
+                    j = np.argmin(d2, 1)
+                    i_back = np.argmin(d2, 0)
+                    ok = (d2[np.arange(len(ids)), j] < 1.5**2) & (i_back[j] == np.arange(len(ids)))
+                    pid[j[ok]] = ids[ok]
+                    desc[ids[ok]] = f.desc[j[ok]]
+                    has_desc[ids[ok]] = True
+                    seen[ids[ok]] |= 1 << k
+                    last[ids[ok]] = t
+                    nobs[ids[ok]] += 1
+            uvs.append(f.uv)
+            dss.append(f.desc)
+            pids.append(pid)
+        views.append(KeyframeView(t, cam_from_world[t], uvs, dss, pids))
+    points = PointMap(X, desc, seen, last, nobs, has_desc & (nobs > 0))
+    state = TrackState(
+        names=names, central=int(st.rig.central), focal=focal, principal=principal,
+        image_sizes=sizes, cam_from_central=cfc, points=points,
+        subset=np.full((K, config.subset_size), -1, np.int64),
+        keyframes=views[-config.keep_keyframes:], keyframe_timesteps=list(range(T0)),
+        timesteps=list(range(T0)), central_from_world=[cw[t] for t in range(T0)],
+        cam_from_world=[cam_from_world[t] for t in range(T0)], lost=[False] * T0,
+        last_kf_inliers=np.zeros(K, np.int64),
+        camera_status=["missing" if k in dropped else "ok" for k in range(K)],
+    )
+    # Densify: triangulate the last bootstrap keyframe against earlier ones, and stereo.
+    _triangulate_keyframe(state, views[-1], [v for v in views[:-1]][::-1][:3], config)
+    n_k = np.array([int(np.sum(p >= 0)) for p in views[-1].pid])
+    state.last_kf_inliers = n_k
+    _refresh_subsets(state, cam_from_world[-1], T0 - 1, config)
+    return state
+
+
+# ----------------------------------------------------------------------------- triangulation
+
+
+def _triangulate_keyframe(state: TrackState, view: KeyframeView, previous: list,
+                          config: TrackConfig) -> int:
+    """New points from ``view`` against ``previous`` keyframes (same camera) and between
+    overlapping cameras of ``view`` (rig stereo). Updates ``state.points`` and the views'
+    ``pid`` in place; returns the number of new points."""
+    K = state.num_cameras
+    pm = state.points
+    added = 0
+
+    def add_pairs(ka, va, kb, vb):
+        nonlocal added
+        ua = np.nonzero(va.pid[ka] < 0)[0]
+        ub = np.nonzero(vb.pid[kb] < 0)[0]
+        if len(ua) < 2 or len(ub) < 2:
+            return
+        ia, ib = _epipolar_match((va.uv[ka][ua], va.desc[ka][ua]),
+                                 (vb.uv[kb][ub], vb.desc[kb][ub]),
+                                 va.cam_from_world[ka], vb.cam_from_world[kb],
+                                 state.focal[ka], state.focal[kb], state.principal[ka],
+                                 state.principal[kb], config)
+        if len(ia) == 0:
+            return
+        ia, ib = ua[ia], ub[ib]
+        Xn, ok = tri.triangulate_checked(
+            va.cam_from_world[ka], vb.cam_from_world[kb], va.uv[ka][ia], vb.uv[kb][ib],
+            state.focal[ka], state.focal[kb], state.principal[ka], state.principal[kb],
+            config.tri_max_reproj_px, config.tri_min_parallax_deg)
+        if not ok.any():
+            return
+        ia, ib, Xn = ia[ok], ib[ok], Xn[ok]
+        mask = np.full(len(ia), (1 << ka) | (1 << kb), np.int64)
+        ids = pm.add(Xn, va.desc[ka][ia], mask, view.t)
+        va.pid[ka][ia] = ids
+        vb.pid[kb][ib] = ids
+        added += len(ids)
+
+    for k in range(K):
+        for prev in previous[: config.tri_keyframes]:
+            add_pairs(k, view, k, prev)
+    if config.stereo and K > 1:
+        for ka in range(K):
+            for kb in range(ka + 1, K):
+                add_pairs(ka, view, kb, view)
+    return added
+
+
+# ----------------------------------------------------------------------------- tracking
+
+
+def _match_cameras(state, feats, cam_pred, radius, config, subset=None):
+    """Guided matching of every camera against its subset. Returns per camera
+    ``(point_ids [n], keypoint_idx [n])``."""
+    pm = state.points
+    out = []
+    sub = state.subset if subset is None else subset
+    for k in range(state.num_cameras):
+        f = feats[k]
+        ids = sub[k]
+        ids = ids[ids >= 0]
+        if f is None or len(f) == 0 or len(ids) == 0:
+            out.append((np.zeros(0, np.int64), np.zeros(0, np.int64)))
+            continue
+        uv, z = _project(cam_pred[k], pm.xyz[ids], state.focal[k], state.principal[k])
+        valid = _in_view(uv, z, state.image_sizes[k], radius if np.isfinite(radius) else 0.0)
+        if not np.isfinite(radius):
+            valid = np.ones(len(ids), bool)
+        pi, kj = guided_match(uv, valid, pm.desc[ids], f.uv, f.desc, radius, config.ratio,
+                              config.max_desc_dist)
+        out.append((ids[pi], kj))
+    return out
+
+
+def _pack(state, feats, matches):
+    """``[K, N]`` padded arrays for the solver."""
+    K = state.num_cameras
+    N = _bucket(max([len(m[0]) for m in matches] + [1]))
+    pts = np.zeros((K, N, 3), np.float32)
+    uv = np.zeros((K, N, 2), np.float32)
+    mask = np.zeros((K, N), bool)
+    for k, (pid, kj) in enumerate(matches):
+        n = len(pid)
+        if n:
+            pts[k, :n] = state.points.xyz[pid]
+            uv[k, :n] = feats[k].uv[kj]
+            mask[k, :n] = True
+    # Padding: a finite point in front of every camera keeps the kernel NaN-free.
+    pts[~mask] = 0.0
+    return pts, uv, mask
+
+
+def _solve(state, start, pts, uv, mask, weight, config, key):
+    """Run the rig (or single) solve from ``start`` (central [4,4] or per-camera [K,4,4])."""
+    kw = _solver_kwargs(config)
+    focal = jnp.asarray(state.focal, jnp.float32)
+    principal = jnp.asarray(state.principal, jnp.float32)
+    w = jnp.asarray(weight, jnp.float32)
+    if config.single_ba:
+        T0 = jaxlie.SE3(jnp.asarray(_to_wxyz_xyz(start)))
+        res = _single_pose_jit(T0, focal, principal, jnp.asarray(pts), jnp.asarray(uv),
+                               jnp.asarray(mask), w, **kw)
+        poses = _from_wxyz_xyz(np.asarray(res.central_from_world.wxyz_xyz))
+    else:
+        T0 = jaxlie.SE3(jnp.asarray(_to_wxyz_xyz(start)))
+        cfc = jaxlie.SE3(jnp.asarray(_to_wxyz_xyz(state.cam_from_central)))
+        args = (T0, cfc, focal, principal, jnp.asarray(pts), jnp.asarray(uv),
+                jnp.asarray(mask), w)
+        if config.random_camera_grad:
+            res = _rig_pose_random_jit(key, *args, **kw)
+        else:
+            res = _rig_pose_jit(*args, **kw)
+        poses = _from_wxyz_xyz(np.asarray(res.central_from_world.wxyz_xyz))
+    out = {
+        "pose": poses,
+        "inlier": np.asarray(res.inlier),
+        "num_inliers": np.asarray(res.num_inliers),
+        "median_error_px": np.asarray(res.median_error_px),
+        "balance_weight": np.asarray(res.balance_weight),
+        "desync_weight": np.asarray(res.desync_weight),
+    }
+    return out
+
+
+def _cams_of(state, pose, config):
+    if config.single_ba:
+        return pose
+    return np.einsum("kij,jl->kil", state.cam_from_central, pose)
+
+
+def _ok(sol, config, state):
+    n = sol["num_inliers"]
+    if config.single_ba:
+        return n >= config.min_inliers  # [K]
+    return bool(np.sum(n) >= config.min_inliers and np.all(np.isfinite(sol["pose"])))
+
+
+def _relocalise(state, feats, weight, config, key):
+    """Global matching against the recent keyframes' points + batched PnP RANSAC.
+
+    Returns a central start pose ``[4, 4]`` (single_ba: ``[K, 4, 4]`` with NaN rows for
+    cameras that failed) or ``None``.
+    """
+    pm = state.points
+    K = state.num_cameras
+    ids = set()
+    for v in state.keyframes[-config.reloc_keyframes:]:
+        for p in v.pid:
+            ids.update(p[p >= 0].tolist())
+    ids = np.array(sorted(ids), np.int64)
+    ids = ids[pm.alive[ids]] if len(ids) else ids
+    if len(ids) < 6:
+        return None
+    cap = 2048
+    if len(ids) > cap:
+        ids = ids[np.argsort(-pm.last_seen[ids], kind="stable")[:cap]]
+    matches = []
+    for k in range(K):
+        f = feats[k]
+        if f is None or len(f) == 0 or weight[k] <= 0:
+            matches.append((np.zeros(0, np.int64), np.zeros(0, np.int64)))
+            continue
+        pi, kj = guided_match(np.zeros((len(ids), 2)), np.ones(len(ids), bool), pm.desc[ids],
+                              f.uv, f.desc, np.inf, 0.8, config.max_desc_dist)
+        matches.append((ids[pi], kj))
+    if max(len(m[0]) for m in matches) < 12:
+        return None
+    pts, uv, mask = _pack(state, feats, matches)
+    sizes = {tuple(s) for s in state.image_sizes}
+    principal = jnp.asarray(state.principal[0], jnp.float32)
+    if len(sizes) > 1:
+        return None
+    res = _pnp_jit(key, jnp.asarray(pts), jnp.asarray(uv), jnp.asarray(mask), principal,
+                   num_hypotheses=config.pnp_hypotheses, threshold_px=config.pnp_threshold_px)
+    ninl = np.asarray(res.num_inliers)
+    okb = np.asarray(res.ok)
+    poses = _from_wxyz_xyz(np.asarray(res.cam_from_world.wxyz_xyz))
+    if config.single_ba:
+        out = np.full((K, 4, 4), np.nan)
+        for k in range(K):
+            if okb[k]:
+                out[k] = poses[k]
+        return out if okb.any() else None
+    if not okb.any():
+        return None
+    k = int(np.argmax(np.where(okb, ninl, -1)))
+    return _inv(state.cam_from_central[k]) @ poses[k]
+
+
+def track_timestep(
+    state: TrackState,
+    images_t: Sequence[np.ndarray | None],
+    t: int,
+    config: TrackConfig = TrackConfig(),
+) -> tuple[TrackState, TrackOutput]:
+    """Track one rig timestep.
+
+    Args:
+      state: the `TrackState` (from `init_tracking` or a previous call). Updated in place
+        and returned (host state; copy it first to keep the old one).
+      images_t: ``images_t[k]``: camera k's frame at timestep t (RGB/gray uint8 or float in
+        [0, 1]) or ``None`` when missing.
+      t: the timestep index (increasing).
+      config: `TrackConfig` (the same for the whole run).
+
+    Returns:
+      ``(state, TrackOutput)``.
+
+    Raises:
+      TrackingError: wrong number of images, an image of the wrong size or layout
+        (names camera and frame).
+    """
+    t_start = time.perf_counter()
+    K = state.num_cameras
+    names = state.names
+    if len(images_t) != K:
+        raise TrackingError(f"timestep {t}: {len(images_t)} images for a rig of {K} cameras")
+    if state.timesteps and t <= state.timesteps[-1]:
+        raise TrackingError(f"timestep {t} is not after the last tracked timestep "
+                            f"{state.timesteps[-1]}")
+    msgs: list = []
+    ms: dict = {}
+    key = jax.random.fold_in(jax.random.PRNGKey(config.seed), state.step)
+    state.step += 1
+    # 1. Features.
+    tf = time.perf_counter()
+    imgs = [_sanitize(images_t[k], k, t, names, state.image_sizes[k]) for k in range(K)]
+    feats = _extract_many(imgs, config)
+    ms["features"] = (time.perf_counter() - tf) * 1e3
+    weight = np.ones(K)
+    status = []
+    for k in range(K):
+        if not np.isfinite(state.focal[k]):
+            weight[k] = 0.0
+            status.append("dropped")
+        elif imgs[k] is None:
+            weight[k] = 0.0
+            status.append("missing")
+        elif len(feats[k]) < config.min_features:
+            weight[k] = 0.0
+            status.append("blocked")
+            feats[k] = None if len(feats[k]) == 0 else feats[k]
+        else:
+            status.append("ok")
+    for k in range(K):
+        if status[k] == "missing":
+            msgs.append(f"camera {names[k]}, frame {t}: frame missing, tracking with the "
+                        "other cameras")
+            if state.camera_status[k] != "missing":
+                _warn([], msgs[-1])
+        elif status[k] == "blocked":
+            n = 0 if feats[k] is None else len(feats[k])
+            msgs.append(f"camera {names[k]}, frame {t}: only {n} keypoints (blocked or black "
+                        f"frame?), weight 0")
+            if state.camera_status[k] != "blocked":
+                _warn([], msgs[-1])
+    # 2. Prediction.
+    pred_c = _predict(state)
+    pred = _predict_cams(state) if config.single_ba else pred_c
+    cam_pred = _cams_of(state, pred, config)
+    # 3. Matching + 4. solve.
+    ms["matching"] = ms["ransac"] = ms["ba"] = 0.0
+
+    def attempt(start_cams, start, radius):
+        tm = time.perf_counter()
+        matches = _match_cameras(state, [f if weight[k] > 0 else None
+                                         for k, f in enumerate(feats)], start_cams, radius,
+                                 config)
+        pts, uv, mask = _pack(state, feats, matches)
+        ms["matching"] += (time.perf_counter() - tm) * 1e3
+        tb = time.perf_counter()
+        sol = _solve(state, start, pts, uv, mask, weight, config, key)
+        ms["ba"] += (time.perf_counter() - tb) * 1e3
+        return matches, sol
+
+    matches, sol = attempt(cam_pred, pred, config.search_radius_px)
+    fallback = "none"
+    ok = _ok(sol, config, state)
+    if not np.all(ok):
+        matches2, sol2 = attempt(cam_pred, pred, config.wide_radius_px)
+        if np.sum(sol2["num_inliers"]) > np.sum(sol["num_inliers"]):
+            matches, sol, fallback = matches2, sol2, "wide_window"
+        ok = _ok(sol, config, state)
+    if not np.all(ok):
+        tr = time.perf_counter()
+        start = _relocalise(state, feats, weight, config, key)
+        ms["ransac"] = (time.perf_counter() - tr) * 1e3
+        if start is not None:
+            if config.single_ba:
+                start = np.where(np.isfinite(start), start, pred)
+            m3, s3 = attempt(_cams_of(state, start, config), start, config.search_radius_px)
+            if np.sum(s3["num_inliers"]) > np.sum(sol["num_inliers"]):
+                matches, sol, fallback = m3, s3, "relocalised"
+            ok = _ok(sol, config, state)
+    # Outputs.
+    if config.single_ba:
+        okk = np.asarray(ok) & (weight > 0)
+        pose_k = np.where(okk[:, None, None], sol["pose"], pred)
+        pose_k = np.where(np.isfinite(pose_k), pose_k, pred)
+        lost = not okk.any()
+        cams = pose_k
+        central = pose_k[state.central]
+        sol_inl = sol["inlier"]
+    else:
+        lost = not ok
+        central = pred_c if lost or not np.all(np.isfinite(sol["pose"])) else sol["pose"]
+        cams = _cams_of(state, central, config)
+        sol_inl = sol["inlier"]
+    if lost:
+        msgs.append(f"timestep {t}: tracking lost in all cameras (inliers "
+                    f"{sol['num_inliers'].tolist()}); pose is the constant-velocity prediction")
+        _warn([], msgs[-1])
+    desync = sol["desync_weight"]
+    for k in range(K):
+        if weight[k] > 0 and desync[k] < 0.999 and not lost:
+            s = "inconsistent"
+            msgs.append(f"camera {names[k]}, frame {t}: residuals {sol['median_error_px'][k]:.2f}"
+                        " px, inconsistent with the rig (desynchronised?); down-weighted to "
+                        f"{desync[k]:.2f}")
+            if state.camera_status[k] != s:
+                _warn([], msgs[-1])
+            status[k] = s
+    camera_weight = weight * (desync if not lost else 1.0)
+    state.camera_status = status
+    # Book-keeping.
+    state.timesteps.append(t)
+    state.central_from_world.append(central)
+    state.cam_from_world.append(cams)
+    state.lost.append(bool(lost))
+    pm = state.points
+    inl_pid = []
+    inl_kp = []
+    for k, (pid, kj) in enumerate(matches):
+        keep = sol_inl[k, : len(pid)] if len(pid) else np.zeros(0, bool)
+        inl_pid.append(pid[keep])
+        inl_kp.append(kj[keep])
+        if not lost and len(pid):
+            pm.last_seen[pid[keep]] = t
+    # 6. Keyframe?
+    is_kf = False
+    disp = np.nan
+    n_inl = np.array([len(p) for p in inl_pid])
+    if not lost and state.keyframes:
+        last = state.keyframes[-1]
+        ds = []
+        for k in range(K):
+            if len(inl_pid[k]) == 0 or len(last.pid[k]) == 0:
+                continue
+            kp_pid = last.pid[k]
+            sel = np.nonzero(kp_pid >= 0)[0]
+            order = np.argsort(kp_pid[sel])
+            sp = kp_pid[sel][order]
+            pos = np.searchsorted(sp, inl_pid[k])
+            pos = np.clip(pos, 0, max(len(sp) - 1, 0))
+            hit = (len(sp) > 0) & (sp[pos] == inl_pid[k]) if len(sp) else np.zeros(0, bool)
+            if np.any(hit):
+                uv_kf = last.uv[k][sel[order][pos[hit]]]
+                ds.append(np.linalg.norm(feats[k].uv[inl_kp[k][hit]] - uv_kf, axis=1))
+        if ds:
+            disp = float(np.median(np.concatenate(ds)))
+        w_img = max(s[0] for s in state.image_sizes)
+        thr = max(config.keyframe_disp_frac * w_img, config.keyframe_disp_px)
+        enough = n_inl.sum() >= config.keyframe_min_matches
+        starving = n_inl.sum() < config.keyframe_min_tracked_frac * max(
+            state.last_kf_inliers.sum(), 1)
+        is_kf = bool((enough and np.isfinite(disp) and disp > thr) or starving)
+    ms["triangulation"] = 0.0
+    ms["window_ba"] = 0.0
+    if is_kf:
+        ttri = time.perf_counter()
+        uvs, dss, pids = [], [], []
+        D = pm.desc.shape[1]
+        for k in range(K):
+            f = feats[k]
+            if f is None or weight[k] <= 0:
+                uvs.append(np.zeros((0, 2), np.float32))
+                dss.append(np.zeros((0, D), pm.desc.dtype))
+                pids.append(np.zeros(0, np.int64))
+                continue
+            pid = np.full(len(f), -1, np.int64)
+            pid[inl_kp[k]] = inl_pid[k]
+            pm.desc[inl_pid[k]] = f.desc[inl_kp[k]]
+            pm.seen_by[inl_pid[k]] |= 1 << k
+            pm.num_obs[inl_pid[k]] += 1
+            uvs.append(f.uv)
+            dss.append(f.desc)
+            pids.append(pid)
+        view = KeyframeView(t, cams, uvs, dss, pids)
+        prev = state.keyframes[::-1]
+        n_new = _triangulate_keyframe(state, view, prev, config)
+        state.keyframes = (state.keyframes + [view])[-config.keep_keyframes:]
+        state.keyframe_timesteps.append(t)
+        state.last_kf_inliers = n_inl
+        _prune(state, t, config)
+        _refresh_subsets(state, cams if not config.single_ba else cams, t, config)
+        ms["triangulation"] = (time.perf_counter() - ttri) * 1e3
+        if config.window_ba:
+            tw = time.perf_counter()
+            _window_ba(state, config)
+            ms["window_ba"] = (time.perf_counter() - tw) * 1e3
+    else:
+        n_new = 0
+    ms["total"] = (time.perf_counter() - t_start) * 1e3
+    info = {
+        "num_keypoints": [0 if f is None else len(f) for f in feats],
+        "num_matches": [len(m[0]) for m in matches],
+        "num_inliers": n_inl.tolist(),
+        "median_error_px": [float(x) for x in sol["median_error_px"]],
+        "balance_weight": [float(x) for x in sol["balance_weight"]],
+        "fallback": fallback,
+        "keyframe_displacement_px": disp,
+        "new_points": int(n_new),
+        "num_points": int(pm.alive.sum()),
+        "camera_status": list(status),
+        "warnings": msgs,
+    }
+    out = TrackOutput(central.copy(), np.asarray(cams).copy(), is_kf, bool(lost),
+                      camera_weight.astype(np.float64), ms, info)
+    return state, out
+
+
+def _prune(state: TrackState, t: int, config: TrackConfig) -> None:
+    """Retire points unseen for long; compact the arrays when half are dead."""
+    pm = state.points
+    old = pm.last_seen < t - 3 * config.subset_max_age
+    keep_ids = set()
+    for v in state.keyframes:
+        for p in v.pid:
+            keep_ids.update(p[p >= 0].tolist())
+    if keep_ids:
+        old[np.fromiter(keep_ids, np.int64)] = False
+    pm.alive &= ~old
+    if pm.alive.sum() * 2 >= len(pm) or len(pm) < 4096:
+        return
+    remap = np.full(len(pm), -1, np.int64)
+    a = np.nonzero(pm.alive)[0]
+    remap[a] = np.arange(len(a))
+    state.points = PointMap(pm.xyz[a], pm.desc[a], pm.seen_by[a], pm.last_seen[a],
+                            pm.num_obs[a], pm.alive[a])
+    for v in state.keyframes:
+        v.pid = [np.where(p >= 0, remap[np.maximum(p, 0)], -1) for p in v.pid]
+    state.subset = np.where(state.subset >= 0, remap[np.maximum(state.subset, 0)], -1)
+
+
+def _window_ba(state: TrackState, config: TrackConfig) -> None:
+    """Placeholder for the windowed refinement (see module docstring); no-op for now."""
+    del state, config
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def track_sequence(
+    frames,
+    boot_config=None,
+    config: TrackConfig = TrackConfig(),
+    names: Sequence[str] | None = None,
+    callback=None,
+):
+    """Bootstrap on the first ``boot_config.n_init`` timesteps, then track the rest.
+
+    Args:
+      frames: iterable of per-timestep image lists ``[K]`` (``None`` for a missing frame
+        after the bootstrap).
+      boot_config: `jaxrig.bootstrap.BootstrapConfig` (default: its defaults).
+      config: `TrackConfig`.
+      names: camera names.
+      callback: optional ``callback(t, output)`` after every tracked timestep.
+
+    Returns:
+      ``(state, boot_result, outputs)`` with ``outputs`` the `TrackOutput` of every tracked
+      timestep (the bootstrap timesteps have none; their poses are in ``state``).
+
+    Raises:
+      TrackingError: the bootstrap did not succeed on the first frames.
+    """
+    from jaxrig import bootstrap as bs
+
+    boot_config = boot_config or bs.BootstrapConfig()
+    it = iter(frames)
+    first = []
+    for _ in range(boot_config.n_init):
+        try:
+            first.append(list(next(it)))
+        except StopIteration:
+            break
+    if not first:
+        raise TrackingError("no frames")
+    K = len(first[0])
+    images = [[fr[k] for fr in first] for k in range(K)]
+    boot = bs.bootstrap(images, boot_config, names)
+    if boot.status != bs.Status.OK:
+        raise TrackingError(f"bootstrap failed on timesteps 0..{len(first) - 1}: "
+                            f"{boot.status.value}: {boot.message}")
+    state = init_tracking(boot, images, config, names)
+    outputs = []
+    t = len(first)
+    for imgs in it:
+        state, out = track_timestep(state, list(imgs), t, config)
+        outputs.append(out)
+        if callback is not None:
+            callback(t, out)
+        t += 1
+    return state, boot, outputs
