@@ -1,0 +1,592 @@
+"""Evaluation harness: test-hold protocol, image/pose metrics, the paper's tables, plots.
+
+Host-side (NumPy) except the image metrics, which are jitted JAX (`make_image_metrics`).
+
+**Test hold.** Timestep t is held out for all cameras when ``t % every == offset %
+every`` (`is_held_out`, `split_timesteps`); held-out images never update Gaussians.
+Their poses come from tracking (`jaxrig.pipeline`); this module does not refine them
+against their own image.
+
+**Run records.** One reconstruction of one scene by one method is summarised in a
+JSON-able dict, the *run record* (built by ``experiments/paper_tables.py``; every key
+optional except ``scene``/``method``/``status``)::
+
+    scene      "street:front3"            method  "full" | "mono" | "sequential" | ablation
+    status     "ok" or "error: ..."        seconds wall time of the reconstruction (s)
+    cameras    K                           keyframes  number of keyframes
+    test       {"psnr", "ssim", "lpips", "n"}  means over held-out (timestep, camera) views
+    novel      {"psnr", "ssim", "lpips", "n"}  means over the off-trajectory / wide-FOV views
+    novel_by_view  {view: {"psnr", "ssim", "lpips", "n"}}
+    pose       {"ate", "rpe_t", "rpe_r", "n", "scale"}  central camera, Sim(3)-aligned to GT
+               (metres, metres, degrees), see `pose_metrics`
+    stage_ms   {stage: mean ms per keyframe}   (the pipeline's STAGES)
+    gaussians  {"avg", "peak", "final"}    live Gaussians over the keyframes
+    memory_mb  {"peak_rss", "state"}       process peak RSS; bytes of the final state
+    series     {"timestep": [..], "psnr": [..], "gaussians": [..]} per keyframe
+    trajectory {"gt": {cam: [[x, y, z], ..]}, "est": {cam: [[x, y, z], ..]}} aligned, world
+    notes      free text (what the numbers mean, what was switched)
+
+`write_tables` turns a list of records into Markdown + CSV tables in the layout of the
+paper's Tables 1-5, `write_plots` into PNG plots (matplotlib, else OpenCV).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from jaxrig import metrics as _m
+
+__all__ = [
+    "ABLATIONS",
+    "BASELINES",
+    "METHOD_LABELS",
+    "STAGE_LABELS",
+    "Table",
+    "align_sim3",
+    "apply_sim3",
+    "gt_pose_in_estimate",
+    "is_held_out",
+    "make_image_metrics",
+    "mean_metrics",
+    "novel_view_pose",
+    "pose_metrics",
+    "split_timesteps",
+    "table_ablations",
+    "table_memory",
+    "table_nvs",
+    "table_poses",
+    "table_timing",
+    "to_csv",
+    "to_markdown",
+    "write_plots",
+    "write_tables",
+]
+
+BASELINES = ("mono", "sequential", "full")
+ABLATIONS = ("single_ba", "no_camera_align", "no_scheduling", "no_merging", "full")
+METHOD_LABELS = {
+    "mono": "jaxrig mono (central camera only)",
+    "sequential": "jaxrig sequential (streams as one sequence)",
+    "full": "jaxrig full (rig)",
+    "single_ba": "Single BA",
+    "no_camera_align": "w/o camera align",
+    "no_scheduling": "w/o scheduling",
+    "no_merging": "w/o merging",
+    "pycolmap": "COLMAP (pycolmap, offline)",
+}
+STAGE_LABELS = {
+    "features_tracking": "Data loading, features & tracking (PnP+RANSAC, rig BA)",
+    "depth": "Depth (plane sweep)",
+    "insertion": "Redundancy-free Gaussian sampling & merging",
+    "optimization": "Optimization",
+    "scheduling": "Scheduling",
+}
+_DASH = "—"
+
+
+# ------------------------------------------------------------------------ test hold
+
+
+def is_held_out(t: int, every: int, offset: int = 0) -> bool:
+    """Whether timestep ``t`` is held out: ``every > 0`` and ``t % every == offset % every``."""
+    return every > 0 and t % every == offset % every
+
+
+def split_timesteps(num: int, every: int, offset: int = 0) -> tuple[list[int], list[int]]:
+    """``(train, test)`` timestep indices of ``range(num)`` under the hold rule."""
+    if num < 0 or every < 0:
+        raise ValueError(f"split_timesteps: need num >= 0 and every >= 0, got {num}, {every}")
+    test = [t for t in range(num) if is_held_out(t, every, offset)]
+    held = set(test)
+    return [t for t in range(num) if t not in held], test
+
+
+# -------------------------------------------------------------------- image metrics
+
+
+def make_image_metrics(lpips_net: str | None = "alex") -> Callable[[np.ndarray, np.ndarray], dict]:
+    """A host function ``(render, gt) -> {"psnr", "ssim", "lpips"}`` for one view.
+
+    ``render``/``gt``: ``[H, W, 3]`` float in [0, 1] or uint8 (divided by 255). PSNR
+    and SSIM are `jaxrig.metrics`' (SSIM as scikit-image's Gaussian SSIM); LPIPS is
+    `jaxrig.lpips` with ``lpips_net`` (``None``: no LPIPS, the key is NaN). One jitted
+    function per image shape.
+    """
+    import jax
+
+    from jaxrig import lpips as _lp
+
+    params = None if lpips_net is None else _lp.load_params(lpips_net)
+
+    def _all(a, b):
+        out = {"psnr": _m.psnr(a, b), "ssim": _m.ssim(a, b)}
+        if params is not None:
+            out["lpips"] = _lp.lpips_distance(params, a, b)
+        return out
+
+    fn = jax.jit(_all)
+
+    def run(render, gt) -> dict:
+        a, b = _to_unit(render), _to_unit(gt)
+        if a.shape != b.shape:
+            raise ValueError(f"image metrics: render {a.shape} and ground truth {b.shape} differ")
+        res = {k: float(v) for k, v in fn(a, b).items()}
+        res.setdefault("lpips", math.nan)
+        return res
+
+    return run
+
+
+def _to_unit(img) -> np.ndarray:
+    img = np.asarray(img)
+    if img.dtype == np.uint8:
+        return img.astype(np.float32) / 255.0
+    return np.clip(img.astype(np.float32), 0.0, 1.0)
+
+
+def mean_metrics(rows: Iterable[Mapping], keys: Sequence[str] = ("psnr", "ssim", "lpips")) -> dict:
+    """Means of ``keys`` over ``rows`` (non-finite values skipped) plus ``n`` (rows)."""
+    rows = list(rows)
+    out: dict = {"n": len(rows)}
+    for k in keys:
+        vals = [float(r[k]) for r in rows if k in r and r[k] is not None and
+                math.isfinite(float(r[k]))]
+        out[k] = float(np.mean(vals)) if vals else math.nan
+    return out
+
+
+# --------------------------------------------------------------------------- poses
+
+
+def align_sim3(est_positions: np.ndarray, gt_positions: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Umeyama Sim(3) ``x_gt ~= s R x_est + t`` from ``[N, 3]`` corresponding positions.
+
+    Returns ``(R [3, 3], t [3], s)``; with fewer than 3 points or a degenerate set,
+    the best translation-only / identity alignment (``s = 1``).
+    """
+    est = np.asarray(est_positions, np.float64).reshape(-1, 3)
+    gt = np.asarray(gt_positions, np.float64).reshape(-1, 3)
+    if est.shape != gt.shape:
+        raise ValueError(f"align_sim3: {est.shape} vs {gt.shape}")
+    try:
+        if est.shape[0] < 3:
+            raise ValueError
+        return _m.umeyama(est, gt, with_scale=True)
+    except ValueError:
+        t = gt.mean(0) - est.mean(0) if est.shape[0] else np.zeros(3)
+        return np.eye(3), t, 1.0
+
+
+def apply_sim3(points: np.ndarray, r: np.ndarray, t: np.ndarray, s: float) -> np.ndarray:
+    """``s R p + t`` for ``[..., 3]`` points."""
+    return s * np.einsum("ij,...j->...i", r, np.asarray(points, np.float64)) + t
+
+
+def gt_pose_in_estimate(world_from_cam_gt: np.ndarray, r: np.ndarray, t: np.ndarray,
+                        s: float) -> np.ndarray:
+    """A GT camera pose in the estimate's world, given ``x_gt = s R x_est + t``.
+
+    Args:
+      world_from_cam_gt: ``[..., 4, 4]`` GT ``world_from_cam`` (OpenCV axes).
+
+    Returns:
+      ``[..., 4, 4]`` ``cam_from_world`` in the estimate's world: ``[R_c^T R | R_c^T (t -
+      t_c) / s]`` (projection is unchanged by the uniform factor ``s``).
+    """
+    w = np.asarray(world_from_cam_gt, np.float64)
+    rc, tc = w[..., :3, :3], w[..., :3, 3]
+    out = np.zeros(w.shape)
+    rct = np.swapaxes(rc, -1, -2)
+    out[..., :3, :3] = rct @ r
+    out[..., :3, 3] = np.einsum("...ij,...j->...i", rct, t - tc) / s
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def novel_view_pose(central_from_world_est: np.ndarray, central_from_view: np.ndarray,
+                    est_units_per_metre: float) -> np.ndarray:
+    """``cam_from_world [4, 4]`` of a novel view in the estimate's world.
+
+    The view sits at ``central_from_view`` (metres, OpenCV axes of the central camera)
+    from the estimate's own central pose; its translation is rescaled to the
+    estimate's units (``1 / s`` of `align_sim3`).
+    """
+    c_from_v = np.array(central_from_view, np.float64)
+    c_from_v[:3, 3] *= est_units_per_metre
+    return np.linalg.inv(c_from_v) @ np.asarray(central_from_world_est, np.float64)
+
+
+def pose_metrics(est_world_from_cam: Mapping[int, np.ndarray],
+                 gt_world_from_cam: np.ndarray, delta: int = 1) -> dict:
+    """ATE / RPE of estimated camera poses against GT, after a Sim(3) alignment.
+
+    Args:
+      est_world_from_cam: ``{t: [4, 4]}`` estimated ``world_from_cam`` (any world/scale).
+      gt_world_from_cam: ``[T, 4, 4]`` GT poses indexed by timestep (metres).
+      delta: RPE frame step over the *sorted estimated timesteps*.
+
+    Returns:
+      ``{"ate", "rpe_t", "rpe_r", "n", "scale"}``: ATE RMSE (m), RPE translation RMSE
+      (m) and rotation RMSE (deg) as evo computes them (`jaxrig.metrics`), over the
+      timesteps that have an estimate; ``scale`` is the Sim(3) scale (metres per
+      estimate unit). NaNs when fewer than 3 poses.
+    """
+    ts = sorted(t for t in est_world_from_cam if 0 <= int(t) < len(gt_world_from_cam))
+    if len(ts) < 3:
+        return {"ate": math.nan, "rpe_t": math.nan, "rpe_r": math.nan, "n": len(ts),
+                "scale": math.nan}
+    est = np.stack([np.asarray(est_world_from_cam[t], np.float64) for t in ts])
+    ref = np.asarray(gt_world_from_cam, np.float64)[ts]
+    try:
+        aligned, scale = _m.align_poses(est, ref, "sim3")
+    except ValueError:
+        aligned, scale = _m.align_poses(est, ref, "none")
+    ate = _m.ate_rmse(ref[:, :3, 3], aligned[:, :3, 3])
+    rt, rr = _m.rpe(ref, aligned, delta)
+    return {"ate": ate, "rpe_t": rt, "rpe_r": rr, "n": len(ts), "scale": float(scale)}
+
+
+# --------------------------------------------------------------------------- tables
+
+
+@dataclass
+class Table:
+    """A table: ``columns`` header, ``rows`` of cells (str/float/int/None), notes below."""
+
+    name: str
+    title: str
+    columns: list[str]
+    rows: list[list] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def _fmt(v, digits: int) -> str:
+    if v is None:
+        return _DASH
+    if isinstance(v, str):
+        return v
+    if isinstance(v, bool):
+        return str(v)
+    if isinstance(v, int | np.integer):
+        return str(int(v))
+    v = float(v)
+    if not math.isfinite(v):
+        return _DASH if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    return f"{v:.{digits}f}"
+
+
+def _hms(seconds) -> str:
+    if seconds is None or not math.isfinite(float(seconds)):
+        return _DASH
+    s = float(seconds)
+    h, rem = divmod(s, 3600)
+    m, sec = divmod(rem, 60)
+    return f"{int(h):02d}:{int(m):02d}:{sec:04.1f}"
+
+
+def to_markdown(table: Table, digits: Mapping[str, int] | None = None) -> str:
+    """GitHub Markdown; floats with ``digits[column suffix]`` decimals (default 3; PSNR 2)."""
+    digits = dict(digits or {})
+
+    def nd(col: str) -> int:
+        for key, d in digits.items():
+            if col.endswith(key):
+                return d
+        if "PSNR" in col:
+            return 2
+        if "ms" in col or "GS" in col or "MB" in col:
+            return 1
+        return 3
+
+    lines = [f"**{table.title}**", "", "| " + " | ".join(table.columns) + " |",
+             "|" + "|".join("---" for _ in table.columns) + "|"]
+    for row in table.rows:
+        cells = []
+        for col, v in zip(table.columns, row, strict=True):
+            cells.append(_hms(v) if "Time" in col and not isinstance(v, str) else _fmt(v, nd(col)))
+        lines.append("| " + " | ".join(cells) + " |")
+    for n in table.notes:
+        lines += ["", n]
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(table: Table, path: str) -> None:
+    """The same table as CSV (full precision, empty cells for missing values)."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(table.columns)
+        for row in table.rows:
+            w.writerow(["" if v is None or (isinstance(v, float) and math.isnan(v)) else v
+                        for v in row])
+
+
+def _index(records: Iterable[Mapping]) -> dict:
+    return {(r["scene"], r["method"]): r for r in records}
+
+
+def _ok(rec: Mapping | None) -> bool:
+    return rec is not None and rec.get("status") == "ok"
+
+
+def _get(rec: Mapping | None, *path):
+    if not _ok(rec):
+        return None
+    cur = rec
+    for p in path:
+        if not isinstance(cur, Mapping) or p not in cur:
+            return None
+        cur = cur[p]
+    return cur
+
+
+def _failures(records: Iterable[Mapping], scenes, methods) -> list[str]:
+    idx = _index(records)
+    out = []
+    for s in scenes:
+        for m in methods:
+            r = idx.get((s, m))
+            if r is None:
+                out.append(f"{s} / {m}: not run")
+            elif not _ok(r):
+                out.append(f"{s} / {m}: {r.get('status', 'unknown status')}")
+    return out
+
+
+def _scene_columns(scenes: Sequence[str], metrics: Sequence[str]) -> list[str]:
+    return ["Method"] + [f"{s} {m}" for s in scenes for m in metrics]
+
+
+def table_nvs(records: Sequence[Mapping], scenes: Sequence[str],
+              methods: Sequence[str] = BASELINES, which: str = "test") -> Table:
+    """Paper Table 1 layout: PSNR / SSIM / LPIPS / Time per scene, one row per method.
+
+    ``which``: ``"test"`` (held-out timesteps, all cameras) or ``"novel"``
+    (off-trajectory / wide-FOV views).
+    """
+    what = {"test": "held-out test views", "novel": "off-trajectory and wide-FOV views"}[which]
+    name = {"test": "table1_nvs", "novel": "table1b_novel_views"}[which]
+    t = Table(name, f"Table 1{'b' if which == 'novel' else ''}: novel view synthesis "
+              f"({what}) and reconstruction time",
+              _scene_columns(scenes, ("PSNR↑", "SSIM↑", "LPIPS↓", "Time↓")))
+    idx = _index(records)
+    for m in methods:
+        row = [METHOD_LABELS.get(m, m)]
+        for s in scenes:
+            r = idx.get((s, m))
+            row += [_get(r, which, "psnr"), _get(r, which, "ssim"), _get(r, which, "lpips"),
+                    _get(r, "seconds")]
+        t.rows.append(row)
+    t.notes += [f"not available: {x}" for x in _failures(records, scenes, methods)]
+    return t
+
+
+def table_poses(records: Sequence[Mapping], scenes: Sequence[str],
+                methods: Sequence[str] = ("mono", "sequential", "full", "pycolmap")) -> Table:
+    """Paper Table 2 layout: RPE_t, RPE_r, ATE of the central camera, per scene."""
+    t = Table("table2_poses", "Table 2: pose estimation (central camera, Sim(3)-aligned to GT; "
+              "RPE_t and ATE in metres, RPE_r in degrees)",
+              _scene_columns(scenes, ("RPE_t↓", "RPE_r↓", "ATE↓")))
+    idx = _index(records)
+    for m in methods:
+        row = [METHOD_LABELS.get(m, m)]
+        for s in scenes:
+            r = idx.get((s, m))
+            row += [_get(r, "pose", "rpe_t"), _get(r, "pose", "rpe_r"), _get(r, "pose", "ate")]
+        t.rows.append(row)
+    t.notes += [f"not available: {x}" for x in _failures(records, scenes, methods)]
+    return t
+
+
+def table_timing(records: Sequence[Mapping], scenes: Sequence[str], method: str = "full",
+                 stages: Sequence[str] = tuple(STAGE_LABELS)) -> Table:
+    """Paper Table 3 layout: per-module ms per keyframe (all K cameras) and per camera."""
+    t = Table("table3_timing", f"Table 3: per-keyframe runtime breakdown ({METHOD_LABELS[method]})",
+              ["Module"] + [f"{s} {c}" for s in scenes for c in ("ms/keyframe", "ms/camera-kf")])
+    idx = _index(records)
+    totals = {s: 0.0 for s in scenes}
+    for st in stages:
+        row = [STAGE_LABELS.get(st, st)]
+        for s in scenes:
+            r = idx.get((s, method))
+            v = _get(r, "stage_ms", st)
+            k = _get(r, "cameras")
+            row += [v, None if v is None or not k else v / k]
+            if v is not None:
+                totals[s] += v
+        t.rows.append(row)
+    row = ["Per keyframe (total)"]
+    for s in scenes:
+        r = idx.get((s, method))
+        k = _get(r, "cameras")
+        row += [totals[s] if _ok(r) else None, totals[s] / k if _ok(r) and k else None]
+    t.rows.append(row)
+    t.notes += [f"not available: {x}" for x in _failures(records, scenes, [method])]
+    return t
+
+
+def table_ablations(records: Sequence[Mapping], scenes: Sequence[str],
+                    methods: Sequence[str] = ABLATIONS) -> Table:
+    """Paper Table 4 layout: PSNR / SSIM / LPIPS (held-out views) per ablation, plus ATE."""
+    t = Table("table4_ablations", "Table 4: ablations (held-out test views; ATE in metres)",
+              _scene_columns(scenes, ("PSNR↑", "SSIM↑", "LPIPS↓", "ATE↓")))
+    idx = _index(records)
+    for m in methods:
+        row = [METHOD_LABELS.get(m, m)]
+        for s in scenes:
+            r = idx.get((s, m))
+            row += [_get(r, "test", "psnr"), _get(r, "test", "ssim"), _get(r, "test", "lpips"),
+                    _get(r, "pose", "ate")]
+        t.rows.append(row)
+    t.notes += [f"not available: {x}" for x in _failures(records, scenes, methods)]
+    return t
+
+
+def table_memory(records: Sequence[Mapping], scenes: Sequence[str]) -> Table:
+    """Paper Table 5 layout: average / peak Gaussians and memory, w/o vs with merging."""
+    t = Table("table5_memory", "Table 5: impact of Gaussian merging (peak process RSS in MB)",
+              _scene_columns(scenes, ("AVG GS↓", "Peak GS↓", "Memory MB↓")))
+    idx = _index(records)
+    for m, label in (("no_merging", "w/o Merging"), ("full", "w Merging")):
+        row = [label]
+        for s in scenes:
+            r = idx.get((s, m))
+            row += [_get(r, "gaussians", "avg"), _get(r, "gaussians", "peak"),
+                    _get(r, "memory_mb", "peak_rss")]
+        t.rows.append(row)
+    t.notes += [f"not available: {x}" for x in _failures(records, scenes, ("no_merging", "full"))]
+    return t
+
+
+def write_tables(records: Sequence[Mapping], out_dir: str,
+                 scenes: Sequence[str] | None = None) -> dict[str, str]:
+    """Write all tables as ``<name>.md`` / ``<name>.csv`` plus ``tables.md`` (all of them).
+
+    Returns ``{table name: markdown text}``.
+    """
+    if scenes is None:
+        scenes = list(dict.fromkeys(r["scene"] for r in records))
+    os.makedirs(out_dir, exist_ok=True)
+    tables = [table_nvs(records, scenes, which="test"), table_nvs(records, scenes, which="novel"),
+              table_poses(records, scenes), table_timing(records, scenes),
+              table_ablations(records, scenes), table_memory(records, scenes)]
+    out = {}
+    for tab in tables:
+        md = to_markdown(tab)
+        out[tab.name] = md
+        with open(os.path.join(out_dir, f"{tab.name}.md"), "w") as f:
+            f.write(md)
+        to_csv(tab, os.path.join(out_dir, f"{tab.name}.csv"))
+    with open(os.path.join(out_dir, "tables.md"), "w") as f:
+        f.write("\n".join(out.values()))
+    return out
+
+
+# ---------------------------------------------------------------------------- plots
+
+
+def _series_plot(path: str, title: str, xlabel: str, ylabel: str,
+                 lines: Mapping[str, tuple[Sequence[float], Sequence[float]]],
+                 equal_aspect: bool = False, styles: Mapping[str, str] | None = None) -> None:
+    """One PNG line plot; matplotlib (Agg) when importable, else a plain OpenCV drawing."""
+    styles = dict(styles or {})
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        _cv2_plot(path, title, lines)
+        return
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=100)
+    for label, (x, y) in lines.items():
+        if len(x):
+            ax.plot(x, y, styles.get(label, "-"), label=label, linewidth=1.2, markersize=3)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if equal_aspect:
+        ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    if lines:
+        ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _cv2_plot(path: str, title: str,
+              lines: Mapping[str, tuple[Sequence[float], Sequence[float]]]) -> None:
+    import cv2
+
+    w, h, pad = 640, 480, 40
+    img = np.full((h, w, 3), 255, np.uint8)
+    pts = [np.asarray(list(zip(x, y, strict=True)), np.float64) for x, y in lines.values()
+           if len(x)]
+    cv2.putText(img, title[:70], (pad, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.rectangle(img, (pad, pad), (w - pad, h - pad), (0, 0, 0), 1)
+    if pts:
+        allp = np.concatenate(pts)
+        lo, hi = allp.min(0), allp.max(0)
+        span = np.where(hi - lo > 0, hi - lo, 1.0)
+        colours = [(200, 60, 30), (30, 120, 220), (40, 170, 40), (150, 40, 160), (0, 0, 0)]
+        for i, (label, p) in enumerate(zip(lines, pts, strict=False)):
+            q = (p - lo) / span
+            px = np.stack([pad + q[:, 0] * (w - 2 * pad), h - pad - q[:, 1] * (h - 2 * pad)], -1)
+            col = colours[i % len(colours)]
+            cv2.polylines(img, [px.astype(np.int32)], False, col, 1)
+            cv2.putText(img, label[:40], (pad + 5, pad + 15 + 15 * i), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.4, col, 1)
+    if not cv2.imwrite(path, img):
+        raise OSError(f"could not write plot {path}")
+
+
+def write_plots(records: Sequence[Mapping], out_dir: str,
+                scenes: Sequence[str] | None = None) -> list[str]:
+    """Per scene: trajectories vs GT (top view, all cameras), PSNR per keyframe and
+    Gaussian count over time for every method with data. Returns the PNG paths."""
+    if scenes is None:
+        scenes = list(dict.fromkeys(r["scene"] for r in records))
+    os.makedirs(out_dir, exist_ok=True)
+    paths = []
+    for s in scenes:
+        recs = [r for r in records if r["scene"] == s and _ok(r)]
+        tag = s.replace(":", "_")
+        traj_lines, styles = {}, {}
+        gt_done = False
+        for r in recs:
+            tr = r.get("trajectory") or {}
+            if not gt_done and tr.get("gt"):
+                for cam, p in tr["gt"].items():
+                    p = np.asarray(p, np.float64).reshape(-1, 3)
+                    traj_lines[f"GT {cam}"] = (p[:, 0], p[:, 1])
+                    styles[f"GT {cam}"] = "k--"
+                gt_done = True
+            for cam, p in (tr.get("est") or {}).items():
+                p = np.asarray(p, np.float64).reshape(-1, 3)
+                traj_lines[f"{r['method']} {cam}"] = (p[:, 0], p[:, 1])
+                styles[f"{r['method']} {cam}"] = ".-"
+        path = os.path.join(out_dir, f"{tag}_trajectories.png")
+        _series_plot(path, f"{s}: camera trajectories, top view (aligned to GT)", "x (m)",
+                     "y (m)", traj_lines, equal_aspect=True, styles=styles)
+        paths.append(path)
+        for key, ylabel, fname in (("psnr", "training PSNR at the keyframe (dB)", "psnr"),
+                                   ("gaussians", "live Gaussians", "gaussians")):
+            lines = {}
+            for r in recs:
+                ser = r.get("series") or {}
+                x, y = ser.get("timestep") or [], ser.get(key) or []
+                pairs = [(a, b) for a, b in zip(x, y, strict=False) if b is not None]
+                if pairs:
+                    lines[r["method"]] = ([a for a, _ in pairs], [b for _, b in pairs])
+            path = os.path.join(out_dir, f"{tag}_{fname}.png")
+            _series_plot(path, f"{s}: {ylabel} per keyframe", "timestep", ylabel, lines,
+                         styles={k: ".-" for k in lines})
+            paths.append(path)
+    return paths
