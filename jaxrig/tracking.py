@@ -87,6 +87,7 @@ import jaxlie
 import numpy as np
 import optimistix as optx
 from jax import Array
+from scipy.spatial import cKDTree
 
 from jaxrig import ba, ransac
 from jaxrig import features as ft
@@ -148,6 +149,7 @@ class TrackConfig:
       window_ba: windowed refinement after each keyframe.
       window_keyframes: keyframes in the window.
       refine_rig: let the window BA refine ``cam_from_central`` (damped, slow).
+      rig_refine_rate: fraction of the window BA's rig correction applied per keyframe.
       single_ba: ablation, each camera tracked independently (no rig constraint).
       feature_threads: threads extracting the K cameras' features.
       seed: PRNG seed (RANSAC, random-camera choice).
@@ -188,6 +190,7 @@ class TrackConfig:
     window_ba: bool = False
     window_keyframes: int = 6
     refine_rig: bool = False
+    rig_refine_rate: float = 0.1
     single_ba: bool = False
     feature_threads: int = 2
     seed: int = 0
@@ -338,29 +341,32 @@ def rig_pose_lm(
     Returns:
       `RigPoseResult`.
     """
-    T = central_from_world
     K = points.shape[0]
     solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
     kw = dict(huber=huber, balance=balance, min_camera_obs=min_camera_obs,
               desync_ratio=desync_ratio, desync_min_px=desync_min_px)
-    b = jnp.zeros((K,), points.dtype)
-    d = jnp.ones((K,), points.dtype)
-    for r in range(rounds):
+
+    def fn(y, args):
+        T0, sw = args
+        Tn = jaxlie.SE3.exp(y) @ T0
+        r_, _ = _rig_errors(Tn, cam_from_central, focal, principal, points, uv)
+        return r_ * sw[..., None]
+
+    def one_round(carry, r):
+        T, _, _ = carry
         res, z = _rig_errors(T, cam_from_central, focal, principal, points, uv)
         e = jnp.sqrt(jnp.sum(res**2, -1) + 1e-20)
         valid = mask & (z > 1e-6) & jnp.isfinite(e)
         thr = _threshold(e, valid, mad_k, min_reject_px)
-        sw, inl, _, _, b, d = _weights(e, valid, thr, camera_weight, r > 0, **kw)
-
-        def fn(y, T0, sw=sw):
-            Tn = jaxlie.SE3.exp(y) @ T0
-            r_, _ = _rig_errors(Tn, cam_from_central, focal, principal, points, uv)
-            return r_ * sw[..., None]
-
-        sol = optx.least_squares(fn, solver, jnp.zeros((6,), points.dtype), args=T,
+        sw, _, _, _, b, d = _weights(e, valid, thr, camera_weight, r > 0, **kw)
+        sol = optx.least_squares(fn, solver, jnp.zeros((6,), points.dtype), args=(T, sw),
                                  max_steps=max_steps, throw=False)
         y = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, 0.0)
-        T = jaxlie.SE3.exp(y) @ T
+        return (jaxlie.SE3.exp(y) @ T, b, d), None
+
+    # One compiled round body (lax.scan), not `rounds` unrolled copies: compile time.
+    init = (central_from_world, jnp.zeros((K,), points.dtype), jnp.ones((K,), points.dtype))
+    (T, b, d), _ = jax.lax.scan(one_round, init, jnp.arange(rounds))
     res, z = _rig_errors(T, cam_from_central, focal, principal, points, uv)
     e = jnp.sqrt(jnp.sum(res**2, -1) + 1e-20)
     valid = mask & (z > 1e-6) & jnp.isfinite(e)
@@ -707,6 +713,7 @@ def guided_match(
     radius_px: float,
     ratio: float = 0.85,
     max_desc_dist: float = 0.7,
+    max_candidates: int = 16,
 ) -> tuple[np.ndarray, np.ndarray]:
     """2D–3D matches: each point's best keypoint inside a window around its prediction.
 
@@ -717,6 +724,7 @@ def guided_match(
       radius_px: window radius (``inf``: global matching).
       ratio: best / second-best descriptor distance inside the window.
       max_desc_dist: absolute descriptor distance limit.
+      max_candidates: keypoints considered per window (the nearest ones).
 
     Returns:
       ``(point_index [n], keypoint_index [n])``, each keypoint used at most once.
@@ -724,14 +732,36 @@ def guided_match(
     if len(uv_kp) == 0 or not valid.any():
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     iv = np.nonzero(valid)[0]
-    dd = _desc_dist2(desc_pts[iv], desc_kp)
     if np.isfinite(radius_px):
-        d2 = np.sum((uv_pred[iv, None, :] - uv_kp[None, :, :]) ** 2, -1)
-        dd = np.where(d2 <= radius_px**2, dd, np.inf)
-    j, b1, b2 = _best_two(dd)
+        # Window candidates from a k-d tree (the nearest ``max_candidates`` keypoints within
+        # the radius), descriptor distances only for those pairs.
+        kk = min(max_candidates, len(uv_kp))
+        tree = cKDTree(np.asarray(uv_kp, np.float64))
+        dpx, nb = tree.query(np.asarray(uv_pred[iv], np.float64), k=kk,
+                             distance_upper_bound=radius_px)
+        dpx = np.reshape(dpx, (len(iv), kk))
+        nb = np.reshape(nb, (len(iv), kk))
+        inside = np.isfinite(dpx)
+        nbc = np.where(inside, nb, 0)
+        dd = _pair_dist2(desc_pts[iv], desc_kp, nbc)
+        dd = np.where(inside, dd, np.inf)
+        col, b1, b2 = _best_two(dd)
+        j = nbc[np.arange(len(iv)), col]
+    else:
+        dd = _desc_dist2(desc_pts[iv], desc_kp)
+        j, b1, b2 = _best_two(dd)
     ok = np.isfinite(b1) & (b1 <= max_desc_dist**2) & (b1 < ratio**2 * b2)
     pi, kj = _unique_by_cost(iv[ok], j[ok], b1[ok])
     return pi, kj
+
+
+def _pair_dist2(desc_pts: np.ndarray, desc_kp: np.ndarray, nb: np.ndarray) -> np.ndarray:
+    """Squared descriptor distances ``[N, k]`` between point i and keypoints ``nb[i]``."""
+    if desc_pts.dtype == np.uint8:
+        x = np.bitwise_xor(desc_pts[:, None, :], desc_kp[nb])
+        ham = np.unpackbits(x, axis=2).sum(2) / (8.0 * desc_pts.shape[1])
+        return (2.0 * ham) ** 2
+    return np.maximum(2.0 - 2.0 * np.einsum("nd,nkd->nk", desc_pts, desc_kp[nb]), 0.0)
 
 
 def _epipolar_match(fa, fb, cam_a, cam_b, f_a, f_b, p_a, p_b, config: TrackConfig):
@@ -1376,10 +1406,13 @@ def track_timestep(
         ms["triangulation"] = (time.perf_counter() - ttri) * 1e3
         if config.window_ba:
             tw = time.perf_counter()
-            _window_ba(state, config)
+            wb = _window_ba(state, config)
             ms["window_ba"] = (time.perf_counter() - tw) * 1e3
     else:
         n_new = 0
+        wb = {}
+    if not config.window_ba:
+        wb = {}
     ms["total"] = (time.perf_counter() - t_start) * 1e3
     info = {
         "num_keypoints": [0 if f is None else len(f) for f in feats],
@@ -1392,6 +1425,7 @@ def track_timestep(
         "new_points": int(n_new),
         "num_points": int(pm.alive.sum()),
         "camera_status": list(status),
+        "window_ba": wb,
         "warnings": msgs,
     }
     out = TrackOutput(central.copy(), np.asarray(cams).copy(), is_kf, bool(lost),
@@ -1422,9 +1456,120 @@ def _prune(state: TrackState, t: int, config: TrackConfig) -> None:
     state.subset = np.where(state.subset >= 0, remap[np.maximum(state.subset, 0)], -1)
 
 
-def _window_ba(state: TrackState, config: TrackConfig) -> None:
-    """Placeholder for the windowed refinement (see module docstring); no-op for now."""
-    del state, config
+_WINDOW_LM = ba.LMConfig(max_iters=8, rounds=2, huber=1.0, rtol=1e-5)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _window_lm(cams, points, pt_idx, obs, mask, free, config):
+    return ba.schur_lm(ba.rig_residuals, cams, points, pt_idx, obs, mask, free, config,
+                       ba.rig_jacobians)
+
+
+def _window_ba(state: TrackState, config: TrackConfig) -> dict:
+    """Windowed refinement of the last ``window_keyframes`` keyframes (rig BA, Schur LM).
+
+    Unknowns: the keyframes' central poses except the two oldest (held fixed: they fix
+    the gauge and the scale) and every point observed at least twice in the window;
+    focal lengths fixed; ``cam_from_central`` fixed, or (``refine_rig``) estimated by the
+    BA and blended into the state at rate ``rig_refine_rate``. Points seen once keep
+    their position. Updates the map, the keyframe views' poses and the latest poses of
+    the state's trajectory in place.
+
+    Returns:
+      diagnostics (``points``, ``observations``, ``rmse_px``) or ``{}`` when skipped.
+    """
+    if config.single_ba:
+        return {}
+    views = state.keyframes[-config.window_keyframes:]
+    W = len(views)
+    K = state.num_cameras
+    if W < 3 or len({tuple(s) for s in state.image_sizes}) > 1:
+        return {}
+    o_p, o_k, o_j, o_uv = [], [], [], []
+    for j, v in enumerate(views):
+        for k in range(K):
+            sel = np.nonzero(v.pid[k] >= 0)[0]
+            o_p.append(v.pid[k][sel])
+            o_k.append(np.full(len(sel), k))
+            o_j.append(np.full(len(sel), j))
+            o_uv.append(v.uv[k][sel])
+    op = np.concatenate(o_p)
+    ok_ = np.concatenate(o_k)
+    oj = np.concatenate(o_j)
+    ouv = np.concatenate(o_uv).reshape(-1, 2)
+    alive = state.points.alive[op]
+    op, ok_, oj, ouv = op[alive], ok_[alive], oj[alive], ouv[alive]
+    uniq, inv, cnt = np.unique(op, return_inverse=True, return_counts=True)
+    multi = cnt[inv] >= 2
+    op, ok_, oj, ouv, inv = op[multi], ok_[multi], oj[multi], ouv[multi], inv[multi]
+    if len(op) < 20:
+        return {}
+    pts_ids, loc = np.unique(op, return_inverse=True)
+    P = len(pts_ids)
+    Pb, Ob = _bucket(P, 256), _bucket(len(op), 512)
+    n = len(op)
+
+    def pad(a, size, dtype):
+        out = np.zeros((size,) + a.shape[1:], dtype)
+        out[: len(a)] = a
+        return out
+
+    X = pad(state.points.xyz[pts_ids], Pb, np.float32)
+    cams_c = np.stack([_inv(state.cam_from_central[state.central]) @ v.cam_from_world[
+        state.central] for v in views])
+    rig_cams = ba.RigCams(jnp.log(jnp.asarray(state.focal, jnp.float32)),
+                          jaxlie.SE3(jnp.asarray(_to_wxyz_xyz(state.cam_from_central))),
+                          jaxlie.SE3(jnp.asarray(_to_wxyz_xyz(cams_c))))
+    cam_idx = jnp.asarray(pad(ok_, Ob, np.int32))
+    frame_idx = jnp.asarray(pad(oj, Ob, np.int32))
+    obs = {"cam": cam_idx, "frame": frame_idx, "uv": jnp.asarray(pad(ouv, Ob, np.float32)),
+           "principal": jnp.asarray(state.principal[0], jnp.float32),
+           "cols": ba.rig_cols(cam_idx, frame_idx, K)}
+    mask = np.arange(Ob) < n
+    free = np.ones(7 * K + 6 * W, bool)
+    free[: 7 * K] = False
+    if config.refine_rig:
+        free[K: 7 * K] = True
+        free[K + 6 * state.central: K + 6 * state.central + 6] = False
+    free[7 * K: 7 * K + 12] = False
+    cams_o, X_o, info = _window_lm(rig_cams, jnp.asarray(X), jnp.asarray(pad(loc, Ob, np.int32)),
+                                   obs, jnp.asarray(mask), jnp.asarray(free), _WINDOW_LM)
+    Xn = np.asarray(X_o, np.float64)[:P]
+    cen = _from_wxyz_xyz(np.asarray(cams_o.central_from_world.wxyz_xyz))
+    if not (np.isfinite(Xn).all() and np.isfinite(cen).all()):
+        return {"skipped": "non-finite"}
+    if config.refine_rig:
+        cfc_est = _from_wxyz_xyz(np.asarray(cams_o.cam_from_central.wxyz_xyz))
+        state.cam_from_central = _blend(state.cam_from_central, cfc_est, config.rig_refine_rate)
+    # Points whose observations were all rejected keep their old position.
+    inl = np.asarray(info.inlier)[:n]
+    good = np.zeros(P, bool)
+    np.logical_or.at(good, loc[inl], True)
+    state.points.xyz[pts_ids[good]] = Xn[good]
+    old_last = state.central_from_world[-1].copy()
+    for j, v in enumerate(views):
+        v.cam_from_world = np.einsum("kij,jl->kil", state.cam_from_central, cen[j])
+    # The latest timestep is the newest keyframe: move it, and its predecessor by the same
+    # correction so the constant-velocity prediction does not extrapolate the jump.
+    corr = cen[-1] @ _inv(old_last)
+    state.central_from_world[-1] = cen[-1]
+    if len(state.central_from_world) > 1:
+        state.central_from_world[-2] = corr @ state.central_from_world[-2]
+    state.cam_from_world[-1] = np.einsum("kij,jl->kil", state.cam_from_central, cen[-1])
+    if len(state.cam_from_world) > 1:
+        state.cam_from_world[-2] = np.einsum("kij,jl->kil", state.cam_from_central,
+                                             state.central_from_world[-2])
+    return {"points": int(P), "observations": int(n), "rmse_px": float(info.rmse_px)}
+
+
+def _blend(old: np.ndarray, new: np.ndarray, rate: float) -> np.ndarray:
+    """``exp(rate · log(new · old⁻¹)) · old`` per transform ``[K, 4, 4]`` (slow update)."""
+    out = old.copy()
+    for k in range(old.shape[0]):
+        d = jaxlie.SE3(jnp.asarray(_to_wxyz_xyz(new[k] @ _inv(old[k]))))
+        step = jaxlie.SE3.exp(rate * d.log())
+        out[k] = _from_wxyz_xyz(np.asarray(step.wxyz_xyz)) @ old[k]
+    return out
 
 
 # ----------------------------------------------------------------------------- driver
