@@ -33,8 +33,11 @@ paper's Tables 1-5, `write_plots` into PNG plots (matplotlib, else OpenCV).
 from __future__ import annotations
 
 import csv
+import dataclasses
+import functools
 import math
 import os
+import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -45,6 +48,8 @@ from jaxrig import metrics as _m
 __all__ = [
     "ABLATIONS",
     "BASELINES",
+    "PROTOCOL",
+    "RunSettings",
     "METHOD_LABELS",
     "STAGE_LABELS",
     "Table",
@@ -56,6 +61,7 @@ __all__ = [
     "mean_metrics",
     "novel_view_pose",
     "pose_metrics",
+    "run_method",
     "split_timesteps",
     "table_ablations",
     "table_memory",
@@ -590,3 +596,246 @@ def write_plots(records: Sequence[Mapping], out_dir: str,
                          styles={k: ".-" for k in lines})
             paths.append(path)
     return paths
+
+
+# ------------------------------------------------------------------- running methods
+
+PROTOCOL = (
+    "Every test_every-th timestep (offset test_offset) is held out for all cameras and never "
+    "updates Gaussians; held-out poses come from tracking (pose_source=track) or GT "
+    "(pose_source=gt) and are NOT refined against their own image. Test views: held-out "
+    "timesteps x all K cameras at full resolution (mono renders the non-central cameras with "
+    "the GT rig transforms scaled into its world and the GT intrinsics; sequential uses its "
+    "own per-image poses and its one camera model). Novel views: yaw/lateral/wide-FOV cameras "
+    "attached to each method's own central pose at the held-out timesteps, offsets scaled by "
+    "the Sim(3) scale of its central trajectory. Poses: central camera, Sim(3)-aligned to GT "
+    "(evo definitions). LPIPS: AlexNet v0.1 unless stated."
+)
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """Typed settings of one method run (the experiment builds them from its flags).
+
+    Attributes:
+      pose_source: ``"track"`` or ``"gt"`` (see `jaxrig.pipeline.PipelineConfig`).
+      test_every, test_offset: the hold rule.
+      iters_per_keyframe: optimisation steps per keyframe.
+      views: names of the novel views to score (those present under ``gt/novel``).
+      lpips_net: ``"alex"`` / ``"vgg"`` / None.
+      seed: pipeline seed.
+    """
+
+    pose_source: str = "track"
+    test_every: int = 8
+    test_offset: int = 4
+    iters_per_keyframe: int = 10
+    views: tuple[str, ...] = ()
+    lpips_net: str | None = "alex"
+    seed: int = 0
+
+
+def _pipeline_config(method: str, s: RunSettings, test_every: int):
+    from jaxrig import pipeline as pl
+
+    cfg = pl.PipelineConfig(pose_source=s.pose_source, test_every=test_every,
+                            test_offset=s.test_offset, iters_per_keyframe=s.iters_per_keyframe,
+                            seed=s.seed)
+    if method == "no_merging":
+        cfg = dataclasses.replace(cfg, insert=dataclasses.replace(cfg.insert, merge=False))
+    elif method == "no_scheduling":
+        cfg = dataclasses.replace(cfg, scheduler=dataclasses.replace(cfg.scheduler,
+                                                                     scheduling=False))
+    elif method == "single_ba":
+        from jaxrig import tracking
+
+        base = cfg.track if cfg.track is not None else tracking.TrackConfig()
+        cfg = dataclasses.replace(cfg, track=dataclasses.replace(base, single_ba=True))
+    return cfg
+
+
+def _se3_from_mat(m: np.ndarray) -> np.ndarray:
+    import jax.numpy as jnp
+    import jaxlie
+
+    return np.asarray(jaxlie.SE3.from_matrix(jnp.asarray(m, jnp.float32)).wxyz_xyz)
+
+
+def _mat_from_se3(p7) -> np.ndarray:
+    import jax.numpy as jnp
+    import jaxlie
+
+    return np.asarray(jaxlie.SE3(jnp.asarray(p7, jnp.float32)).as_matrix(), np.float64)
+
+
+def run_method(scene_path: str, scene: str, method: str, s: RunSettings) -> dict:
+    """Reconstruct ``scene_path`` with ``method`` and score it: one run record (see top).
+
+    ``method``: ``full``, ``mono``, ``sequential`` or an ablation (`ABLATIONS`);
+    ``no_camera_align`` starts every camera at the central camera's pose (identity
+    ``cam_from_central``: no alignment, the joint optimisation has to find the rig).
+    Raises whatever the pipeline raises (callers record it).
+    """
+    import json as _json
+
+    import jax
+
+    from jaxrig import pipeline as pl
+    from jaxrig.io import open_scene, read_ground_truth
+    from jaxrig.io.scene import RigFrame, SceneGroundTruth
+    from jaxrig.io.tum import TumTrajectory
+
+    sc = open_scene(scene_path)
+    names = tuple(sc.names)
+    k_all = len(names)
+    gt = read_ground_truth(scene_path, cameras=names)
+    with open(os.path.join(scene_path, "gt", "rig.json")) as f:
+        central_name = _json.load(f)["central_camera"]
+    c = names.index(central_name)
+    size = sc.image_sizes[c]
+    num_t = len(sc)
+    gt_mats = {n: gt.trajectories[n].matrices() for n in names}
+    _, test_ts = split_timesteps(num_t, s.test_every, s.test_offset)
+
+    if method == "mono":
+        p_names, p_gt = (central_name,), read_ground_truth(scene_path, cameras=[central_name])
+        cfg = _pipeline_config(method, s, s.test_every)
+        frames = (RigFrame(f.index, f.timestamps[c:c + 1], [f.images[c]], p_names) for f in sc)
+        index_of = {(t, c): (t, 0) for t in range(num_t)}
+    elif method == "sequential":
+        p_names = ("seq",)
+        seq_pose = np.stack([gt_mats[names[k]][t] for t in range(num_t) for k in range(k_all)])
+        fps_ts = np.arange(num_t * k_all, dtype=np.float64) / k_all
+        p_gt = SceneGroundTruth(gt.root, {"seq": gt.intrinsics[central_name]}, {"seq": size},
+                                {"seq": TumTrajectory.from_matrices(fps_ts, seq_pose)})
+        cfg = _pipeline_config(method, s, 0)  # holds are by rig timestep: set below
+        frames = (RigFrame(f.index * k_all + k, f.timestamps[k:k + 1], [f.images[k]], p_names)
+                  for f in sc for k in range(k_all))
+        index_of = {(t, k): (t * k_all + k, 0) for t in range(num_t) for k in range(k_all)}
+    else:
+        p_names, p_gt = names, gt
+        cfg = _pipeline_config(method, s, s.test_every)
+        frames = iter(sc)
+        index_of = {(t, k): (t, k) for t in range(num_t) for k in range(k_all)}
+    p = pl.Pipeline(cfg, p_names, [size] * len(p_names), p_gt)
+    if method == "sequential":
+        p.is_test = lambda i: is_held_out(int(i) // k_all, s.test_every, s.test_offset)
+    if method == "no_camera_align":
+        orig_init = p._init_state
+
+        def init_unaligned(rig):
+            ident = np.tile(np.array([1, 0, 0, 0, 0, 0, 0], np.float32), (len(rig.names), 1))
+            return orig_init(dataclasses.replace(rig, cam_from_central=ident))
+
+        p._init_state = init_unaligned
+
+    start = time.perf_counter()
+    pl.run_stream(p, frames)
+    seconds = time.perf_counter() - start
+
+    # ---- poses: {(t, k): cam_from_world [4, 4]} in the estimate's world
+    cams = p.camera_poses()
+    est_pose = {}
+    for (t, k), (i, kk) in index_of.items():
+        if i in cams:
+            est_pose[(t, k)] = _mat_from_se3(cams[i][kk])
+    central_est = {t: np.linalg.inv(est_pose[(t, c)]) for t in range(num_t) if (t, c) in est_pose}
+    pose = pose_metrics(central_est, gt_mats[central_name])
+    ts = sorted(central_est)
+    r, tr, sc3 = align_sim3(np.stack([central_est[t][:3, 3] for t in ts]),
+                            gt_mats[central_name][ts, :3, 3]) if ts else (np.eye(3), 0.0, 1.0)
+    per_metre = 1.0 / sc3 if sc3 > 0 else 1.0
+
+    # ---- the views to score
+    intr_est = np.asarray(p.state.optim.keyframes.intrinsics, np.float64)
+    k_model = intr_est.shape[0]
+    w, h = size
+    render = jax.jit(functools.partial(pl.render_views, width=w, height=h))
+    score = make_image_metrics(s.lpips_net)
+    g = p.state.gaussians()
+
+    def view(pose_cfw: np.ndarray, intr: np.ndarray) -> np.ndarray:
+        out = render(g, _se3_from_mat(pose_cfw)[None], np.asarray(intr, np.float32)[None])
+        return np.asarray(out[0])
+
+    test_rows = []
+    for t in test_ts:
+        imgs = None
+        for k in range(k_all):
+            if method == "mono" and k != c:
+                if (t, c) not in est_pose:
+                    continue
+                c_from_k = np.linalg.inv(gt_mats[names[c]][t]) @ gt_mats[names[k]][t]
+                c_from_k[:3, 3] *= per_metre
+                pose_k, intr_k = np.linalg.inv(c_from_k) @ est_pose[(t, c)], gt.intrinsics[
+                    names[k]]
+            elif (t, k) in est_pose:
+                pose_k = est_pose[(t, k)]
+                intr_k = intr_est[index_of[(t, k)][1] if k_model > 1 else 0]
+            else:
+                continue
+            if imgs is None:
+                imgs = _frame_images(scene_path, t)
+            test_rows.append({"timestep": t, "camera": names[k],
+                              **score(view(pose_k, intr_k), imgs[k])})
+    novel_rows = []
+    if s.views:
+        from jaxrig.io.synthetic.novel_views import novel_intrinsics, read_novel_views
+
+        nvs = read_novel_views(scene_path)
+        c_intr = intr_est[index_of[(0, c)][1] if k_model > 1 else 0]
+        for v in nvs.views:
+            if v.name not in s.views:
+                continue
+            for f in nvs.frames:
+                if (f, c) not in est_pose:
+                    continue
+                pose_v = novel_view_pose(est_pose[(f, c)], nvs.central_from_view[v.name],
+                                         per_metre)
+                novel_rows.append({"view": v.name, "timestep": f, **score(
+                    view(pose_v, novel_intrinsics(c_intr, v)), nvs.image(v.name, f))})
+
+    # ---- trajectories (aligned) for the plot, Gaussians, timing
+    traj = {"gt": {}, "est": {}}
+    for k in range(k_all):
+        tk = [t for t in range(num_t) if (t, k) in est_pose]
+        if not tk or (method == "mono" and k != c):
+            continue
+        centres = np.stack([np.linalg.inv(est_pose[(t, k)])[:3, 3] for t in tk])
+        traj["est"][names[k]] = np.round(apply_sim3(centres, r, tr, sc3), 4).tolist()
+        traj["gt"][names[k]] = np.round(gt_mats[names[k]][tk, :3, 3], 4).tolist()
+    log = p.log
+    counts = [row["gaussians"] for row in log if "gaussians" in row]
+    nkf = max(len(log), 1)
+    state_bytes = sum(int(x.nbytes) for x in jax.tree_util.tree_leaves(p.state)
+                      if hasattr(x, "nbytes"))
+    by_view = {}
+    for name in dict.fromkeys(r_["view"] for r_ in novel_rows):
+        by_view[name] = mean_metrics(r_ for r_ in novel_rows if r_["view"] == name)
+    return {
+        "scene": scene, "method": method, "status": "ok", "seconds": round(seconds, 2),
+        "cameras": len(p_names) if method != "sequential" else 1,
+        "streams": k_all, "keyframes": p.num_keyframes, "timesteps": num_t,
+        "test": mean_metrics(test_rows), "novel": mean_metrics(novel_rows),
+        "novel_by_view": by_view, "pose": pose,
+        "stage_ms": {k_: v / nkf for k_, v in p.stage_ms.items()},
+        "gaussians": {"avg": float(np.mean(counts)) if counts else None,
+                      "peak": int(max(counts)) if counts else None,
+                      "final": int(p.num_gaussians)},
+        "memory_mb": {"state": round(state_bytes / 2**20, 1)},
+        "series": {"timestep": [row["timestep"] for row in log],
+                   "psnr": [row.get("psnr_last_step") for row in log],
+                   "gaussians": [row.get("gaussians") for row in log]},
+        "trajectory": traj, "test_rows": test_rows, "novel_rows": novel_rows,
+        "notes": f"pose_source={s.pose_source}; lost timesteps: "
+                 f"{sorted(set(range(num_t)) - set(central_est))}",
+    }
+
+
+def _frame_images(scene_path: str, t: int) -> list[np.ndarray]:
+    """The K uint8 images ``[H, W, 3]`` of timestep ``t`` of the scene folder."""
+    from jaxrig.io import open_scene
+
+    for fr in open_scene(scene_path, start=t, max_frames=1):
+        return [np.asarray(im) for im in fr.images]
+    raise ValueError(f"{scene_path}: timestep {t} cannot be read")

@@ -237,3 +237,32 @@ def test_write_plots(records, tmp_path, monkeypatch, backend):
     names = sorted(os.path.basename(p) for p in paths)
     assert names == ["street_front3_gaussians.png", "street_front3_psnr.png",
                      "street_front3_trajectories.png"]
+
+
+# ------------------------------------------------------------------- one real run
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["full", "mono", "sequential"])
+def test_tiny_real_run_record_and_tables(tmp_path_factory, method):
+    """The real pipeline (GT poses, tiny scene) through `run_method` and the writers."""
+    from jaxrig.io.builtin import ensure_synthetic_scene
+    from jaxrig.io.synthetic.novel_views import DEFAULT_VIEWS, ensure_novel_views
+
+    cache = str(tmp_path_factory.getbasetemp() / "scenes")
+    path, _ = ensure_synthetic_scene(cache, "street", "front3", 10, 96, 72, 0)
+    ensure_novel_views(path, [4], [v for v in DEFAULT_VIEWS if v.name in ("yaw+15", "wide")])
+    settings = ev.RunSettings(pose_source="gt", test_every=8, test_offset=4,
+                              iters_per_keyframe=2, views=("yaw+15", "wide"))
+    rec = ev.run_method(path, "street:front3", method, settings)
+    assert rec["status"] == "ok" and rec["keyframes"] >= 1
+    n_test = 3  # timestep 4, all three cameras
+    assert rec["test"]["n"] == n_test and 5 < rec["test"]["psnr"] < 60
+    assert 0 < rec["test"]["lpips"] < 1 and 0 < rec["test"]["ssim"] <= 1
+    assert rec["novel"]["n"] == 2 and set(rec["novel_by_view"]) == {"yaw+15", "wide"}
+    # GT poses (keyframe poses are then refined by the joint optimisation: a few mm).
+    assert rec["pose"]["ate"] < 0.05 and rec["pose"]["scale"] == pytest.approx(1.0, abs=0.02)
+    assert rec["gaussians"]["peak"] >= rec["gaussians"]["final"] > 0
+    out = ev.write_tables([rec], str(tmp_path_factory.mktemp("tables")))
+    assert "not available" not in out["table1_nvs"].split(ev.METHOD_LABELS[method])[1].split(
+        "\n")[0]

@@ -1,0 +1,307 @@
+"""The paper's comparative evidence (Tables 1-5, trajectory / PSNR / Gaussian plots) on any scene.
+
+    python -m experiments.paper_tables --scenes street:front3,street:helmet5,aerial:drone2 \
+        --out DIR [--quick] [--methods full,mono,...] [--pose_source track|gt] [--no_colmap]
+
+For every scene (built-in synthetic ``scene:rig``, generated once into the cache) it
+writes off-trajectory / wide-FOV GT views (`jaxrig.io.synthetic.novel_views`) at the
+held-out timesteps, then runs each method through the same pipeline, one subprocess per
+run (peak memory per run; a crash or timeout costs only that cell):
+
+* ``full``: the rig method. ``mono``: the central camera's stream only. ``sequential``:
+  all streams flattened into one temporal sequence (t0 cam0, t0 cam1, ..., t1 cam0, ...),
+  one camera model, no rig (as the paper runs the monocular peers).
+* ablations ``single_ba`` (tracker without the rig constraint), ``no_camera_align``
+  (every camera starts at the central camera's pose: no alignment), ``no_scheduling``
+  (uniform keyframe sampling, fixed LOD schedule), ``no_merging`` (no inter-camera merge).
+* ``pycolmap``: COLMAP incremental SfM on all images (offline peer, Table 2 only).
+
+Evaluation protocol (stated in the tables' notes and DIR/records.json): every
+``test_every``-th timestep is held out for all cameras; held-out poses come from
+tracking, never refined against their own image. Views every method is scored on: the
+held-out timesteps x all K cameras (``mono`` renders the non-central cameras with the
+GT rig transforms scaled into its world, ``sequential`` with its own per-image poses),
+and the novel views attached to each method's own central pose. Poses: central camera,
+Sim(3)-aligned to GT. Writes DIR/records.json, DIR/tables.md (+ one .md/.csv per
+table), DIR/plots/*.png, and prints one JSON line per table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+from absl import app, flags
+
+_SCENES = flags.DEFINE_string("scenes", "street:front3,street:helmet5,aerial:drone2",
+                              "comma-separated scene:rig of the built-in synthetic scenes")
+_OUT = flags.DEFINE_string("out", "", "output folder (tables, plots, records)")
+_QUICK = flags.DEFINE_bool("quick", False, "small frames and few timesteps (~15 min on 2 cores)")
+_METHODS = flags.DEFINE_string("methods", "full,mono,sequential,single_ba,no_camera_align,"
+                               "no_scheduling,no_merging", "methods to run")
+_POSE = flags.DEFINE_enum("pose_source", "track", ["track", "gt"], "pipeline pose source")
+_COLMAP = flags.DEFINE_bool("colmap", True, "run pycolmap for Table 2")
+_FRAMES = flags.DEFINE_integer("frames", 0, "timesteps per scene (0: 40, quick 16)")
+_SIZE = flags.DEFINE_string("size", "", "WxH (default 320x240, quick 128x96)")
+_TIMEOUT = flags.DEFINE_integer("run_timeout", 0, "seconds per run (0: 1800, quick 240)")
+_CACHE = flags.DEFINE_string("cache_dir", "~/.cache/jaxrig/scenes", "synthetic scene cache")
+_BUDGET = flags.DEFINE_integer("budget_s", -1, "total seconds for all runs; runs that no longer "
+                               "fit are recorded as skipped (-1: none, quick 780)")
+_WORKER = flags.DEFINE_string("worker", "", "internal: JSON spec of one run")
+_MIN_RUN_S = 45  # a run is not started with less time than this left in the budget
+
+ALL_METHODS = ("full", "mono", "sequential", "single_ba", "no_camera_align", "no_scheduling",
+               "no_merging")
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    frames: int = 40
+    width: int = 320
+    height: int = 240
+    seed: int = 0
+    pose_source: str = "track"
+    test_every: int = 8
+    test_offset: int = 4
+    iters_per_keyframe: int = 10
+    views: tuple[str, ...] = ()
+    lpips_net: str = "alex"
+    timeout_s: int = 1800
+
+
+def _settings(quick: bool) -> Settings:
+    from jaxrig.io.synthetic.novel_views import DEFAULT_VIEWS
+
+    s = Settings(pose_source=_POSE.value, views=tuple(v.name for v in DEFAULT_VIEWS))
+    if quick:
+        s = dataclasses.replace(s, frames=16, width=128, height=96, test_every=6, test_offset=3,
+                                iters_per_keyframe=6, timeout_s=240,
+                                views=("yaw-30", "yaw+15", "lat-1.0", "lat+0.5", "wide"))
+    if _FRAMES.value:
+        s = dataclasses.replace(s, frames=_FRAMES.value)
+    if _SIZE.value:
+        w, h = (int(x) for x in _SIZE.value.lower().split("x"))
+        s = dataclasses.replace(s, width=w, height=h)
+    if _TIMEOUT.value:
+        s = dataclasses.replace(s, timeout_s=_TIMEOUT.value)
+    return s
+
+
+def _run_order(scenes, methods, colmap: bool, quick: bool) -> list[tuple[str, str]]:
+    """(scene, method) in the order they run. Quick: the comparison that matters most
+    first (full, mono, sequential on every scene), then the ablations and COLMAP of the
+    first scene, then the rest, so a spent budget drops the least important cells."""
+    extra = ["pycolmap"] if colmap else []
+    if not quick:
+        return [(s, m) for s in scenes for m in list(methods) + extra]
+    base = [m for m in ("full", "mono", "sequential") if m in methods]
+    rest = [m for m in methods if m not in base] + extra
+    order = [(s, m) for m in base for s in scenes]
+    order += [(scenes[0], m) for m in rest]
+    order += [(s, m) for s in scenes[1:] for m in rest]
+    return order
+
+
+def _run_subprocess(spec: dict, timeout_s: int) -> dict:
+    """One run in a fresh process; its record, or an error record."""
+    fd, rec_path = tempfile.mkstemp(suffix=".json", prefix="jaxrig-run-")
+    os.close(fd)
+    spec = dict(spec, record=rec_path)
+    cmd = [sys.executable, "-m", "experiments.paper_tables", f"--worker={json.dumps(spec)}"]
+    base = {"scene": spec["scene"], "method": spec["method"]}
+    start = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return {**base, "status": f"error: timed out after {timeout_s} s"}
+    finally:
+        wall = time.perf_counter() - start
+    try:
+        with open(rec_path) as f:
+            rec = json.load(f)
+    except (OSError, ValueError):
+        tail = " ".join((proc.stderr or proc.stdout or "").strip().splitlines()[-3:])[-300:]
+        rec = {**base, "status": f"error: exit {proc.returncode}: {tail}"}
+    finally:
+        if os.path.exists(rec_path):
+            os.remove(rec_path)
+    rec["process_seconds"] = round(wall, 1)
+    return rec
+
+
+def main(argv):
+    del argv
+    from experiments import common
+
+    common.setup_jax()
+    if _WORKER.value:
+        spec = json.loads(_WORKER.value)
+        rec = _worker(spec)
+        rec.setdefault("memory_mb", {})["peak_rss"] = round(
+            resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+        with open(spec["record"], "w") as f:
+            json.dump(rec, f)
+        return 0
+    from jaxrig import evaluation as ev
+
+    if not _OUT.value:
+        print("paper_tables: --out is required", file=sys.stderr)
+        return 2
+    out = os.path.abspath(os.path.expanduser(_OUT.value))
+    os.makedirs(out, exist_ok=True)
+    settings = _settings(_QUICK.value)
+    scenes = [s.strip() for s in _SCENES.value.split(",") if s.strip()]
+    methods = [m.strip() for m in _METHODS.value.split(",") if m.strip()]
+    bad = [m for m in methods if m not in ALL_METHODS]
+    if bad:
+        print(f"paper_tables: unknown methods {bad}; valid: {ALL_METHODS}", file=sys.stderr)
+        return 2
+    budget = _BUDGET.value if _BUDGET.value >= 0 else (780 if _QUICK.value else 0)
+    start = time.perf_counter()
+    records, paths = [], {}
+    for scene, m in _run_order(scenes, methods, _COLMAP.value, _QUICK.value):
+        left = budget - (time.perf_counter() - start) if budget else math.inf
+        if left < _MIN_RUN_S:
+            records.append({"scene": scene, "method": m, "status":
+                            f"skipped: time budget ({budget} s) spent"})
+            continue
+        if scene not in paths:
+            try:
+                paths[scene] = _prepare_scene(scene, settings, _CACHE.value)
+            except (ValueError, OSError) as e:
+                paths[scene] = e
+        if isinstance(paths[scene], Exception):
+            records.append({"scene": scene, "method": m,
+                            "status": f"error: scene: {paths[scene]}"})
+            continue
+        path = paths[scene]
+        timeout = int(min(settings.timeout_s, left))
+        if m == "pycolmap":
+            rec = _colmap_record(scene, path, settings)
+        else:
+            spec = {"scene": scene, "method": m, "path": path,
+                    "settings": dataclasses.asdict(settings)}
+            rec = _run_subprocess(spec, timeout)
+        print(json.dumps({"run": f"{scene}/{m}", "status": rec.get("status"),
+                          "seconds": rec.get("seconds"),
+                          "test_psnr": (rec.get("test") or {}).get("psnr"),
+                          "elapsed_s": round(time.perf_counter() - start, 1)}), flush=True)
+        records.append(rec)
+    meta = {"settings": dataclasses.asdict(settings), "scenes": scenes, "methods": methods,
+            "quick": _QUICK.value, "seconds": round(time.perf_counter() - start, 1),
+            "protocol": ev.PROTOCOL}
+    with open(os.path.join(out, "records.json"), "w") as f:
+        json.dump({"meta": meta, "records": records}, f, indent=1, default=_json_default)
+    tables = ev.write_tables(records, out, scenes)
+    with open(os.path.join(out, "tables.md"), "a") as f:
+        f.write(f"\nProtocol: {ev.PROTOCOL}\n\nSettings: {json.dumps(meta['settings'])}; "
+                f"total wall time {meta['seconds']} s.\n")
+    ev.write_plots(records, os.path.join(out, "plots"), scenes)
+    for name, md in tables.items():
+        print(json.dumps({"figure": name, "markdown": md}))
+    print(json.dumps({"figure": "paper_tables", "out": out, "seconds": meta["seconds"]}))
+    return 0
+
+
+def _worker(spec: dict) -> dict:
+    """Run one method (in this process) and return its record; errors become records."""
+    import traceback
+
+    from jaxrig import evaluation as ev
+
+    st = spec["settings"]
+    rs = ev.RunSettings(pose_source=st["pose_source"], test_every=st["test_every"],
+                        test_offset=st["test_offset"],
+                        iters_per_keyframe=st["iters_per_keyframe"], views=tuple(st["views"]),
+                        lpips_net=st["lpips_net"], seed=st["seed"])
+    try:
+        return ev.run_method(spec["path"], spec["scene"], spec["method"], rs)
+    except Exception as e:  # noqa: BLE001 - one failed cell must not stop the tables
+        traceback.print_exc()
+        msg = " ".join(str(e).split())[:300] or type(e).__name__
+        return {"scene": spec["scene"], "method": spec["method"],
+                "status": f"error: {type(e).__name__}: {msg}"}
+
+
+def _prepare_scene(scene: str, s: Settings, cache_dir: str) -> str:
+    """The cached synthetic scene ``name:rig`` plus its novel views at the held-out steps."""
+    from jaxrig import evaluation as ev
+    from jaxrig.io.builtin import ensure_synthetic_scene
+    from jaxrig.io.synthetic.novel_views import DEFAULT_VIEWS, ensure_novel_views
+
+    if scene.count(":") != 1:
+        raise ValueError(f"scene {scene!r}: expected NAME:RIG, e.g. street:front3")
+    name, rig = scene.split(":")
+    path, _ = ensure_synthetic_scene(cache_dir, name, rig, s.frames, s.width, s.height, s.seed)
+    _, test = ev.split_timesteps(s.frames, s.test_every, s.test_offset)
+    views = [v for v in DEFAULT_VIEWS if v.name in s.views]
+    if views and test:
+        ensure_novel_views(path, test, views)
+    return path
+
+
+def _colmap_record(scene: str, path: str, s: Settings) -> dict:
+    """pycolmap incremental SfM on all images of all cameras (one camera model per folder);
+    the central camera's poses scored like the pipeline's (Table 2)."""
+    from jaxrig import evaluation as ev
+    from jaxrig.io import open_scene, read_ground_truth
+
+    base = {"scene": scene, "method": "pycolmap"}
+    try:
+        import pycolmap
+    except ImportError as e:
+        return {**base, "status": f"error: pycolmap not installed ({e})"}
+    sc = open_scene(path)
+    names = tuple(sc.names)
+    with open(os.path.join(path, "gt", "rig.json")) as f:
+        central = json.load(f)["central_camera"]
+    gt = read_ground_truth(path, cameras=[central])
+    files = [f"{n}/{t:06d}.png" for n in names for t in range(len(sc))]
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="jaxrig-colmap-") as work:
+        db = os.path.join(work, "database.db")
+        try:
+            pycolmap.extract_features(db, path, image_names=files,
+                                      camera_mode=pycolmap.CameraMode.PER_FOLDER)
+            pycolmap.match_exhaustive(db)
+            models = pycolmap.incremental_mapping(db, path, os.path.join(work, "sparse"))
+        except Exception as e:  # noqa: BLE001 - report, never abort the tables
+            return {**base, "status": f"error: {type(e).__name__}: {e}"}
+        seconds = time.perf_counter() - start
+        if not models:
+            return {**base, "status": "error: no model reconstructed", "seconds": seconds}
+        model = max(models.values(), key=lambda m: m.num_reg_images())
+        est = {}
+        for iid in model.reg_image_ids():
+            img = model.images[iid]
+            if img.name.startswith(central + "/"):
+                t = int(os.path.splitext(os.path.basename(img.name))[0])
+                cfw = np.eye(4)
+                cfw[:3, :] = np.asarray(img.cam_from_world().matrix())
+                est[t] = np.linalg.inv(cfw)
+        pose = ev.pose_metrics(est, gt.trajectories[central].matrices())
+        return {**base, "status": "ok", "seconds": round(seconds, 2), "pose": pose,
+                "notes": f"{model.num_reg_images()}/{len(files)} images registered in the "
+                         f"largest of {len(models)} models; {len(est)} central poses"}
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    raise TypeError(type(o).__name__)
+
+
+if __name__ == "__main__":
+    app.run(main)
