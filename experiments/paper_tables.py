@@ -49,9 +49,9 @@ _METHODS = flags.DEFINE_string("methods", "full,mono,sequential,single_ba,no_cam
                                "no_scheduling,no_merging", "methods to run")
 _POSE = flags.DEFINE_enum("pose_source", "track", ["track", "gt"], "pipeline pose source")
 _COLMAP = flags.DEFINE_bool("colmap", True, "run pycolmap for Table 2")
-_FRAMES = flags.DEFINE_integer("frames", 0, "timesteps per scene (0: 40, quick 16)")
-_SIZE = flags.DEFINE_string("size", "", "WxH (default 320x240, quick 128x96)")
-_TIMEOUT = flags.DEFINE_integer("run_timeout", 0, "seconds per run (0: 1800, quick 240)")
+_FRAMES = flags.DEFINE_integer("frames", 0, "timesteps per scene (0: 40, quick 12)")
+_SIZE = flags.DEFINE_string("size", "", "WxH (default 320x240, quick 160x120)")
+_TIMEOUT = flags.DEFINE_integer("run_timeout", 0, "seconds per run (0: 1800; quick 780)")
 _CACHE = flags.DEFINE_string("cache_dir", "~/.cache/jaxrig/scenes", "synthetic scene cache")
 _BUDGET = flags.DEFINE_integer("budget_s", -1, "total seconds for all runs; runs that no longer "
                                "fit are recorded as skipped (-1: none, quick 780)")
@@ -82,8 +82,10 @@ def _settings(quick: bool) -> Settings:
 
     s = Settings(pose_source=_POSE.value, views=tuple(v.name for v in DEFAULT_VIEWS))
     if quick:
-        s = dataclasses.replace(s, frames=16, width=128, height=96, test_every=6, test_offset=3,
-                                iters_per_keyframe=6, timeout_s=240,
+        # 160x120: the calibration-free bootstrap needs >= 50 SIFT keypoints per camera
+        # frame, which 96x72 street views do not give.
+        s = dataclasses.replace(s, frames=12, width=160, height=120, test_every=6, test_offset=3,
+                                iters_per_keyframe=5, timeout_s=780,
                                 views=("yaw-30", "yaw+15", "lat-1.0", "lat+0.5", "wide"))
     if _FRAMES.value:
         s = dataclasses.replace(s, frames=_FRAMES.value)
@@ -96,17 +98,19 @@ def _settings(quick: bool) -> Settings:
 
 
 def _run_order(scenes, methods, colmap: bool, quick: bool) -> list[tuple[str, str]]:
-    """(scene, method) in the order they run. Quick: the comparison that matters most
-    first (full, mono, sequential on every scene), then the ablations and COLMAP of the
-    first scene, then the rest, so a spent budget drops the least important cells."""
+    """(scene, method) in the order they run. Quick: what matters most first (the first
+    scene's full / mono / sequential, then full on the other scenes, then the first
+    scene's ablations and COLMAP, then the rest), so a spent budget drops the least
+    important cells."""
     extra = ["pycolmap"] if colmap else []
     if not quick:
         return [(s, m) for s in scenes for m in list(methods) + extra]
     base = [m for m in ("full", "mono", "sequential") if m in methods]
     rest = [m for m in methods if m not in base] + extra
-    order = [(s, m) for m in base for s in scenes]
+    order = [(scenes[0], m) for m in base]
+    order += [(s, "full") for s in scenes[1:] if "full" in methods]
     order += [(scenes[0], m) for m in rest]
-    order += [(s, m) for s in scenes[1:] for m in rest]
+    order += [(s, m) for s in scenes[1:] for m in base + rest if (s, m) not in order]
     return order
 
 
