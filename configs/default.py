@@ -1,7 +1,9 @@
 """Default configuration: the built-in synthetic street scene seen by a 3-camera rig.
 
-Every other config derives from this one (``configs/tiny.py``). Override any field
-from the command line: ``--config.data.frames=30``.
+Every other config derives from this one (``configs/street.py``, ``aerial.py``,
+``tiny.py`` and their variants). Override any field from the command line:
+``--config.data.frames=30 --config.pose.source=gt``. `experiments.common` turns this
+ConfigDict into the typed `jaxrig.pipeline.PipelineConfig` (the library never reads it).
 """
 
 import ml_collections
@@ -10,6 +12,9 @@ import ml_collections
 def get_config() -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict()
     config.seed = 0
+    # "full": the rig method. "mono" (central camera only) and "sequential" (cameras
+    # as one temporal sequence) are reserved for the evaluation issue's baselines.
+    config.mode = "full"
 
     config.data = ml_collections.ConfigDict()
     # Path to a scene in jaxrig's rig layout. Empty: use the built-in synthetic scene,
@@ -23,4 +28,62 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.height = 240
     config.data.scene_seed = 0
     config.data.stride = 1
+    config.data.max_frames = 0  # 0: the whole stream
+    # Test-hold: timesteps with t % test_every == test_offset are held out for all
+    # cameras (tracked for their pose, never used to update the Gaussians). 0: none.
+    config.data.test_every = 8
+    config.data.test_offset = 4
+
+    config.pose = ml_collections.ConfigDict()
+    # "track": calibration-free bootstrap + rig tracking (the method).
+    # "gt": oracle poses and intrinsics from the scene's ground truth.
+    config.pose.source = "track"
+    config.pose.keyframe_every = 1  # "gt" mode: every n-th training timestep is a keyframe
+    config.pose.n_init = 8  # bootstrap timesteps
+
+    # Ablation switches (the paper's Table 5 rows).
+    config.ablation = ml_collections.ConfigDict()
+    config.ablation.single_ba = False  # tracking: every camera on its own, no rig BA
+    config.ablation.no_camera_align = False  # cam_from_central frozen in optimisation
+    config.ablation.no_scheduling = False  # uniform keyframe sampling, fixed LOD
+    config.ablation.no_merging = False  # no inter-camera merging at insertion
+
+    config.depth = ml_collections.ConfigDict()
+    config.depth.prev_keyframes = 2
+    config.depth.num_depths = 48
+    config.depth.num_fine = 9
+    config.depth.min_depth = 1.0  # "gt" mode sweep range (metres); "track": from points
+    config.depth.max_depth = 200.0
+    config.depth.fill_stride = 6  # strided fill of uncovered, unmeasured pixels (0: off)
+
+    config.insert = ml_collections.ConfigDict()
+    config.insert.max_samples = 2048  # per camera and keyframe
+    config.insert.tau_a = 0.2
+    config.insert.tau_d = 0.1
+
+    config.optim = ml_collections.ConfigDict()
+    config.optim.iters_per_keyframe = 10  # one iteration = all K cameras of a keyframe
+    config.optim.lod_factors = (4, 2, 1)
+    config.optim.prune_every = 50
+    config.optim.optimize_poses = True
+    config.optim.exposure = False
+    config.optim.sh_degree = 0
+    config.optim.gaussian_capacity = 32768
+    config.optim.keyframe_capacity = 64
+    config.optim.refine_iters = 0  # offline refinement after the stream
+
+    config.scheduler = ml_collections.ConfigDict()
+    config.scheduler.tau_f = 2.0
+
+    config.checkpoint = ml_collections.ConfigDict()
+    config.checkpoint.every = 10  # keyframes (0: only at the end and on Ctrl-C)
+    config.checkpoint.max_to_keep = 2
+
+    config.export = ml_collections.ConfigDict()
+    config.export.ply = True
+    config.export.colmap = True
+    config.export.colmap_points = 20000
+    config.export.renders = True
+    config.export.video = True
+    config.export.video_fps = 10
     return config

@@ -1,21 +1,25 @@
-"""jaxrig's main job.
+"""jaxrig's main job: on-the-fly reconstruction of a rig stream.
 
     python -m experiments.reconstruct --config=configs/default.py --workdir=DIR
 
+With no ``--config.data.path`` it reconstructs the built-in synthetic street/front3
+scene (generated into ``data.cache_dir`` on first use). Every config field can be
+overridden: ``--config.pose.source=gt --config.data.frames=30``.
 
-With no ``--config.data.path`` it uses the built-in synthetic street/front3 scene
-(generated into ``data.cache_dir`` on first use). At this stage of the project the job
-streams the scene through the rig reader and prints a summary (cameras, frames, sizes,
-ground-truth path length); the on-the-fly reconstruction plugs in here. Every config
-field can be overridden: ``--config.data.frames=30``.
+Writes into DIR: ``config.json``, ``log.jsonl`` (one line per keyframe), ``metrics.json``
+(updated at each checkpoint), ``checkpoints/`` (orbax), and the exports
+``point_cloud.ply``, ``colmap/``, ``trajectory/<cam>.txt``, ``rig.json``, ``renders/``,
+``flythrough.mp4``. Rerunning on the same DIR resumes from the latest checkpoint (a
+DIR made with a different config refuses, naming the keys). Ctrl-C writes a
+checkpoint and the exports of what exists, then exits with 130. Bad input is one
+line on stderr and exit code 2. The last stdout line is the metrics as JSON.
 """
 
 import json
 import os
 import sys
-import time
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 from experiments import common
@@ -26,22 +30,28 @@ _WORKDIR = flags.DEFINE_string("workdir", "", "output folder (default: a temp fo
 
 def main(argv):
     del argv
+    logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
     common.setup_jax()
     config = _CONFIG.value
-    workdir = common.prepare_workdir(_WORKDIR.value, config)
-    start = time.perf_counter()
+    workdir = _WORKDIR.value or common.prepare_workdir("", config)
+    workdir = os.path.abspath(os.path.expanduser(workdir))
+    os.makedirs(workdir, exist_ok=True)
+    from jaxrig.checkpoint import CheckpointWriteError, ConfigMismatchError
+
     try:
-        path, generated = common.resolve_scene(config.data)
-        summary = common.summarize_scene(path, stride=config.data.stride)
-    except (ValueError, OSError) as e:  # SceneError is a ValueError: one clear line
-        print(f"error: {e}", file=sys.stderr)
+        metrics = common.run_job(config, workdir, log=lambda s: print(s, file=sys.stderr))
+    except KeyboardInterrupt as e:
+        print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
+        sys.exit(130)
+    except (ValueError, OSError, common.JobError, ConfigMismatchError,
+            CheckpointWriteError) as e:  # SceneError is a ValueError: one clear line
+        msg = " ".join(str(e).split())
+        print(f"error: {msg}", file=sys.stderr)
         sys.exit(2)
-    summary.update(generated=generated, workdir=workdir,
-                   seconds=round(time.perf_counter() - start, 3))
-    with open(os.path.join(workdir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
-    common.print_summary_table(summary)
-    print(json.dumps(summary))
+    common.print_final_table(metrics)
+    metrics.pop("per_view", None)
+    metrics["workdir"] = workdir
+    print(json.dumps(metrics))
 
 
 if __name__ == "__main__":

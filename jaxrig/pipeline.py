@@ -1,0 +1,1044 @@
+"""The on-the-fly pipeline: one rig timestep at a time, bootstrap → pose → keyframe →
+depth → insertion + merging → scheduled optimisation (DESIGN.md, "The stages").
+
+Two layers:
+
+* **Pure step functions** (jit them; all shapes static, capacities in power-of-two
+  buckets): `keyframe_depth` (plane-sweep depth of the K cameras of a keyframe, vmapped),
+  `fill_uncovered` (a strided fill of pixels the model leaves uncovered and the sweep
+  could not measure), `render_views` (evaluation renders), and the optimisation /
+  scheduler functions of `jaxrig.optimize` and `jaxrig.scheduler`. `make_steps` jits
+  them once for a rig size; `Steps.compiles()` counts compilations.
+* **The host driver** `Pipeline`: ``p = Pipeline(config, names, sizes)`` then
+  ``p.step(frame)`` per `jaxrig.io.scene.RigFrame` (or ``p.run(scene)``). It owns the
+  one `ReconState` pytree (everything numeric: Gaussians, keyframe buffer, camera
+  deltas, Adam moments, scheduler, PRNG key, counters) plus small host bookkeeping
+  (per-timestep poses, held-out views, timings). The result after timestep t depends
+  only on timesteps ≤ t: nothing reads ahead, and held-out timesteps (``test_every``)
+  never update the Gaussians.
+
+Poses come from ``pose_source``: ``"track"`` (the real method: calibration-free
+bootstrap, then `jaxrig.tracking`) or ``"gt"`` (oracle: the scene's ground-truth
+poses and intrinsics, to isolate mapping quality). In ``"gt"`` mode the world is the
+ground truth's (metres); in ``"track"`` mode it is the bootstrap's (central camera at
+the first bootstrap timestep, mean step 0.1).
+
+Frames: OpenCV camera axes; ``cam_from_world = cam_from_central · central_from_world``;
+poses are jaxlie ``wxyz_xyz [7]`` arrays unless a name says ``_mat`` (``[4, 4]``).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+import time
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+from jax import Array
+
+from jaxrig import depth as depth_mod
+from jaxrig import optimize as opt
+from jaxrig import sampling
+from jaxrig import scheduler as sch
+from jaxrig.bootstrap import BootstrapConfig
+from jaxrig.gaussians import Gaussians
+from jaxrig.metrics import psnr as psnr_fn
+from jaxrig.metrics import ssim as ssim_fn
+
+__all__ = [
+    "DepthSettings",
+    "PipelineConfig",
+    "PipelineError",
+    "Pipeline",
+    "ReconState",
+    "Steps",
+    "StreamEndedDuringBootstrap",
+    "evaluate_views",
+    "fill_uncovered",
+    "keyframe_depth",
+    "make_steps",
+    "render_views",
+]
+
+_C0 = 0.28209479177387814
+STAGES = ("features_tracking", "depth", "insertion", "optimization", "scheduling")
+"""Per-keyframe stage names of the timing breakdown (the paper's Table 3 rows)."""
+
+
+class PipelineError(ValueError):
+    """The stream cannot be reconstructed (message names the timestep / camera)."""
+
+
+class StreamEndedDuringBootstrap(PipelineError):
+    """The stream ended before the bootstrap had the frames it needs."""
+
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthSettings:
+    """Plane-sweep depth for insertion (`jaxrig.depth.plane_sweep_depth`).
+
+    Sources of camera k at keyframe t: the other K − 1 cameras at t and the previous
+    ``prev_keyframes`` keyframes of camera k (padded and masked until they exist).
+    Depths are in world units: ``min_depth``/``max_depth`` are used as given in
+    ``"gt"`` mode (metres); in ``"track"`` mode the range comes from the bootstrap's
+    points (2nd/98th percentile of their z in every camera, widened by ``widen``).
+    """
+
+    prev_keyframes: int = 2
+    num_depths: int = 48
+    num_fine: int = 9
+    radius: int = 3
+    min_depth: float = 1.0
+    max_depth: float = 200.0
+    widen: float = 2.0
+    fill_stride: int = 6
+    """Fill: one Gaussian per ``fill_stride``-th pixel that the render leaves uncovered
+    (alpha < 0.5) and the sweep could not measure (0 = off). Depth: the harmonic mean
+    of the sweep's depths in the surrounding 8×8 block, else 32×32 block, else
+    ``sky_factor × max_depth`` (sky)."""
+    sky_factor: float = 1.5
+    fill_opacity: float = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """Everything the pipeline needs, typed (experiments build it from a ConfigDict).
+
+    The ``mode``/ablation switches are slots for the evaluation issue: only
+    ``mode="full"`` is implemented here.
+    """
+
+    pose_source: str = "track"
+    """``"track"`` (bootstrap + tracking) or ``"gt"`` (ground-truth poses/intrinsics)."""
+    mode: str = "full"
+    """``"full"`` rig; ``"mono"`` (central camera only) / ``"sequential"`` reserved."""
+    test_every: int = 8
+    """Timesteps with ``t % test_every == test_offset`` are held out (0 = none)."""
+    test_offset: int = 4
+    keyframe_every: int = 1
+    """``"gt"`` mode keyframe rule: every this-many-th training timestep."""
+    iters_per_keyframe: int = 10
+    """Optimisation steps after each keyframe (one step = all K cameras of a keyframe)."""
+    keyframe_capacity: int = 64
+    """Initial keyframe slots (doubles when full)."""
+    gaussian_capacity: int = 32768
+    """Initial Gaussian slots (grows in powers of two)."""
+    max_gaussians: int = 1 << 20
+    seed: int = 0
+    bootstrap: BootstrapConfig = BootstrapConfig()
+    track: Any = None
+    """``jaxrig.tracking.TrackConfig`` (None: its defaults)."""
+    depth: DepthSettings = DepthSettings()
+    insert: sampling.InsertConfig = sampling.InsertConfig(max_samples=2048)
+    optim: opt.OptimConfig = opt.OptimConfig(lod_factors=(4, 2, 1), prune_every=50)
+    scheduler: sch.SchedulerConfig = sch.SchedulerConfig()
+    prune_max_radius_frac: float = 0.5
+    """Prune Gaussians whose screen radius exceeds this fraction of the image width."""
+    refine_iters: int = 0
+    """Offline refinement steps after the stream (0 = pure on-the-fly)."""
+    sh_degree: int = 0
+    """Spherical-harmonic degree of the Gaussians' colours (0..3)."""
+
+
+# ---------------------------------------------------------------------------- state
+
+
+class ReconState(eqx.Module):
+    """All numeric state of a reconstruction (the one thing a checkpoint saves).
+
+    Fields:
+      optim: `jaxrig.optimize.OptimState` — Gaussians (capacity N, world frame),
+        keyframe buffer ``[C, K, H, W, 3]`` with initial central poses ``[C, 7]``,
+        ``cam_from_central [K, 7]``, intrinsics ``[K, 4]``, the camera deltas and Adam.
+      sched: `jaxrig.scheduler.SchedulerState` over the C keyframe slots.
+      key: PRNG key.
+      kf_timestep: ``[C] int32`` source timestep of each keyframe slot (−1 empty).
+      num_keyframes: ``[] int32``.
+      timestep: ``[] int32`` last consumed timestep index (−1: none yet).
+      peak_gaussians: ``[] int32`` largest live count so far.
+    """
+
+    optim: opt.OptimState
+    sched: sch.SchedulerState
+    key: Array
+    kf_timestep: Array
+    num_keyframes: Array
+    timestep: Array
+    peak_gaussians: Array
+
+    @property
+    def keyframe_capacity(self) -> int:
+        return int(self.kf_timestep.shape[0])
+
+    @property
+    def gaussian_capacity(self) -> int:
+        return int(self.optim.alive.shape[0])
+
+    def gaussians(self) -> Gaussians:
+        return self.optim.gaussians()
+
+
+def _se3_mat(p7) -> Array:
+    return jaxlie.SE3(jnp.asarray(p7, jnp.float32)).as_matrix()
+
+
+# ---------------------------------------------------------------- pure step functions
+
+
+def keyframe_depth(
+    images: Array,
+    intrinsics: Array,
+    cam_from_world: Array,
+    prev_images: Array,
+    prev_cam_from_world: Array,
+    prev_valid: Array,
+    min_depth: Array,
+    max_depth: Array,
+    settings: DepthSettings = DepthSettings(),
+) -> depth_mod.DepthResult:
+    """Plane-sweep depth of every camera of one keyframe (vmapped over the K cameras).
+
+    Args:
+      images: ``[K, H, W, 3]`` float in [0, 1], the keyframe's images.
+      intrinsics: ``[K, 4]`` ``(fx, fy, cx, cy)``.
+      cam_from_world: ``[K, 4, 4]`` the keyframe's camera poses.
+      prev_images: ``[P, K, H, W, 3]`` previous keyframes (P = ``prev_keyframes``).
+      prev_cam_from_world: ``[P, K, 4, 4]`` their camera poses.
+      prev_valid: ``[P] bool`` which previous keyframes exist.
+      min_depth, max_depth: ``[]`` sweep range (world units).
+
+    Returns:
+      `DepthResult` with leading ``[K]``. Sources of camera k: its own previous
+      keyframes first (widest baselines, used by the coarse sweep), then the other
+      cameras of this timestep.
+    """
+    k = images.shape[0]
+    p = prev_images.shape[0]
+    # static gather: for camera i, its P previous frames, then the other cameras at t
+    others = np.asarray([[j for j in range(k) if j != i] for i in range(k)], np.int32)
+    others = others.reshape(k, k - 1)
+    src_img = jnp.concatenate(
+        [jnp.swapaxes(prev_images, 0, 1), images[others]], axis=1)  # [K, S, H, W, 3]
+    src_pose = jnp.concatenate(
+        [jnp.swapaxes(prev_cam_from_world, 0, 1), cam_from_world[others]], axis=1)
+    src_k = jnp.concatenate(
+        [jnp.broadcast_to(intrinsics[:, None], (k, p, 4)), intrinsics[others]], axis=1)
+    valid = jnp.concatenate([jnp.broadcast_to(prev_valid[None], (k, p)),
+                             jnp.ones((k, k - 1), bool)], axis=1)
+
+    def one(img, intr, pose, s_img, s_k, s_pose, s_valid):
+        rel = depth_mod.relative_poses(pose, s_pose)
+        return depth_mod.plane_sweep_depth(
+            img, intr, s_img, s_k, rel, src_valid=s_valid,
+            min_depth=min_depth, max_depth=max_depth, num_depths=settings.num_depths,
+            num_fine=settings.num_fine, radius=settings.radius,
+            coarse_sources=p if p > 0 else None,
+        )
+
+    return jax.vmap(one)(images, intrinsics, cam_from_world, src_img, src_k, src_pose, valid)
+
+
+def _block_inv_depth(depth: Array, valid: Array, b: int) -> tuple[Array, Array]:
+    """Harmonic-mean depth of the valid pixels of each ``b × b`` block, upsampled.
+
+    ``depth, valid [H, W]`` → ``(depth [H, W], has [H, W] bool)`` (edge blocks padded).
+    """
+    h, w = depth.shape
+    hp, wp = -(-h // b) * b, -(-w // b) * b
+    inv = jnp.where(valid, 1.0 / jnp.where(valid, depth, 1.0), 0.0)
+    inv = jnp.pad(inv, ((0, hp - h), (0, wp - w)))
+    cnt = jnp.pad(valid.astype(jnp.float32), ((0, hp - h), (0, wp - w)))
+    s = inv.reshape(hp // b, b, wp // b, b).sum((1, 3))
+    c = cnt.reshape(hp // b, b, wp // b, b).sum((1, 3))
+    has = c >= max(2, b * b // 32)
+    d = jnp.where(has, c / jnp.maximum(s, 1e-12), 0.0)
+    up = jnp.repeat(jnp.repeat(d, b, 0), b, 1)[:h, :w]
+    hup = jnp.repeat(jnp.repeat(has, b, 0), b, 1)[:h, :w]
+    return up, hup
+
+
+def fill_uncovered(
+    gaussians: Gaussians,
+    images: Array,
+    cam_from_world: Array,
+    intrinsics: Array,
+    alpha: Array,
+    depth: Array,
+    depth_valid: Array,
+    sky_depth: Array,
+    settings: DepthSettings = DepthSettings(),
+) -> tuple[Gaussians, Array]:
+    """Strided fill of pixels the model leaves uncovered and the sweep could not measure.
+
+    Flat regions (road, walls) and the sky have no texture for LoG insertion nor for
+    stereo; without Gaussians there they render as background. One isotropic Gaussian
+    per ``settings.fill_stride``-th pixel with ``alpha < 0.5`` and no valid depth, at the
+    depth of its surroundings (see `DepthSettings.fill_stride`), DC colour from the
+    image, scale ``z · stride / (2 f)``, opacity ``settings.fill_opacity``.
+
+    Args:
+      gaussians: capacity-padded model with at least ``K · (H/s) · (W/s)`` dead slots
+        (the caller grows it; extra samples are dropped).
+      images: ``[K, H, W, 3]`` float in [0, 1]; cam_from_world ``[K, 4, 4]``;
+        intrinsics ``[K, 4]``; alpha ``[K, H, W]`` render opacity before insertion;
+        depth, depth_valid ``[K, H, W]`` the sweep's z-depth; sky_depth ``[]``.
+
+    Returns:
+      ``(gaussians, inserted [] int32)``.
+    """
+    s = int(settings.fill_stride)
+    k, h, w = alpha.shape
+    ys = jnp.arange(s // 2, h, s)
+    xs = jnp.arange(s // 2, w, s)
+    yy, xx = jnp.meshgrid(ys, xs, indexing="ij")
+    yy, xx = yy.ravel(), xx.ravel()
+    means, cols, logs, sel = [], [], [], []
+    for i in range(k):
+        d8, h8 = _block_inv_depth(depth[i], depth_valid[i], 8)
+        d32, h32 = _block_inv_depth(depth[i], depth_valid[i], 32)
+        z_map = jnp.where(h8, d8, jnp.where(h32, d32, sky_depth))
+        z = z_map[yy, xx]
+        ok = (alpha[i][yy, xx] < 0.5) & ~depth_valid[i][yy, xx] & jnp.isfinite(z) & (z > 0)
+        fx, fy, cx, cy = intrinsics[i, 0], intrinsics[i, 1], intrinsics[i, 2], intrinsics[i, 3]
+        u, v = xx.astype(jnp.float32) + 0.5, yy.astype(jnp.float32) + 0.5
+        pc = jnp.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], -1)
+        wfc = jnp.linalg.inv(cam_from_world[i])
+        means.append(pc @ wfc[:3, :3].T + wfc[None, :3, 3])
+        cols.append(jnp.clip(images[i][yy, xx], 0.0, 1.0))
+        logs.append(jnp.log(jnp.maximum(z * s / (fx + fy), 1e-8)))
+        sel.append(ok)
+    means, cols, logs, sel = (jnp.concatenate(a) for a in (means, cols, logs, sel))
+    m = sel.shape[0]
+    n = gaussians.capacity
+    free = jnp.nonzero(~gaussians.alive, size=m, fill_value=n)[0]
+    # the j-th selected sample goes to the j-th free slot
+    rank = jnp.cumsum(sel) - 1
+    dst = jnp.where(sel, free[jnp.clip(rank, 0, m - 1)], n)
+    g = gaussians
+    sh = jnp.zeros((m,) + g.sh.shape[1:], g.sh.dtype).at[:, 0].set((cols - 0.5) / _C0)
+    op = jnp.full((m,), jnp.log(settings.fill_opacity / (1.0 - settings.fill_opacity)))
+    new = Gaussians(
+        means=means.astype(g.means.dtype),
+        log_scales=jnp.repeat(logs[:, None], 3, axis=1).astype(g.log_scales.dtype),
+        quats=jnp.zeros((m, 4), g.quats.dtype).at[:, 0].set(1.0),
+        opacity_logits=op.astype(g.opacity_logits.dtype),
+        sh=sh,
+        alive=jnp.ones((m,), bool),
+    )
+    g = jax.tree.map(lambda a, b: a.at[dst].set(b, mode="drop"), g, new)
+    return g, jnp.sum(dst < n).astype(jnp.int32)
+
+
+def render_views(
+    gaussians: Gaussians,
+    cam_from_world: Array,
+    intrinsics: Array,
+    width: int,
+    height: int,
+    background: Array | None = None,
+) -> Array:
+    """Render ``V`` views: ``cam_from_world [V, 7]`` (wxyz_xyz), ``intrinsics [V, 4]`` →
+    ``rgb [V, H, W, 3]`` clipped to [0, 1]."""
+    from jaxrig.render import render
+
+    def one(p, i):
+        return render(gaussians, jaxlie.SE3(p), i, width, height, background).rgb
+
+    return jnp.clip(jax.vmap(one)(cam_from_world, intrinsics), 0.0, 1.0)
+
+
+def evaluate_views(
+    state: ReconState,
+    frames: Sequence[tuple[Sequence[np.ndarray], Array]],
+    render_fn: Callable | None = None,
+) -> list[dict]:
+    """Per-view PSNR/SSIM of held-out frames, rendered from the current model.
+
+    Args:
+      state: the `ReconState`.
+      frames: ``(images, central_from_world)`` pairs: K uint8 images ``[H, W, 3]`` and
+        the central pose ``[7]`` (wxyz_xyz) of that timestep; camera k is rendered at
+        ``cam_from_central_k · central_from_world`` with the optimised relative
+        transforms. Held-out poses are not optimised here.
+      render_fn: a jitted `render_views` (``render_fn(g, poses, intr)``); default jits one.
+
+    Returns:
+      One dict per (frame, camera): ``frame``, ``camera``, ``psnr``, ``ssim``.
+    """
+    kf = state.optim.keyframes
+    w, h = kf.image_size
+    if render_fn is None:
+        render_fn = jax.jit(functools.partial(render_views, width=w, height=h))
+    rel = _current_rel(state.optim)
+    out = []
+    for fi, (images, central) in enumerate(frames):
+        poses = _compose(rel, jnp.asarray(central, jnp.float32))
+        rgb = np.asarray(render_fn(state.gaussians(), poses, kf.intrinsics))
+        for k, img in enumerate(images):
+            gt = np.asarray(img, np.float32) / 255.0
+            out.append({"frame": fi, "camera": k,
+                        "psnr": float(psnr_fn(jnp.asarray(rgb[k]), jnp.asarray(gt))),
+                        "ssim": float(ssim_fn(jnp.asarray(rgb[k]), jnp.asarray(gt)))})
+    return out
+
+
+def _current_rel(optim: opt.OptimState) -> Array:
+    """``cam_from_central [K, 7]`` with the optimised deltas."""
+    kf = optim.keyframes
+    rel = optim.params["rel_delta"]
+    is_c = (jnp.arange(rel.shape[0]) == kf.central)[:, None]
+    rel = jnp.where(is_c, 0.0, rel)
+    return jax.vmap(lambda c, d: (jaxlie.SE3.exp(d) @ jaxlie.SE3(c)).wxyz_xyz)(
+        kf.cam_from_central, rel)
+
+
+def _compose(rel: Array, central: Array) -> Array:
+    c = jaxlie.SE3(central)
+    return jax.vmap(lambda r: (jaxlie.SE3(r) @ c).wxyz_xyz)(rel)
+
+
+def keyframe_central_poses(state: ReconState) -> Array:
+    """``[C, 7]`` optimised central poses of the keyframe slots (``exp(δ) · initial``)."""
+    kf = state.optim.keyframes
+    return jax.vmap(lambda d, p: (jaxlie.SE3.exp(d) @ jaxlie.SE3(p)).wxyz_xyz)(
+        state.optim.params["central_delta"], kf.central_from_world)
+
+
+# -------------------------------------------------------------------------- jitting
+
+
+@dataclasses.dataclass
+class Steps:
+    """The jitted step functions of one pipeline (one compilation per shape bucket)."""
+
+    depth: Callable
+    insert: Callable
+    fill: Callable
+    render_kf: Callable
+    train: Callable
+    sample: Callable
+    sched_update: Callable
+    sched_add: Callable
+    gt_x: Callable
+    views: Callable
+
+    def compiles(self) -> dict:
+        """Number of compiled variants per step (``_cache_size`` of each jit)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            fn = getattr(self, f.name)
+            size = getattr(fn, "_cache_size", None)
+            out[f.name] = int(size()) if callable(size) else -1
+        return out
+
+
+def make_steps(config: PipelineConfig, width: int, height: int) -> Steps:
+    """Jit the pipeline's step functions for images of ``width × height``."""
+    s = sch.frequency_scheduler(config.scheduler)
+    ocfg = config.optim
+    factors = tuple(ocfg.lod_factors)
+
+    def render_kf(optim, slot):
+        rgb, res = opt.render_keyframe(optim.params, optim.alive, optim.keyframes, slot,
+                                       len(factors) - 1, optim.config)
+        return jnp.clip(rgb, 0.0, 1.0), res.alpha
+
+    def sample(sched, key):
+        key, sub = jax.random.split(key)
+        slot = s.sample(sched, sub)
+        return key, slot, sched.level[slot]
+
+    def train(optim, sched, slot, level):
+        optim, m = opt.optimize_step(optim, opt.Batch(slot, level))
+        sched = s.update(sched, slot, level, m["render_x"])
+        return optim, sched, m
+
+    return Steps(
+        depth=jax.jit(functools.partial(keyframe_depth, settings=config.depth)),
+        insert=jax.jit(functools.partial(sampling.insert_timestep, config=config.insert)),
+        fill=jax.jit(functools.partial(fill_uncovered, settings=config.depth)),
+        render_kf=jax.jit(render_kf),
+        train=jax.jit(train, static_argnums=(3,)),
+        sample=jax.jit(sample),
+        sched_update=jax.jit(s.update),
+        sched_add=jax.jit(s.add),
+        gt_x=jax.jit(lambda imgs: sch.gt_spectral_pyramid(imgs, factors)),
+        views=jax.jit(functools.partial(render_views, width=width, height=height,
+                                        background=jnp.asarray(ocfg.background))),
+    )
+
+
+# ----------------------------------------------------------------------- host driver
+
+
+@dataclasses.dataclass
+class Rig:
+    """The rig the mapping uses: names, central index, focal / intrinsics, relative
+    transforms ``cam_from_central [K, 7]`` (initial; the optimised ones live in the
+    state), and for ``"track"`` mode the bootstrap tree."""
+
+    names: tuple[str, ...]
+    central: int
+    intrinsics: np.ndarray
+    cam_from_central: np.ndarray
+    tree: Any = None
+
+
+@dataclasses.dataclass
+class StepOutput:
+    """What `Pipeline.step` did for one timestep (host values)."""
+
+    timestep: int
+    phase: str
+    """``"bootstrap"`` (buffered), ``"keyframe"``, ``"frame"``, ``"test"``, ``"lost"``."""
+    central_from_world: np.ndarray | None = None
+    ms: dict = dataclasses.field(default_factory=dict)
+    metrics: dict = dataclasses.field(default_factory=dict)
+
+
+class Pipeline:
+    """The host loop over a rig stream (see the module docstring).
+
+    Args:
+      config: `PipelineConfig`.
+      names: K camera names; sizes: K ``(width, height)`` (all equal here).
+      ground_truth: a `jaxrig.io.scene.SceneGroundTruth` — required for
+        ``pose_source="gt"`` (poses and intrinsics); otherwise unused.
+
+    Attributes (host bookkeeping, all JSON-able except ``track``): ``trajectory``
+    ``{t: central_from_world [7]}`` for every timestep with a pose (tracked / GT;
+    keyframes additionally have optimised poses in the state), ``timestamps``
+    ``{t: [K]}``, ``test_timesteps`` (held-out t in order), ``log`` (one dict per
+    keyframe), ``stage_ms`` (summed per stage over keyframes).
+    """
+
+    def __init__(self, config: PipelineConfig, names: Sequence[str],
+                 sizes: Sequence[tuple[int, int]], ground_truth=None):
+        if config.pose_source not in ("track", "gt"):
+            raise PipelineError(f"pose_source must be 'track' or 'gt', got {config.pose_source!r}")
+        if config.mode != "full":
+            raise PipelineError(f"mode {config.mode!r} is not implemented (only 'full')")
+        if len(set(map(tuple, sizes))) != 1:
+            raise PipelineError(f"all cameras must share one image size here, got {list(sizes)}")
+        self.config = config
+        self.names = tuple(names)
+        self.width, self.height = map(int, sizes[0])
+        self.gt = ground_truth
+        if config.pose_source == "gt" and ground_truth is None:
+            raise PipelineError("pose_source='gt' needs the scene's ground truth (SCENE/gt)")
+        self.steps = make_steps(config, self.width, self.height)
+        self.state: ReconState | None = None
+        self.rig: Rig | None = None
+        self.track = None
+        self.track_config = None
+        self.depth_range = (config.depth.min_depth, config.depth.max_depth)
+        self.scene_scale = 1.0
+        self.trajectory: dict[int, list[float]] = {}
+        self.timestamps: dict[int, list[float]] = {}
+        self.test_timesteps: list[int] = []
+        self.test_images: dict[int, list[np.ndarray]] = {}
+        self.log: list[dict] = []
+        self.stage_ms = {s: 0.0 for s in STAGES}
+        self.keyframe_ms: list[float] = []
+        self._pending: list = []  # bootstrap frames
+        self._train_since_kf = 0
+        self._seen = 0
+
+    # ------------------------------------------------------------------ helpers
+
+    def is_test(self, t: int) -> bool:
+        c = self.config
+        return c.test_every > 0 and t % c.test_every == c.test_offset % c.test_every
+
+    @property
+    def num_keyframes(self) -> int:
+        return 0 if self.state is None else int(self.state.num_keyframes)
+
+    @property
+    def num_gaussians(self) -> int:
+        return 0 if self.state is None else int(jnp.sum(self.state.optim.alive))
+
+    @property
+    def bootstrapped(self) -> bool:
+        return self.state is not None
+
+    def _gt_central(self, t: int) -> np.ndarray:
+        traj = self.gt.trajectories[self.names[self.rig.central]]
+        if t >= len(traj):
+            raise PipelineError(f"timestep {t}: no ground-truth pose in {self.gt.root}")
+        wfc = traj.matrices()[t]
+        return np.asarray(jaxlie.SE3.from_matrix(jnp.asarray(np.linalg.inv(wfc),
+                                                             jnp.float32)).wxyz_xyz)
+
+    # ------------------------------------------------------------------ setup
+
+    def _init_state(self, rig: Rig) -> None:
+        c = self.config
+        k = len(self.names)
+        optim_cfg = dataclasses.replace(
+            c.optim, scene_scale=float(self.scene_scale),
+            prune_max_radius=c.prune_max_radius_frac * self.width)
+        g = Gaussians.empty(c.gaussian_capacity, c.sh_degree)
+        optim = opt.init_state(g, c.keyframe_capacity, (k, self.height, self.width),
+                               jnp.asarray(rig.cam_from_central), jnp.asarray(rig.intrinsics),
+                               rig.central, optim_cfg)
+        s = sch.frequency_scheduler(c.scheduler)
+        self.state = ReconState(
+            optim=optim, sched=s.init(c.keyframe_capacity),
+            key=jax.random.PRNGKey(c.seed),
+            kf_timestep=jnp.full((c.keyframe_capacity,), -1, jnp.int32),
+            num_keyframes=jnp.zeros((), jnp.int32), timestep=jnp.asarray(-1, jnp.int32),
+            peak_gaussians=jnp.zeros((), jnp.int32))
+        self.rig = rig
+
+    def _setup_gt(self, first_frames: list) -> None:
+        """Oracle rig from ground truth: intrinsics, cam_from_central at t0."""
+        import json
+        import os
+
+        names = self.names
+        central = 0
+        rig_json = os.path.join(self.gt.root, "rig.json")
+        if os.path.isfile(rig_json):
+            with open(rig_json) as f:
+                meta = json.load(f)
+            cname = meta.get("central_camera")
+            if cname in names:
+                central = names.index(cname)
+        intr = np.stack([np.asarray(self.gt.intrinsics[n], np.float32) for n in names])
+        t0 = first_frames[0].index
+        wfc = [self.gt.trajectories[n].matrices()[t0] for n in names]
+        rel = []
+        for k in range(len(names)):
+            r = np.linalg.inv(wfc[k]) @ wfc[central]
+            rel.append(np.asarray(jaxlie.SE3.from_matrix(jnp.asarray(r, jnp.float32)).wxyz_xyz))
+        rel = np.stack(rel)
+        rel[central] = [1, 0, 0, 0, 0, 0, 0]
+        pos = self.gt.trajectories[names[central]].positions
+        n0 = min(len(pos), t0 + self.config.bootstrap.n_init)
+        steps = np.linalg.norm(np.diff(pos[t0:n0], axis=0), axis=1)
+        self.scene_scale = float(max(steps.mean(), 1e-6) / 0.1) if steps.size else 1.0
+        self._init_state(Rig(names, central, intr, rel))
+
+    def _setup_track(self, frames: list) -> bool:
+        """Bootstrap on the buffered frames; False when it needs more frames."""
+        from jaxrig import bootstrap as bs
+
+        images = [[f.images[k] for f in frames] for k in range(len(self.names))]
+        res = bs.bootstrap(images, self.config.bootstrap, self.names)
+        if res.status == bs.Status.NEED_MORE_FRAMES:
+            return False
+        st = res.state
+        k = len(self.names)
+        focal = np.asarray(st.rig.focal, np.float32)
+        intr = np.stack([[focal[i], focal[i], self.width / 2, self.height / 2] for i in range(k)]
+                        ).astype(np.float32)
+        rel = np.asarray(st.rig.cam_from_central.wxyz_xyz, np.float32)
+        central = int(st.rig.central)
+        # depth range from the bootstrap points seen by each camera
+        pts = np.asarray(st.points, np.float64)
+        cfw = np.asarray(st.central_from_world.wxyz_xyz)
+        zs = []
+        for i in range(k):
+            for row in cfw:
+                m = np.asarray(_se3_mat(rel[i])) @ np.asarray(_se3_mat(row))
+                z = pts @ m[:3, :3].T[:, 2] + m[2, 3]
+                zs.append(z[np.asarray(st.point_cams[i])])
+        try:
+            lo, hi = depth_mod.depth_range_from_sparse(np.concatenate(zs),
+                                                       widen=self.config.depth.widen)
+            self.depth_range = (lo, hi)
+        except ValueError:
+            pass
+        self.scene_scale = 1.0  # the bootstrap's gauge: mean step 0.1
+        self._init_state(Rig(self.names, central, intr, rel, res.tree))
+        from jaxrig import tracking
+
+        tcfg = self.config.track if self.config.track is not None else tracking.TrackConfig()
+        self.track_config = tcfg
+        self.track = tracking.init_tracking(res, images, tcfg, self.names)
+        for j, f in enumerate(frames):
+            self.trajectory[f.index] = [float(x) for x in cfw[j]]
+        self._boot_result = res
+        return True
+
+    # ------------------------------------------------------------------ stepping
+
+    def step(self, frame) -> list[StepOutput]:
+        """Consume one `RigFrame`; returns what happened to each timestep it released
+        (several at once when the bootstrap completes)."""
+        t = int(frame.index)
+        self._seen += 1
+        self.timestamps[t] = [float(x) for x in frame.timestamps]
+        if self.is_test(t):
+            self.test_images[t] = [np.asarray(im) for im in frame.images]
+        if not self.bootstrapped:
+            self._pending.append(frame)
+            need = self.config.bootstrap.n_init
+            if self.config.pose_source == "gt":
+                self._setup_gt(self._pending)
+            else:
+                if len(self._pending) < need:
+                    return [StepOutput(t, "bootstrap")]
+                t0 = time.perf_counter()
+                ok = self._setup_track(self._pending[-need:])
+                if not ok:
+                    # slide the window: keep the newest half
+                    self._pending = self._pending[-(need // 2):]
+                    return [StepOutput(t, "bootstrap")]
+                self._boot_ms = 1e3 * (time.perf_counter() - t0)
+                self._pending = self._pending[-need:]
+            pending, self._pending = self._pending, []
+            outs = []
+            for f in pending:
+                outs.append(self._map_timestep(f, bootstrap=self.config.pose_source == "track"))
+            return outs
+        return [self._map_timestep(frame)]
+
+    def _pose(self, frame, bootstrap: bool):
+        """``(pose [7] or None, is_keyframe, tracker ms, new tracking state)``; no side
+        effects (the caller commits)."""
+        t = int(frame.index)
+        if self.config.pose_source == "gt":
+            pose = self._gt_central(t)
+            n = self._train_since_kf + (0 if self.is_test(t) else 1)
+            is_kf = (n - 1) % max(self.config.keyframe_every, 1) == 0
+            return pose, is_kf, {}, None
+        if bootstrap:
+            return np.asarray(self.trajectory[t], np.float32), True, {}, self.track
+        # tracking updates its host state in place: work on a copy, committed at the end
+        track, out = _track_call(copy.deepcopy(self.track), frame.images, t,
+                                 self.track_config)
+        if out.lost:
+            return None, False, dict(out.ms), track
+        pose = np.asarray(jaxlie.SE3.from_matrix(jnp.asarray(out.central_from_world,
+                                                             jnp.float32)).wxyz_xyz)
+        return pose, bool(out.is_keyframe), dict(out.ms), track
+
+    def _map_timestep(self, frame, bootstrap: bool = False) -> StepOutput:
+        """Process one timestep; all host bookkeeping is committed at the end, so an
+        interruption (Ctrl-C) leaves the pipeline at the previous timestep."""
+        t = int(frame.index)
+        t0 = time.perf_counter()
+        pose, is_kf, track_ms, track = self._pose(frame, bootstrap)
+        ms = {"features_tracking": 1e3 * (time.perf_counter() - t0)}
+        state, phase, row = self.state, "frame", {}
+        if pose is not None and not np.all(np.isfinite(pose)):
+            pose = None  # never let a non-finite pose reach a jitted step
+        if pose is None:
+            phase = "lost"
+        elif self.is_test(t):
+            phase = "test"
+        elif is_kf:
+            phase = "keyframe"
+            state, kf_ms, metrics = self._keyframe(self.state, frame, pose)
+            ms.update(kf_ms)
+            row = {"timestep": t, "keyframe": int(state.num_keyframes) - 1, **metrics,
+                   "ms": round(sum(ms.values()), 1),
+                   **{f"ms_{k}": round(v, 1) for k, v in ms.items()}}
+            if track_ms:
+                row["track_ms"] = {k: round(float(v), 2) for k, v in track_ms.items()}
+        # ---- commit
+        if self.config.pose_source == "track":
+            self.track = track
+        if self.config.pose_source == "gt" and not self.is_test(t):
+            self._train_since_kf += 1
+        if pose is not None:
+            self.trajectory[t] = [float(x) for x in pose]
+        if phase == "test":
+            self.test_timesteps.append(t)
+        if phase == "keyframe":
+            for s_ in STAGES:
+                self.stage_ms[s_] += ms.get(s_, 0.0)
+            self.keyframe_ms.append(sum(ms.values()))
+            self.log.append(row)
+        self.state = dataclasses.replace(state, timestep=jnp.asarray(t, jnp.int32))
+        return StepOutput(t, phase, pose, ms, row)
+
+    # ------------------------------------------------------------------ keyframe
+
+    def _grow_keyframes(self, state: ReconState) -> ReconState:
+        c_old = state.keyframe_capacity
+        c = 2 * c_old
+
+        def pad(x, fill=0):
+            widths = ((0, c - c_old),) + ((0, 0),) * (x.ndim - 1)
+            return jnp.pad(x, widths, constant_values=fill)
+
+        o = state.optim
+        kf = o.keyframes
+        ident = jnp.tile(jnp.array([1.0, 0, 0, 0, 0, 0, 0], jnp.float32)[None], (c - c_old, 1))
+        kf = dataclasses.replace(
+            kf, images=pad(kf.images), valid=pad(kf.valid, False),
+            central_from_world=jnp.concatenate([kf.central_from_world, ident]),
+            depths=None if kf.depths is None else pad(kf.depths, jnp.inf))
+        params = dict(o.params)
+        params["central_delta"] = pad(params["central_delta"])
+        ex = jnp.concatenate([jnp.eye(3), jnp.zeros((3, 1))], axis=1).astype(jnp.float32)
+        params["exposure"] = jnp.concatenate(
+            [params["exposure"], jnp.tile(ex[None, None], (c - c_old, kf.num_cameras, 1, 1))])
+        adam, rest = o.opt_state[0], o.opt_state[1:]
+        grow_keys = ("central_delta", "exposure")
+        mu = {k: pad(v) if k in grow_keys else v for k, v in adam.mu.items()}
+        nu = {k: pad(v) if k in grow_keys else v for k, v in adam.nu.items()}
+        opt_state = (adam._replace(mu=mu, nu=nu), *rest)
+        optim = dataclasses.replace(o, params=params, keyframes=kf, opt_state=opt_state)
+        sc = state.sched
+        sched = sch.SchedulerState(
+            gt_x=jnp.concatenate([sc.gt_x, jnp.ones((c - c_old,) + sc.gt_x.shape[1:])]),
+            r=pad(sc.r), r_prime=pad(sc.r_prime), level=pad(sc.level), steps=pad(sc.steps),
+            valid=pad(sc.valid, False))
+        return dataclasses.replace(state, optim=optim, sched=sched,
+                                   kf_timestep=pad(state.kf_timestep, -1))
+
+    def _ensure_free(self, g: Gaussians, need: int) -> Gaussians:
+        free = g.capacity - int(jnp.sum(g.alive))
+        if free >= need:
+            return g
+        target = sampling.next_capacity(g.capacity - free + need, minimum=g.capacity)
+        target = min(target, max(self.config.max_gaussians, g.capacity))
+        return sampling.grow(g, target) if target > g.capacity else g
+
+    def _keyframe(self, state: ReconState, frame, pose: np.ndarray):
+        c = self.config
+        st = self.steps
+        ms = {}
+        if int(state.num_keyframes) >= state.keyframe_capacity:
+            state = self._grow_keyframes(state)
+        slot = int(state.num_keyframes)
+        images_u8 = np.stack([np.asarray(im) for im in frame.images])
+        optim = opt.add_keyframe(state.optim, slot, images_u8, pose)
+
+        # ---- depth (plane sweep against the previous keyframes and the other cameras)
+        t0 = time.perf_counter()
+        kf = optim.keyframes
+        cams7 = opt.camera_poses(optim.params, kf, slot)
+        cams = jax.vmap(_se3_mat)(cams7)
+        p = c.depth.prev_keyframes
+        prev_slots = [max(slot - 1 - j, 0) for j in range(p)]
+        prev_valid = jnp.asarray([slot - 1 - j >= 0 for j in range(p)])
+        prev_imgs = jnp.stack([kf.images[s_] for s_ in prev_slots]).astype(jnp.float32) / 255.0
+        prev_cams = jnp.stack([jax.vmap(_se3_mat)(opt.camera_poses(optim.params, kf, s_))
+                               for s_ in prev_slots])
+        images = jnp.asarray(images_u8, jnp.float32) / 255.0
+        lo, hi = self.depth_range
+        dres = st.depth(images, kf.intrinsics, cams, prev_imgs, prev_cams, prev_valid,
+                        jnp.float32(lo), jnp.float32(hi))
+        jax.block_until_ready(dres.depth)
+        ms["depth"] = 1e3 * (time.perf_counter() - t0)
+        _debug("depth", ms)
+
+        # ---- insertion + merging against the current render, then the fill
+        t0 = time.perf_counter()
+        renders, alpha = st.render_kf(optim, jnp.asarray(slot, jnp.int32))
+        g = optim.gaussians()
+        k = images.shape[0]
+        g = self._ensure_free(g, k * c.insert.max_samples)
+        g, cnt = st.insert(g, images, cams, kf.intrinsics, renders, dres.depth,
+                           dres.confidence, dres.valid)
+        n_fill = 0
+        if c.depth.fill_stride > 0 and slot > 0:  # keyframe 0 has no temporal stereo
+            s_ = c.depth.fill_stride
+            g = self._ensure_free(g, k * len(range(s_ // 2, self.height, s_))
+                                  * len(range(s_ // 2, self.width, s_)))
+            sky = jnp.float32(c.depth.sky_factor * hi)
+            g, nf = st.fill(g, images, cams, kf.intrinsics, alpha, dres.depth, dres.valid, sky)
+            n_fill = int(nf)
+        optim = opt.set_gaussians(optim, g)
+        inserted = int(jnp.sum(cnt.inserted))
+        ms["insertion"] = 1e3 * (time.perf_counter() - t0)
+        _debug("insertion", ms)
+
+        # ---- scheduler registration and optimisation
+        t0 = time.perf_counter()
+        sched = st.sched_add(state.sched, slot, st.gt_x(images))
+        jax.block_until_ready(sched.r)
+        sched_ms = 1e3 * (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        key = state.key
+        m = {}
+        levels = []
+        for _ in range(c.iters_per_keyframe):
+            key, kslot, lvl = st.sample(sched, key)
+            lvl = int(lvl)
+            levels.append(lvl)
+            optim, sched, m = st.train(optim, sched, kslot, lvl)
+        if m:
+            jax.block_until_ready(m["loss"])
+        ms["optimization"] = 1e3 * (time.perf_counter() - t0)
+        ms["scheduling"] = sched_ms
+        alive = int(jnp.sum(optim.alive))
+        state = dataclasses.replace(
+            state, optim=optim, sched=sched, key=key,
+            kf_timestep=state.kf_timestep.at[slot].set(int(frame.index)),
+            num_keyframes=jnp.asarray(slot + 1, jnp.int32),
+            peak_gaussians=jnp.maximum(state.peak_gaussians, alive).astype(jnp.int32))
+        metrics = {"gaussians": alive, "inserted": inserted, "filled": n_fill,
+                   "merged": int(jnp.sum(cnt.merged)),
+                   "depth_valid": round(float(jnp.mean(dres.valid)), 4),
+                   "psnr_last_step": round(float(m["psnr"]), 3) if m else None,
+                   "level_last": levels[-1] if levels else None}
+        return state, ms, metrics
+
+    # ------------------------------------------------------------------ results
+
+    def finish_bootstrap_or_raise(self) -> None:
+        """At the end of the stream: raise if no reconstruction could start."""
+        if self._seen == 0:
+            raise PipelineError("the stream is empty: no rig timestep was read")
+        if not self.bootstrapped:
+            need = self.config.bootstrap.n_init
+            raise StreamEndedDuringBootstrap(
+                f"the stream ended during the bootstrap after {self._seen} timestep(s); "
+                f"the bootstrap needs at least {need} (bootstrap.n_init) timesteps with "
+                f"camera motion")
+        if self.num_keyframes == 0:
+            raise PipelineError(
+                f"no keyframe after {self._seen} timestep(s) (all held out or lost)")
+
+    def refine(self, num_steps: int) -> None:
+        """Optional offline refinement over all keyframes (after the stream)."""
+        if num_steps <= 0 or self.state is None:
+            return
+        st = self.steps
+        key = jax.random.fold_in(self.state.key, 7)
+        n = self.num_keyframes
+        slots = np.asarray(jax.random.randint(key, (num_steps,), 0, n))
+        optim, sched = self.state.optim, self.state.sched
+        lvl = len(self.config.optim.lod_factors) - 1
+        for s_ in slots:
+            optim, sched, _ = st.train(optim, sched, jnp.asarray(s_, jnp.int32), lvl)
+        self.state = dataclasses.replace(self.state, optim=optim, sched=sched)
+
+    def central_poses(self) -> dict[int, np.ndarray]:
+        """``{t: central_from_world [7]}``: optimised for keyframes, tracked / GT otherwise."""
+        out = {t: np.asarray(p, np.float32) for t, p in self.trajectory.items()}
+        if self.state is not None:
+            kp = np.asarray(keyframe_central_poses(self.state))
+            ts = np.asarray(self.state.kf_timestep)
+            for s_ in range(self.num_keyframes):
+                out[int(ts[s_])] = kp[s_]
+        return dict(sorted(out.items()))
+
+    def camera_poses(self) -> dict[int, np.ndarray]:
+        """``{t: cam_from_world [K, 7]}`` for every timestep with a pose."""
+        rel = _current_rel(self.state.optim)
+        return {t: np.asarray(_compose(rel, jnp.asarray(p))) for t, p in
+                self.central_poses().items()}
+
+    def evaluate_test(self) -> list[dict]:
+        """`evaluate_views` on the held-out timesteps seen so far."""
+        frames, ts = [], []
+        for t in self.test_timesteps:
+            if t in self.test_images and t in self.trajectory:
+                frames.append((self.test_images[t], np.asarray(self.trajectory[t], np.float32)))
+                ts.append(t)
+        rows = evaluate_views(self.state, frames, lambda g, p, i: self.steps.views(g, p, i))
+        for r in rows:
+            r["timestep"] = ts[r["frame"]]
+        return rows
+
+    # ------------------------------------------------------------------ host state
+
+    def host_state(self) -> dict:
+        """JSON-able bookkeeping (saved next to the state in a checkpoint)."""
+        return {
+            "trajectory": {str(t): v for t, v in self.trajectory.items()},
+            "timestamps": {str(t): v for t, v in self.timestamps.items()},
+            "test_timesteps": list(self.test_timesteps),
+            "log": self.log,
+            "stage_ms": self.stage_ms,
+            "keyframe_ms": self.keyframe_ms,
+            "depth_range": list(self.depth_range),
+            "scene_scale": self.scene_scale,
+            "train_since_kf": self._train_since_kf,
+            "seen": self._seen,
+            "rig": None if self.rig is None else {
+                "names": list(self.rig.names), "central": self.rig.central,
+                "intrinsics": self.rig.intrinsics.tolist(),
+                "cam_from_central": self.rig.cam_from_central.tolist(),
+                "tree": _tree_json(self.rig.tree)},
+            "shapes": None if self.state is None else {
+                "gaussians": self.state.gaussian_capacity,
+                "keyframes": self.state.keyframe_capacity,
+                "sh_degree": self.state.gaussians().sh_degree},
+        }
+
+    def load_host_state(self, host: dict) -> None:
+        self.trajectory = {int(t): v for t, v in host["trajectory"].items()}
+        self.timestamps = {int(t): v for t, v in host["timestamps"].items()}
+        self.test_timesteps = list(host["test_timesteps"])
+        self.log = list(host["log"])
+        self.stage_ms = dict(host["stage_ms"])
+        self.keyframe_ms = list(host["keyframe_ms"])
+        self.depth_range = tuple(host["depth_range"])
+        self.scene_scale = float(host["scene_scale"])
+        self._train_since_kf = int(host["train_since_kf"])
+        self._seen = int(host["seen"])
+        r = host["rig"]
+        self.rig = Rig(tuple(r["names"]), int(r["central"]), np.asarray(r["intrinsics"],
+                       np.float32), np.asarray(r["cam_from_central"], np.float32), r["tree"])
+
+    def template_state(self, host: dict) -> ReconState:
+        """A `ReconState` with the shapes recorded in ``host`` (to restore into)."""
+        self.load_host_state(host)
+        c = self.config
+        shapes = host["shapes"]
+        cfg = dataclasses.replace(c, gaussian_capacity=int(shapes["gaussians"]),
+                                  keyframe_capacity=int(shapes["keyframes"]))
+        saved, self.config = self.config, cfg
+        try:
+            self._init_state(self.rig)
+        finally:
+            self.config = saved
+        return self.state
+
+    def skip(self, frame) -> None:
+        """Re-read a frame already consumed before a resume (keeps held-out images)."""
+        t = int(frame.index)
+        if self.is_test(t) and t in self.trajectory:
+            self.test_images[t] = [np.asarray(im) for im in frame.images]
+
+
+def _debug(*args) -> None:
+    import os
+    import sys
+
+    if os.environ.get("JAXRIG_DEBUG"):
+        print("[pipeline]", *args, file=sys.stderr, flush=True)
+
+
+def _tree_json(tree) -> Any:
+    if tree is None or isinstance(tree, dict | list):
+        return tree
+    out = {}
+    for f in ("central", "parent", "layers", "order"):
+        v = getattr(tree, f, None)
+        if v is not None:
+            out[f] = np.asarray(v).tolist() if not isinstance(v, int | list) else v
+    return out or repr(tree)
+
+
+def _track_call(track_state, images, t, config):
+    from jaxrig import tracking
+
+    return tracking.track_timestep(track_state, list(images), t, config)
+
+
+def run_stream(pipeline: Pipeline, frames: Iterable, on_step: Callable | None = None) -> None:
+    """Feed every frame to ``pipeline.step`` (``on_step(outputs)`` after each)."""
+    for frame in frames:
+        outs = pipeline.step(frame)
+        if on_step is not None:
+            on_step(outs)
+    pipeline.finish_bootstrap_or_raise()

@@ -1,0 +1,211 @@
+"""The on-the-fly pipeline end to end (`experiments.reconstruct` on `configs/tiny.py`),
+its outputs checked with independent readers (plyfile, pycolmap, imageio), resume and
+config-mismatch refusal, and the bad inputs (missing scene, empty stream, a stream that
+ends during the bootstrap). The resume-equality and Ctrl-C runs are ``slow``."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _cmd(*args):
+    return [sys.executable, "-m", "experiments.reconstruct", "--config=configs/tiny.py", *args]
+
+
+def _run(*args, timeout=900):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    return subprocess.run(_cmd(*args), cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _one_line_error(proc):
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    return lines[-1]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("scenes")
+
+
+@pytest.fixture(scope="module")
+def tiny_run(cache, tmp_path_factory):
+    wd = tmp_path_factory.mktemp("wd")
+    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={wd}")
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return wd, proc
+
+
+def test_tiny_end_to_end_outputs(tiny_run):
+    wd, proc = tiny_run
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    m = json.loads((wd / "metrics.json").read_text())
+    for key in ("test_psnr", "test_ssim", "ate_rmse", "path_length", "num_gaussians",
+                "peak_gaussians", "keyframes", "ms_per_keyframe", "stage_ms"):
+        assert key in m and key in out, key
+    # tiny: 4 timesteps, t = 2 held out -> keyframes at t = 0, 1, 3
+    assert m["keyframes"] == 3 and m["test_views"] == 3
+    assert set(m["stage_ms"]) == {"features_tracking", "depth", "insertion", "optimization",
+                                  "scheduling"}
+    assert m["num_gaussians"] > 0 and m["peak_gaussians"] >= m["num_gaussians"]
+    assert np.isfinite(m["test_psnr"]) and 0 < m["test_ssim"] <= 1
+    # oracle poses (refined photometrically): the central trajectory stays on the truth
+    assert m["path_length"] > 0 and m["ate_percent"] < 0.5
+    # no recompilation per keyframe: one compile per LOD level of the training step
+    assert 1 <= m["compiles"]["train"] <= 2 and m["compiles"]["depth"] == 1
+    assert (wd / "config.json").is_file()
+    log = [json.loads(x) for x in (wd / "log.jsonl").read_text().splitlines()]
+    assert [r["timestep"] for r in log] == [0, 1, 3]
+    assert all("ms_optimization" in r and "gaussians" in r for r in log)
+    assert "test PSNR" in proc.stdout  # the final table
+
+
+def test_tiny_exports_load_in_independent_readers(tiny_run):
+    plyfile = pytest.importorskip("plyfile")
+    pycolmap = pytest.importorskip("pycolmap")
+
+    wd, _ = tiny_run
+    m = json.loads((wd / "metrics.json").read_text())
+    ply = plyfile.PlyData.read(str(wd / "point_cloud.ply"))
+    assert ply["vertex"].count == m["num_gaussians"]
+    rec = pycolmap.Reconstruction(str(wd / "colmap"))
+    assert rec.num_cameras() == 3 and rec.num_images() == 3 * m["keyframes"]
+    assert rec.num_points3D() > 0
+    for k in range(3):
+        rows = (wd / "trajectory" / f"cam{k}.txt").read_text().split("\n")
+        rows = [r for r in rows if r and not r.startswith("#")]
+        assert len(rows) == 4  # every timestep, held-out ones included
+    rig = json.loads((wd / "rig.json").read_text())
+    assert rig["central_camera"] == "cam1" and len(rig["focal_px"]) == 3
+    assert np.allclose(rig["cam_from_central"]["cam1"], np.eye(4), atol=1e-5)
+    assert len(list((wd / "renders").glob("*.png"))) == 3
+    import imageio.v2 as imageio
+
+    reader = imageio.get_reader(str(wd / "flythrough.mp4"))
+    frames = [f for f in reader]
+    reader.close()
+    assert len(frames) == 4 and frames[0].shape[1] >= 3 * 64 - 2
+
+
+def test_rerun_resumes_and_other_config_refuses(tiny_run, cache):
+    wd, first = tiny_run
+    before = json.loads((wd / "metrics.json").read_text())
+    again = _run(f"--config.data.cache_dir={cache}", f"--workdir={wd}")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "resuming" in again.stderr
+    after = json.loads((wd / "metrics.json").read_text())
+    assert after["num_gaussians"] == before["num_gaussians"]
+    assert after["test_psnr"] == pytest.approx(before["test_psnr"], abs=1e-6)
+    other = _run(f"--config.data.cache_dir={cache}", f"--workdir={wd}",
+                 "--config.optim.iters_per_keyframe=4")
+    line = _one_line_error(other)
+    assert "optim.iters_per_keyframe" in line and "different config" in line
+
+
+def test_missing_scene_is_one_clear_line(tmp_path):
+    missing = tmp_path / "nope"
+    line = _one_line_error(_run(f"--config.data.path={missing}", f"--workdir={tmp_path / 'w'}"))
+    assert str(missing) in line
+
+
+def test_empty_stream_is_one_clear_line(tmp_path):
+    scene = tmp_path / "empty"
+    (scene / "cam0").mkdir(parents=True)
+    (scene / "cam1").mkdir()
+    line = _one_line_error(_run(f"--config.data.path={scene}", f"--workdir={tmp_path / 'w'}"))
+    assert "error:" in line
+
+
+def test_stream_ending_during_bootstrap_says_what_it_needs(cache, tmp_path):
+    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={tmp_path / 'w'}",
+                "--config.pose.source=track")
+    line = _one_line_error(proc)
+    assert "bootstrap" in line and "after 4 timestep" in line and "at least 8" in line
+
+
+def test_pipeline_empty_stream_raises():
+    from jaxrig import pipeline as pl
+
+    p = pl.Pipeline(pl.PipelineConfig(pose_source="track"), ["a", "b"], [(64, 48)] * 2)
+    with pytest.raises(pl.PipelineError, match="empty"):
+        pl.run_stream(p, [])
+
+
+def test_fill_uncovered_unprojects_at_block_depth():
+    """An uncovered, unmeasured pixel gets a Gaussian on its ray at the depth of its
+    block's measured pixels (an analytic case)."""
+    import jax.numpy as jnp
+
+    from jaxrig import pipeline as pl
+    from jaxrig.gaussians import Gaussians
+
+    h, w = 16, 16
+    depth = jnp.full((1, h, w), 5.0)
+    valid = jnp.zeros((1, h, w), bool).at[0, :, :4].set(True)  # measured: left columns
+    alpha = jnp.zeros((1, h, w))
+    img = jnp.full((1, h, w, 3), 0.25)
+    intr = jnp.array([[10.0, 10.0, 8.0, 8.0]])
+    cfw = jnp.eye(4)[None].at[0, 2, 3].set(1.0)  # camera 1 m behind the world origin
+    s = pl.DepthSettings(fill_stride=4)
+    g, n = pl.fill_uncovered(Gaussians.empty(64), img, cfw, intr, alpha, depth, valid,
+                             jnp.float32(100.0), s)
+    alive = np.asarray(g.alive)
+    means = np.asarray(g.means)[alive]
+    # stride-4 grid pixels (2, 6, 10, 14)^2, minus the measured column x = 2 -> 12 samples
+    assert int(n) == 12 and alive.sum() == 12
+    # all in the 8x8 blocks with measured pixels -> z = 5 in the camera, 4 in the world
+    np.testing.assert_allclose(means[:, 2], 4.0, atol=1e-5)
+    x_pix = means[:, 0] / 5.0 * 10.0 + 8.0 - 0.5
+    assert set(np.round(x_pix).astype(int)) <= {6, 10, 14}
+    np.testing.assert_allclose(np.asarray(g.sh)[alive][:, 0], (0.25 - 0.5) / 0.28209479177387814,
+                               rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_interrupt_and_resume_equals_uninterrupted(cache, tmp_path):
+    from jaxrig.io.ply import read_ply
+
+    ref = tmp_path / "ref"
+    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={ref}",
+                "--config.data.frames=6", "--config.checkpoint.every=1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    wd = tmp_path / "cut"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    p = subprocess.Popen(_cmd(f"--config.data.cache_dir={cache}", f"--workdir={wd}",
+                              "--config.data.frames=6", "--config.checkpoint.every=1"),
+                         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    log = wd / "log.jsonl"
+    deadline = time.time() + 900
+    while time.time() < deadline and p.poll() is None:
+        if log.is_file() and len(log.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)  # Ctrl-C after 2 keyframes
+    _, err = p.communicate(timeout=900)
+    assert p.returncode == 130, err[-3000:]
+    assert (wd / "point_cloud.ply").is_file() and (wd / "metrics.json").is_file()
+    assert json.loads((wd / "metrics.json").read_text())["partial"] is True
+    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={wd}",
+                "--config.data.frames=6", "--config.checkpoint.every=1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "resuming" in proc.stderr
+    a, b = read_ply(ref / "point_cloud.ply"), read_ply(wd / "point_cloud.ply")
+    assert a.capacity == b.capacity
+    for f in ("means", "log_scales", "quats", "opacity_logits", "sh"):
+        np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)),
+                                   rtol=1e-5, atol=1e-6)
+    for k in range(3):
+        ta = np.loadtxt(ref / "trajectory" / f"cam{k}.txt")
+        tb = np.loadtxt(wd / "trajectory" / f"cam{k}.txt")
+        np.testing.assert_allclose(ta, tb, atol=1e-6)
