@@ -28,9 +28,11 @@ camera from feature matches alone:
      have; this is ours.)
    * *consistency (desync)* — from the second round on, camera k's median inlier error
      ``e_k`` is compared with the median over cameras ``e_ref``; above
-     ``max(desync_ratio · e_ref, desync_min_px)`` the camera is down-weighted by
-     ``(desync_ratio · e_ref / e_k)²`` and reported (a desynchronised or mis-calibrated
-     camera has residuals no rigid pose can explain).
+     ``lim = max(desync_ratio · e_ref, desync_min_px)`` the camera is down-weighted by
+     ``(lim / e_k)²``; likewise when its inlier fraction is below 0.7× the median
+     camera's, by ``(frac_k / frac_ref)²`` (both factors multiply). The camera is
+     reported, and kept out of the keyframe (map) while its weight is below 0.5: a
+     desynchronised or mis-calibrated camera has residuals no rigid pose can explain.
 
    Option ``random_camera_grad`` (the paper's speed-up): each LM iteration linearises a
    randomly chosen camera's residuals only, while the step is accepted on the cost over
@@ -138,6 +140,7 @@ class TrackConfig:
       desync_ratio, desync_min_px: per-camera consistency down-weighting (0 disables).
       random_camera_grad: the paper's per-iteration random-camera linearisation.
       min_inliers: fewer inliers in total → the prediction failed (fallback / lost).
+      max_error_px: a median inlier error above this also means failure.
       pnp_hypotheses, pnp_threshold_px: fallback batched PnP RANSAC.
       reloc_keyframes: recent keyframes whose points the fallback matches against.
       keyframe_disp_frac, keyframe_disp_px, keyframe_min_matches,
@@ -170,10 +173,11 @@ class TrackConfig:
     min_reject_px: float = 2.0
     balance: bool = True
     min_camera_obs: int = 8
-    desync_ratio: float = 3.0
-    desync_min_px: float = 1.5
+    desync_ratio: float = 2.5
+    desync_min_px: float = 1.0
     random_camera_grad: bool = False
     min_inliers: int = 20
+    max_error_px: float = 2.0
     pnp_hypotheses: int = 256
     pnp_threshold_px: float = 4.0
     reloc_keyframes: int = 4
@@ -187,7 +191,7 @@ class TrackConfig:
     tri_min_parallax_deg: float = 1.0
     tri_max_sampson_px: float = 1.5
     stereo: bool = True
-    window_ba: bool = False
+    window_ba: bool = True
     window_keyframes: int = 6
     refine_rig: bool = False
     rig_refine_rate: float = 0.1
@@ -282,13 +286,22 @@ def _weights(e, valid, thr, camera_weight, use_desync, *, huber, balance, min_ca
     n_k = jnp.sum(inl, axis=1)
     has = (n_k >= min_camera_obs) & (camera_weight > 0)
     n_med = jnp.nanmedian(jnp.where(has, n_k.astype(e.dtype), jnp.nan))
-    b = jnp.where(has, jnp.minimum(1.0, n_med / jnp.maximum(n_k, 1)), 0.0) if balance else \
-        jnp.where(has, 1.0, 0.0)
+    b = jnp.where(has, jnp.where(balance, jnp.minimum(1.0, n_med / jnp.maximum(n_k, 1)), 1.0),
+                  0.0)
     b = jnp.where(jnp.isfinite(b), b, 0.0)
     e_k = _nanmedian_rows(e, inl)
     e_ref = jnp.nanmedian(jnp.where(has, e_k, jnp.nan))
     lim = jnp.maximum(desync_ratio * e_ref, desync_min_px)
     d = jnp.where(has & (e_k > lim), (lim / jnp.maximum(e_k, 1e-9)) ** 2, 1.0)
+    # A camera whose correspondences are mostly rejected while the others' are not is
+    # inconsistent too (its errors are beyond the shared threshold): same factor, on the
+    # inlier fraction.
+    n_valid = jnp.sum(valid, axis=1)
+    cand = (n_valid >= min_camera_obs) & (camera_weight > 0)
+    frac = n_k / jnp.maximum(n_valid, 1)
+    f_ref = jnp.nanmedian(jnp.where(cand, frac, jnp.nan))
+    low = cand & (frac < 0.7 * f_ref)
+    d = d * jnp.where(low, (frac / jnp.maximum(f_ref, 1e-9)) ** 2, 1.0)
     d = jnp.where(use_desync & (desync_ratio > 0) & jnp.isfinite(d), d, 1.0)
     w = camera_weight * b * d
     sw = jnp.sqrt(w)[:, None] * jnp.sqrt(jnp.where(inl, ba.huber_weights(e, huber), 0.0))
@@ -320,8 +333,8 @@ def rig_pose_lm(
     min_reject_px: float = 2.0,
     balance: bool = True,
     min_camera_obs: int = 8,
-    desync_ratio: float = 3.0,
-    desync_min_px: float = 1.5,
+    desync_ratio: float = 2.5,
+    desync_min_px: float = 1.0,
 ) -> RigPoseResult:
     """Rig BA of Eq. 3: the central pose only, every camera through its fixed rig transform.
 
@@ -342,6 +355,9 @@ def rig_pose_lm(
       `RigPoseResult`.
     """
     K = points.shape[0]
+    # Padding may hold anything (NaN included): replace it before it reaches a residual.
+    points = jnp.where(mask[..., None], points, 0.0)
+    uv = jnp.where(mask[..., None], uv, 0.0)
     solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
     kw = dict(huber=huber, balance=balance, min_camera_obs=min_camera_obs,
               desync_ratio=desync_ratio, desync_min_px=desync_min_px)
@@ -350,7 +366,7 @@ def rig_pose_lm(
         T0, sw = args
         Tn = jaxlie.SE3.exp(y) @ T0
         r_, _ = _rig_errors(Tn, cam_from_central, focal, principal, points, uv)
-        return r_ * sw[..., None]
+        return jnp.where(sw[..., None] > 0, r_ * sw[..., None], 0.0)
 
     def one_round(carry, r):
         T, _, _ = carry
@@ -394,8 +410,8 @@ def rig_pose_random_camera(
     min_reject_px: float = 2.0,
     balance: bool = True,
     min_camera_obs: int = 8,
-    desync_ratio: float = 3.0,
-    desync_min_px: float = 1.5,
+    desync_ratio: float = 2.5,
+    desync_min_px: float = 1.0,
 ) -> RigPoseResult:
     """`rig_pose_lm` with the paper's speed-up: each LM iteration linearises the residuals
     of one randomly chosen camera (among those with weight), while the damped step is
@@ -404,6 +420,8 @@ def rig_pose_random_camera(
     subset)."""
     T = central_from_world
     K = points.shape[0]
+    points = jnp.where(mask[..., None], points, 0.0)
+    uv = jnp.where(mask[..., None], uv, 0.0)
     kw = dict(huber=huber, balance=balance, min_camera_obs=min_camera_obs,
               desync_ratio=desync_ratio, desync_min_px=desync_min_px)
     b = jnp.zeros((K,), points.dtype)
@@ -420,7 +438,7 @@ def rig_pose_random_camera(
         def resid(y, T0, sw=sw):
             Tn = jaxlie.SE3.exp(y) @ T0
             r_, _ = _rig_errors(Tn, cam_from_central, focal, principal, points, uv)
-            return r_ * sw[..., None]  # [K, N, 2]
+            return jnp.where(sw[..., None] > 0, r_ * sw[..., None], 0.0)  # [K, N, 2]
 
         def body(i, s, resid=resid, logits=logits):
             T0, lam, cost, k = s
@@ -487,28 +505,31 @@ def single_pose_lm(
                          sq(out.balance_weight), sq(out.desync_weight))
 
 
-_SOLVER_KEYS = ("huber", "rounds", "max_steps", "mad_k", "min_reject_px", "balance",
-                "min_camera_obs", "desync_ratio", "desync_min_px")
+_STATIC_KEYS = ("rounds", "max_steps")
 
 
 def _solver_kwargs(config: TrackConfig) -> dict:
-    return {"huber": config.huber_px, "rounds": config.rounds, "max_steps": config.max_steps,
-            "mad_k": config.mad_k, "min_reject_px": config.min_reject_px,
-            "balance": config.balance, "min_camera_obs": config.min_camera_obs,
-            "desync_ratio": config.desync_ratio, "desync_min_px": config.desync_min_px}
+    """Solver settings: ``rounds``/``max_steps`` static, the rest traced scalars (changing
+    a threshold does not recompile)."""
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return {"huber": f32(config.huber_px), "rounds": config.rounds,
+            "max_steps": config.max_steps, "mad_k": f32(config.mad_k),
+            "min_reject_px": f32(config.min_reject_px),
+            "balance": jnp.asarray(config.balance), "min_camera_obs": config.min_camera_obs,
+            "desync_ratio": f32(config.desync_ratio), "desync_min_px": f32(config.desync_min_px)}
 
 
-@functools.partial(jax.jit, static_argnames=_SOLVER_KEYS)
+@functools.partial(jax.jit, static_argnames=_STATIC_KEYS)
 def _rig_pose_jit(T, cfc, focal, principal, points, uv, mask, w, **kw):
     return rig_pose_lm(T, cfc, focal, principal, points, uv, mask, w, **kw)
 
 
-@functools.partial(jax.jit, static_argnames=_SOLVER_KEYS)
+@functools.partial(jax.jit, static_argnames=_STATIC_KEYS)
 def _rig_pose_random_jit(key, T, cfc, focal, principal, points, uv, mask, w, **kw):
     return rig_pose_random_camera(key, T, cfc, focal, principal, points, uv, mask, w, **kw)
 
 
-@functools.partial(jax.jit, static_argnames=_SOLVER_KEYS)
+@functools.partial(jax.jit, static_argnames=_STATIC_KEYS)
 def _single_pose_jit(T, focal, principal, points, uv, mask, w, **kw):
     return single_pose_lm(T, focal, principal, points, uv, mask, w, **kw)
 
@@ -597,6 +618,14 @@ class TrackState:
       lost: per timestep bool.
       last_kf_inliers: inliers per camera at the last keyframe ``[K]``.
       camera_status: per camera, the last reported condition ("ok", "missing", ...).
+      consistency: ``[K]`` running consistency weight (0..1): an exponential average of
+        the solve's consistency factor (down at rate 0.5, up at 0.25), used as the camera's
+        prior weight in the next solve (a persistently desynchronised camera stays
+        down-weighted; a consistent one recovers within a few timesteps).
+      velocity: ``[4, 4]`` central motion per timestep (``C_t C_{t-1}⁻¹``) of the last
+        two consecutively tracked timesteps; identity after a relocalisation (the motion
+        into it is unknown), unchanged over lost timesteps. ``None``: from the history.
+      cam_velocity: ``[K, 4, 4]`` the same per camera (single_ba).
       step: number of `track_timestep` calls (PRNG stream).
     """
 
@@ -616,6 +645,9 @@ class TrackState:
     lost: list
     last_kf_inliers: np.ndarray
     camera_status: list
+    consistency: np.ndarray | None = None
+    velocity: np.ndarray | None = None
+    cam_velocity: np.ndarray | None = None
     step: int = 0
 
     @property
@@ -840,19 +872,21 @@ def _sanitize(img, k, t, names, size):
 
 def _predict(state: TrackState) -> np.ndarray:
     """Constant-velocity prediction of ``central_from_world`` (``[4, 4]``)."""
-    c = state.central_from_world
-    if len(c) < 2:
-        return c[-1].copy()
-    delta = c[-1] @ _inv(c[-2])
-    return delta @ c[-1]
+    v = state.velocity
+    if v is None:
+        c = state.central_from_world
+        v = c[-1] @ _inv(c[-2]) if len(c) >= 2 else np.eye(4)
+    return v @ state.central_from_world[-1]
 
 
 def _predict_cams(state: TrackState) -> np.ndarray:
     """Per-camera constant-velocity prediction ``[K, 4, 4]`` (single_ba)."""
+    v = state.cam_velocity
     c = state.cam_from_world
-    if len(c) < 2:
-        return c[-1].copy()
-    return np.einsum("kij,kjl,klm->kim", c[-1], _inv(c[-2]), c[-1])
+    if v is None:
+        v = np.einsum("kij,kjl->kil", c[-1], _inv(c[-2])) if len(c) >= 2 else \
+            np.tile(np.eye(4), (len(c[-1]), 1, 1))
+    return np.einsum("kij,kjl->kil", v, c[-1])
 
 
 def _project(cam_from_world, X, f, p):
@@ -998,6 +1032,7 @@ def init_tracking(boot, images: Sequence[Sequence[np.ndarray]],
         cam_from_world=[cam_from_world[t] for t in range(T0)], lost=[False] * T0,
         last_kf_inliers=np.zeros(K, np.int64),
         camera_status=["missing" if k in dropped else "ok" for k in range(K)],
+        consistency=np.ones(K),
     )
     # Densify: triangulate the last bootstrap keyframe against earlier ones, and stereo.
     _triangulate_keyframe(state, views[-1], [v for v in views[:-1]][::-1][:3], config)
@@ -1139,10 +1174,40 @@ def _cams_of(state, pose, config):
 
 
 def _ok(sol, config, state):
+    """The solve is trusted: enough inliers, finite pose, and a small median error (a wrong
+    start can leave a few consistent-looking matches at several pixels)."""
     n = sol["num_inliers"]
+    e = np.where(n > 0, sol["median_error_px"], np.nan)
     if config.single_ba:
-        return n >= config.min_inliers  # [K]
-    return bool(np.sum(n) >= config.min_inliers and np.all(np.isfinite(sol["pose"])))
+        good = np.nan_to_num(e, nan=np.inf) <= config.max_error_px
+        return (n >= config.min_inliers) & good  # [K]
+    e_all = np.nanmedian(e) if np.isfinite(e).any() else np.inf
+    return bool(np.sum(n) >= config.min_inliers and np.all(np.isfinite(sol["pose"]))
+                and e_all <= config.max_error_px)
+
+
+def _pick(cands, config, state):
+    """Best of ``[(name, matches, sol)]``: trusted first, then the lowest median error."""
+    def key_of(sol, k=None):
+        n = sol["num_inliers"]
+        e = np.where(n > 0, sol["median_error_px"], np.nan)
+        ok = _ok(sol, config, state)
+        if k is None:
+            err = np.nanmedian(e) if np.isfinite(e).any() else np.inf
+            return (bool(np.all(ok)), -err, int(np.sum(n)))
+        return (bool(ok[k]), -np.nan_to_num(e[k], nan=np.inf), int(n[k]))
+
+    if not config.single_ba:
+        return max(cands, key=lambda c: key_of(c[2]))
+    K = state.num_cameras
+    best = [max(range(len(cands)), key=lambda i, k=k: key_of(cands[i][2], k)) for k in range(K)]
+    names = sorted({cands[i][0] for i in best})
+    matches = [cands[best[k]][1][k] for k in range(K)]
+    sol = {key: np.stack([cands[best[k]][2][key][k] for k in range(K)])
+           for key in ("pose", "num_inliers", "median_error_px", "balance_weight",
+                       "desync_weight")}
+    sol["inlier"] = [cands[best[k]][2]["inlier"][k] for k in range(K)]
+    return "+".join(names), matches, sol
 
 
 def _relocalise(state, feats, weight, config, key):
@@ -1264,6 +1329,9 @@ def track_timestep(
                         f"frame?), weight 0")
             if state.camera_status[k] != "blocked":
                 _warn([], msgs[-1])
+    if state.consistency is None:
+        state.consistency = np.ones(K)
+    cons = np.clip(state.consistency, 0.05, 1.0) if config.desync_ratio > 0 else np.ones(K)
     # 2. Prediction.
     pred_c = _predict(state)
     pred = _predict_cams(state) if config.single_ba else pred_c
@@ -1279,7 +1347,7 @@ def track_timestep(
         pts, uv, mask = _pack(state, feats, matches)
         ms["matching"] += (time.perf_counter() - tm) * 1e3
         tb = time.perf_counter()
-        sol = _solve(state, start, pts, uv, mask, weight, config, key)
+        sol = _solve(state, start, pts, uv, mask, weight * cons, config, key)
         ms["ba"] += (time.perf_counter() - tb) * 1e3
         return matches, sol
 
@@ -1287,21 +1355,21 @@ def track_timestep(
     fallback = "none"
     ok = _ok(sol, config, state)
     if not np.all(ok):
-        matches2, sol2 = attempt(cam_pred, pred, config.wide_radius_px)
-        if np.sum(sol2["num_inliers"]) > np.sum(sol["num_inliers"]):
-            matches, sol, fallback = matches2, sol2, "wide_window"
-        ok = _ok(sol, config, state)
-    if not np.all(ok):
+        # Fallbacks: a wider window around the prediction, and a RANSAC start from the
+        # recent keyframes' points; the trusted candidate with the lowest error wins (per
+        # camera for single_ba).
+        cands = [("none", matches, sol), ("wide_window",) + attempt(cam_pred, pred,
+                                                                     config.wide_radius_px)]
         tr = time.perf_counter()
         start = _relocalise(state, feats, weight, config, key)
         ms["ransac"] = (time.perf_counter() - tr) * 1e3
         if start is not None:
             if config.single_ba:
                 start = np.where(np.isfinite(start), start, pred)
-            m3, s3 = attempt(_cams_of(state, start, config), start, config.search_radius_px)
-            if np.sum(s3["num_inliers"]) > np.sum(sol["num_inliers"]):
-                matches, sol, fallback = m3, s3, "relocalised"
-            ok = _ok(sol, config, state)
+            cands.append(("relocalised",) + attempt(_cams_of(state, start, config), start,
+                                                    config.search_radius_px))
+        fallback, matches, sol = _pick(cands, config, state)
+        ok = _ok(sol, config, state)
     # Outputs.
     if config.single_ba:
         okk = np.asarray(ok) & (weight > 0)
@@ -1322,17 +1390,32 @@ def track_timestep(
         _warn([], msgs[-1])
     desync = sol["desync_weight"]
     for k in range(K):
-        if weight[k] > 0 and desync[k] < 0.999 and not lost:
+        if weight[k] > 0 and cons[k] * desync[k] < 0.5 and not lost:
             s = "inconsistent"
             msgs.append(f"camera {names[k]}, frame {t}: residuals {sol['median_error_px'][k]:.2f}"
                         " px, inconsistent with the rig (desynchronised?); down-weighted to "
-                        f"{desync[k]:.2f}")
+                        f"{cons[k] * desync[k]:.2f}")
             if state.camera_status[k] != s:
                 _warn([], msgs[-1])
             status[k] = s
-    camera_weight = weight * (desync if not lost else 1.0)
+    if not lost:
+        seen = weight > 0
+        # Falls fast (half-way per timestep), recovers slowly (a quarter of the way).
+        rate = np.where(desync < state.consistency, 0.5, 0.25)
+        state.consistency = np.where(seen, state.consistency + rate * (desync - state.consistency),
+                                     state.consistency)
+    map_weight = weight * (cons * desync if not lost else 1.0)
+    # Reported weight: also 0 for a camera left with too few inliers to count.
+    camera_weight = map_weight * (sol["balance_weight"] > 0 if not lost else 1.0)
     state.camera_status = status
-    # Book-keeping.
+    # Book-keeping: velocity (module docstring of TrackState.velocity).
+    if not lost:
+        if "relocalised" in fallback:
+            state.velocity = np.eye(4)
+            state.cam_velocity = np.tile(np.eye(4), (K, 1, 1))
+        elif not state.lost[-1] and state.timesteps[-1] == t - 1:
+            state.velocity = central @ _inv(state.central_from_world[-1])
+            state.cam_velocity = np.einsum("kij,kjl->kil", cams, _inv(state.cam_from_world[-1]))
     state.timesteps.append(t)
     state.central_from_world.append(central)
     state.cam_from_world.append(cams)
@@ -1341,7 +1424,7 @@ def track_timestep(
     inl_pid = []
     inl_kp = []
     for k, (pid, kj) in enumerate(matches):
-        keep = sol_inl[k, : len(pid)] if len(pid) else np.zeros(0, bool)
+        keep = np.asarray(sol_inl[k])[: len(pid)] if len(pid) else np.zeros(0, bool)
         inl_pid.append(pid[keep])
         inl_kp.append(kj[keep])
         if not lost and len(pid):
@@ -1382,7 +1465,9 @@ def track_timestep(
         D = pm.desc.shape[1]
         for k in range(K):
             f = feats[k]
-            if f is None or weight[k] <= 0:
+            # Cameras down-weighted as inconsistent (e.g. desynchronised) do not feed the
+            # map: their pose at this timestep is not the rig's.
+            if f is None or map_weight[k] < 0.5:
                 uvs.append(np.zeros((0, 2), np.float32))
                 dss.append(np.zeros((0, D), pm.desc.dtype))
                 pids.append(np.zeros(0, np.int64))
