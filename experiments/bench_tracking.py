@@ -1,0 +1,111 @@
+"""Tracking peer comparison: jaxrig online tracking vs pycolmap incremental mapping.
+
+    python -m experiments.bench_tracking SCENE [--max_frames 120] [--window 3]
+
+Both see the same images (all cameras, all timesteps). jaxrig: bootstrap + online
+tracking (`experiments.track.run`). COLMAP (pycolmap): SIFT extraction (one camera model
+per camera folder), matching of the pairs a video pipeline would use (every camera pair of
+a timestep, and every camera pair across ``--window`` timesteps), incremental mapping,
+largest model kept. Both are aligned to ``SCENE/gt`` with Sim(3) per camera; prints one
+JSON line each: ``{"method", "ate_pct" [K], "central_ate_pct", "rpe_trans_pct" [K],
+"registered", "images", "wall_s", ...}``.
+"""
+
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+from absl import app, flags
+
+from experiments import track  # also defines --max_frames, --single_ba, --seed, ...
+
+_WINDOW = flags.DEFINE_integer("window", 3, "COLMAP: timesteps matched across")
+_SKIP_JAXRIG = flags.DEFINE_bool("skip_jaxrig", False, "only run COLMAP")
+_SKIP_COLMAP = flags.DEFINE_bool("skip_colmap", False, "only run jaxrig")
+
+
+def _cam_from_world(image) -> np.ndarray:
+    cfw = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+    M = np.eye(4)
+    M[:3] = np.asarray(cfw.matrix())
+    return M
+
+
+def run_colmap(scene: str, names, T: int, window: int) -> dict:
+    import pycolmap
+
+    work = tempfile.mkdtemp(prefix="jaxrig-colmap-")
+    db = os.path.join(work, "db.db")
+    files = {n: sorted(os.listdir(os.path.join(scene, n)))[:T] for n in names}
+    image_names = [f"{n}/{files[n][t]}" for t in range(T) for n in names]
+    pairs = []
+    for t in range(T):
+        for t2 in range(t, min(T, t + window + 1)):
+            for a in names:
+                for b in names:
+                    if (t2, b) > (t, a):
+                        pairs.append(f"{a}/{files[a][t]} {b}/{files[b][t2]}")
+    with open(os.path.join(work, "pairs.txt"), "w") as f:
+        f.write("\n".join(pairs) + "\n")
+    t0 = time.perf_counter()
+    pycolmap.extract_features(db, scene, image_names=image_names,
+                              camera_mode=pycolmap.CameraMode.PER_FOLDER)
+    t1 = time.perf_counter()
+    pycolmap.match_image_pairs(db, pairing_options=pycolmap.ImportedPairingOptions(
+        match_list_path=os.path.join(work, "pairs.txt")))
+    t2 = time.perf_counter()
+    models = pycolmap.incremental_mapping(db, scene, os.path.join(work, "sparse"))
+    t3 = time.perf_counter()
+    out = {"method": "pycolmap", "images": len(image_names), "pairs": len(pairs),
+           "wall_s": round(t3 - t0, 2), "extract_s": round(t1 - t0, 2),
+           "match_s": round(t2 - t1, 2), "map_s": round(t3 - t2, 2), "models": len(models)}
+    if not models:
+        out["registered"] = 0
+        return out
+    rec = max(models.values(), key=lambda r: r.num_reg_images())
+    out["registered"] = int(rec.num_reg_images())
+    poses = {im.name: np.linalg.inv(_cam_from_world(im)) for im in rec.images.values()
+             if getattr(im, "has_pose", True)}
+    # Timesteps registered for every camera (the evaluation needs one pose per camera).
+    ts = [t for t in range(T) if all(f"{n}/{files[n][t]}" in poses for n in names)]
+    out["timesteps_all_cameras"] = len(ts)
+    if len(ts) >= 3:
+        wfc = np.stack([[poses[f"{n}/{files[n][t]}"] for n in names] for t in ts])
+        from jaxrig.io import open_scene
+
+        stamps = open_scene(scene).timestamps()[np.asarray(ts), 0]
+        central = int(json.load(open(os.path.join(scene, "gt", "rig.json")))["central_index"])
+        out.update(track.evaluate(scene, names, stamps, wfc, central))
+    return out
+
+
+def main(argv):
+    if len(argv) != 2:
+        print("usage: python -m experiments.bench_tracking SCENE", file=sys.stderr)
+        return 2
+    from experiments.common import setup_jax
+    from jaxrig.io import open_scene
+
+    setup_jax()
+    scene = os.path.abspath(argv[1])
+    sc = open_scene(scene, max_frames=flags.FLAGS.max_frames or None)
+    names, T = list(sc.names), len(sc)
+    if not _SKIP_JAXRIG.value:
+        t0 = time.perf_counter()
+        res = track.run(scene, max_frames=T, seed=flags.FLAGS.seed,
+                        single_ba=flags.FLAGS.single_ba)
+        wall = time.perf_counter() - t0
+        ev = res.pop("eval", {})
+        print(json.dumps({"method": "jaxrig", "images": T * len(names), "registered":
+                          (res["timesteps"] - res["lost"]) * len(names),
+                          "wall_s": round(wall, 2), **ev, **res}), flush=True)
+    if not _SKIP_COLMAP.value:
+        print(json.dumps(run_colmap(scene, names, T, _WINDOW.value)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    app.run(main)
