@@ -188,4 +188,9 @@ def eval_sh(sh: Array, dirs: Array) -> Array:
       dirs: ``[..., 3]`` unit view directions (camera centre → Gaussian, world frame).
     """
     basis = sh_basis(sh_degree_of(sh.shape[-2]), dirs).astype(sh.dtype)
-    return jnp.sum(basis[..., :, None] * sh, axis=-2)
+    # An unrolled sum over the coefficients: elementwise fusions forward and backward
+    # (a reduce over the coefficient axis is several times slower on XLA:CPU).
+    out = basis[..., 0, None] * sh[..., 0, :]
+    for k in range(1, sh.shape[-2]):
+        out = out + basis[..., k, None] * sh[..., k, :]
+    return out

@@ -43,7 +43,7 @@ import numpy as np
 from jax import Array
 
 from jaxrig import tiles
-from jaxrig.gaussians import Gaussians, eval_sh, quat_to_rotmat
+from jaxrig.gaussians import Gaussians, sh_basis, sh_degree_of
 
 __all__ = ["RenderResult", "count_intersections", "project_gaussians", "render", "render_rig"]
 
@@ -113,22 +113,23 @@ def _check_inputs(cam_from_world: jaxlie.SE3, intrinsics: Array, width, height):
     return cam_from_world, intrinsics
 
 
-def project_gaussians(
-    gaussians: Gaussians,
-    cam_from_world: jaxlie.SE3,
-    intrinsics: Array,
-    width: int,
-    height: int,
-    antialiased: bool = False,
-):
-    """Project Gaussians to the image: the per-Gaussian half of `render`.
+def _cols(x: Array) -> list[Array]:
+    """The last axis as a list of arrays (a split: its transpose is one concatenate,
+    where per-column indexing would give one full-size pad per column)."""
+    return [c[..., 0] for c in jnp.split(x, x.shape[-1], axis=-1)]
 
-    Returns ``(params [N, 10], radii [N, 2] int32, visible [N] bool, valid [N] bool)``
-    with ``params`` packed as `jaxrig.tiles` expects (zero rows where not visible)
-    and ``valid`` = alive and finite. Every intermediate is finite whatever dead
-    slots hold, so their cotangents are exactly zero.
-    """
-    g = gaussians
+
+class _GaussianTerms(eqx.Module):
+    """Camera-independent per-Gaussian quantities, sanitised (computed once per rig)."""
+
+    valid: Array  # [N] alive and finite
+    mean: list  # 3 × [N] world-frame mean
+    rs: list  # 3 × 3 × [N] entries of R_q S (rotation times scales)
+    opac: Array  # [N] sigmoid(opacity logit)
+    sh: Array  # [N, S, 3] (0 where not valid)
+
+
+def _gaussian_terms(g: Gaussians) -> _GaussianTerms:
     f = g.means.dtype
     valid = g.alive & g.finite_mask()
     v1 = valid[:, None]
@@ -136,12 +137,59 @@ def project_gaussians(
     log_scales = jnp.where(v1, g.log_scales, 0.0)
     quats = jnp.where(v1, g.quats, jnp.array([1.0, 0.0, 0.0, 0.0], f))
     logits = jnp.where(valid, g.opacity_logits, 0.0)
-    sh = jnp.where(valid[:, None, None], g.sh, 0.0)
+    qw, qx, qy, qz = _cols(quats)
+    inv = jax.lax.rsqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    w, x, y, z = qw * inv, qx * inv, qy * inv, qz * inv
+    rq = [  # as `jaxrig.gaussians.quat_to_rotmat`, entry by entry
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    scale = _cols(jnp.exp(log_scales))
+    rs = [[rq[i][j] * scale[j] for j in range(3)] for i in range(3)]
+    return _GaussianTerms(
+        valid=valid,
+        mean=_cols(means),
+        rs=rs,
+        opac=jax.nn.sigmoid(logits),
+        sh=jnp.where(valid[:, None, None], g.sh, 0.0),
+    )
 
+
+def _eval_sh_cols(sh: Array, dirs: list[Array] | None) -> list[Array]:
+    """Colours ``3 × [N]`` (before +0.5 and the clamp) from ``sh [N, S, 3]`` at unit
+    directions ``dirs`` (3 × [N]; None for degree 0), coefficient by coefficient."""
+    k = sh.shape[1]
+    coef = [_cols(c[:, 0, :]) for c in jnp.split(sh, k, axis=1)]  # k × 3 × [N]
+    if k == 1:
+        basis = [jnp.full(coef[0][0].shape, sh_basis(0, jnp.zeros((3,), sh.dtype))[0])]
+    else:
+        basis = _cols(sh_basis(sh_degree_of(k), jnp.stack(dirs, -1)).astype(sh.dtype))
+    out = []
+    for ch in range(3):
+        acc = basis[0] * coef[0][ch]
+        for i in range(1, k):
+            acc = acc + basis[i] * coef[i][ch]
+        out.append(acc)
+    return out
+
+
+def _project_terms(
+    t: _GaussianTerms,
+    sh: Array,
+    cam_from_world: jaxlie.SE3,
+    intrinsics: Array,
+    width: int,
+    height: int,
+    antialiased: bool,
+):
+    """`project_gaussians` from precomputed `_GaussianTerms` (``sh [N, S, 3]``)."""
+    f = t.opac.dtype
+    valid = t.valid
     rot = cam_from_world.rotation().as_matrix().astype(f)
     trans = cam_from_world.translation().astype(f)
-    p = means @ rot.T + trans[None, :]
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    mx, my, mz = t.mean
+    x, y, z = (rot[i, 0] * mx + rot[i, 1] * my + rot[i, 2] * mz + trans[i] for i in range(3))
     in_front = valid & (z > NEAR_PLANE) & (z < FAR_PLANE)
     zs = jnp.where(in_front, z, 1.0)
     xs = jnp.where(in_front, x, 0.0)
@@ -153,11 +201,8 @@ def project_gaussians(
     ty = zs * jnp.clip(ys / zs, -(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y)
     # Σ₂ = M Mᵀ with M = J R_cw R_q S, written out per entry ([N] arrays) so that XLA
     # fuses it (batched 3x3 matmuls and their transposes are slow on CPU).
-    rq = quat_to_rotmat(quats)
-    scale = jnp.exp(log_scales)
     rs = [
-        [sum(rot[i, k] * rq[:, k, j] for k in range(3)) * scale[:, j] for j in range(3)]
-        for i in range(3)
+        [sum(rot[i, k] * t.rs[k][j] for k in range(3)) for j in range(3)] for i in range(3)
     ]  # rs[i][j] = (R_cw R_q S)_ij
     j00, j02 = fx / zs, -fx * tx / (zs * zs)
     j11, j12 = fy / zs, -fy * ty / (zs * zs)
@@ -171,7 +216,7 @@ def project_gaussians(
     det = a * c - b * b
     ok_det = det > 0
     det_s = jnp.where(ok_det, det, 1.0)
-    opac = jax.nn.sigmoid(logits)
+    opac = t.opac
     if antialiased:
         det0 = cov00 * cov11 - b * b
         ratio_ok = ok_det & (det0 > 0)
@@ -191,27 +236,41 @@ def project_gaussians(
     visible = in_front & ok_det & o_ok & ((rx > 0) | (ry > 0)) & on_screen
     visible &= jnp.isfinite(u_sg) & jnp.isfinite(v_sg) & jnp.isfinite(rx) & jnp.isfinite(ry)
 
-    if g.sh_degree > 0:
+    if sh.shape[1] > 1:
         campos = -(rot.T @ trans)
-        d = means - campos[None, :]
-        n2 = jnp.sum(d * d, axis=-1, keepdims=True)
-        d = d / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0))
-        rgb = eval_sh(sh, d)
+        d = [mx - campos[0], my - campos[1], mz - campos[2]]
+        n2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        inv = 1.0 / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0))
+        rgb = _eval_sh_cols(sh, [di * inv for di in d])
     else:
-        rgb = eval_sh(sh, jnp.zeros_like(means))
-    rgb = jnp.maximum(rgb + 0.5, 0.0)
+        rgb = _eval_sh_cols(sh, None)
+    rgb = [jnp.maximum(ch + 0.5, 0.0) for ch in rgb]
 
-    params = jnp.concatenate(
-        [
-            jnp.stack([u, v, c / det_s, -b / det_s, a / det_s, opac], -1),
-            rgb,
-            zs[:, None],
-        ],
-        axis=-1,
-    )
-    params = jnp.where(visible[:, None], params, 0.0)
+    cols = [u, v, c / det_s, -b / det_s, a / det_s, opac] + rgb + [zs]
+    params = jnp.where(visible[:, None], jnp.stack(cols, -1), 0.0)
     radii = jnp.where(visible[:, None], jnp.stack([rx, ry], -1), 0.0).astype(jnp.int32)
     return params, radii, visible, valid
+
+
+def project_gaussians(
+    gaussians: Gaussians,
+    cam_from_world: jaxlie.SE3,
+    intrinsics: Array,
+    width: int,
+    height: int,
+    antialiased: bool = False,
+):
+    """Project Gaussians to the image: the per-Gaussian half of `render`.
+
+    Returns ``(params [N, 10], radii [N, 2] int32, visible [N] bool, valid [N] bool)``
+    with ``params`` packed as `jaxrig.tiles` expects (zero rows where not visible)
+    and ``valid`` = alive and finite. Every intermediate is finite whatever dead
+    slots hold, so their cotangents are exactly zero. Written column by column
+    (``[N]`` arrays): XLA:CPU fuses that forward and backward, where ``[N, 3, 3]``
+    intermediates and per-column indexing cost a full-size array per access.
+    """
+    t = _gaussian_terms(gaussians)
+    return _project_terms(t, t.sh, cam_from_world, intrinsics, width, height, antialiased)
 
 
 def count_intersections(
@@ -309,22 +368,30 @@ def _render_cfg(gaussians, cam_from_world, intrinsics, bg, cfg, antialiased) -> 
         cfg, p_sg[:, :2], radii, p_sg[:, 9], visible, conics=p_sg[:, 2:5], opacities=p_sg[:, 5]
     )
     rgbd, trans = tiles.composite(cfg, binning, params)
-    alpha = 1.0 - trans
-    a_ok = alpha > 0
-    depth = jnp.where(a_ok, rgbd[..., 3] / jnp.where(a_ok, alpha, 1.0), 0.0)
-    rgb = rgbd[..., :3] + trans[..., None] * bg[None, None, :]
-    return RenderResult(
-        rgb=rgb,
-        depth=depth,
-        alpha=alpha,
-        visible=visible,
-        radius=jnp.max(radii, axis=-1),
-        means2d=params[:, :2],
-        num_intersections=binning.num_intersections,
-        overflow=binning.overflow,
-        truncated_pixels=binning.truncated_pixels,
-        num_invalid=jnp.sum(gaussians.alive & ~valid).astype(jnp.int32),
-    )
+    return _result(gaussians, bg, rgbd, trans, params, radii, visible, valid, binning)
+
+
+def _check_rig_inputs(cam_from_world: jaxlie.SE3, intrinsics: Array, width, height):
+    """`_check_inputs` for ``[K]`` cameras; returns ``(poses [K, 7], intrinsics [K, 4])``."""
+    pose = jnp.asarray(cam_from_world.wxyz_xyz)
+    intrinsics = jnp.asarray(intrinsics)
+    if pose.ndim != 2 or pose.shape[-1] != 7:
+        raise ValueError(f"render_rig: cam_from_world must be an SE3 batch [K], got {pose.shape}")
+    k = pose.shape[0]
+    if intrinsics.shape != (k, 4):
+        raise ValueError(f"render_rig: intrinsics must be [{k}, 4], got {intrinsics.shape}")
+    if _is_concrete(pose) and _is_concrete(intrinsics):
+        for i in range(k):
+            try:
+                _check_inputs(jaxlie.SE3(pose[i]), intrinsics[i], width, height)
+            except ValueError as e:
+                raise ValueError(f"{e} (camera {i})") from None
+        return pose, intrinsics
+    _check_inputs(jaxlie.SE3(jnp.zeros(7).at[0].set(1.0)), jnp.ones(4), width, height)  # sizes
+    bad = ~jnp.all(jnp.isfinite(intrinsics)) | jnp.any(intrinsics[:, :2] <= 0)
+    intrinsics = eqx.error_if(intrinsics, bad, "render_rig: non-positive or non-finite focal")
+    pose = eqx.error_if(pose, ~jnp.all(jnp.isfinite(pose)), "render_rig: non-finite pose")
+    return pose, intrinsics
 
 
 def render_rig(
@@ -337,35 +404,98 @@ def render_rig(
     *,
     antialiased: bool = False,
     pose_delta: Array | None = None,
-    **sizes,
+    sh: Array | None = None,
+    tile_size: int = 8,
+    chunk: int = 32,
+    batch: int = 32,
+    max_intersections: int | None = None,
 ) -> RenderResult:
-    """`render` vmapped over the K cameras of one rig timestep.
+    """`render` of the K cameras of one rig timestep, composited as one pool of work.
 
-    All K cameras share the Gaussians and one image size (``width``, ``height``):
-    inside a vmap every image has the same static shape; render cameras of
-    different sizes with separate calls.
+    All K cameras share the Gaussians and one image size (``width``, ``height``).
+    Projection and binning are vmapped over the cameras; the K views' work units are
+    then pooled (`jaxrig.tiles.pool_views`) and composited by one loop, so the cost
+    follows the total intersection count of the rig (no per-camera padding, and no
+    ``vmap`` of the compositing loops, whose batched trip counts would make every
+    camera run the longest camera's loop with full-buffer selects).
 
     Args:
       gaussians: shared by all cameras.
       cam_from_world: `jaxlie.SE3` of batch shape ``[K]``.
       intrinsics: ``[K, 4]``.
       background: ``[3]`` (shared) or ``[K, 3]``.
-      pose_delta: optional ``[K, 6]`` per-camera tangent deltas.
-      **sizes: ``tile_size``, ``chunk``, ``batch``, ``max_intersections`` as in `render`.
+      pose_delta: optional ``[K, 6]`` per-camera tangent deltas (as in `render`).
+      sh: optional ``[K, N, S, 3]`` per-camera SH coefficients used instead of
+        ``gaussians.sh`` (e.g. colours baked for each camera; ``S`` may differ from
+        the Gaussians' own coefficient count).
+      tile_size, chunk, batch, max_intersections: as in `render`;
+        ``max_intersections`` is per camera.
 
     Returns:
-      A `RenderResult` whose every field has a leading ``[K]``.
+      A `RenderResult` whose every field has a leading ``[K]``. Equal to K separate
+      `render` calls up to float rounding.
     """
-    k = cam_from_world.wxyz_xyz.shape[0]
+    pose, intrinsics = _check_rig_inputs(cam_from_world, intrinsics, width, height)
+    k = pose.shape[0]
     f = gaussians.means.dtype
     bg = jnp.zeros((3,), f) if background is None else jnp.asarray(background, f)
     bg = jnp.broadcast_to(bg, (k, 3))
     delta = jnp.zeros((k, 6), f) if pose_delta is None else jnp.asarray(pose_delta)
+    n = gaussians.capacity
+    nt = (-(-width // tile_size)) * (-(-height // tile_size))
+    if max_intersections is None:
+        max_intersections = min(max(16 * n, 2**16), max(n * nt, 1))
+    cfg = tiles.RasterConfig(
+        width=width,
+        height=height,
+        tile=tile_size,
+        chunk=chunk,
+        batch=batch,
+        max_intersections=int(max_intersections),
+        num_gaussians=n,
+        num_views=k,
+    )
 
-    def one(pose, intr, b, d):
-        return render(
-            gaussians, jaxlie.SE3(pose), intr, width, height, b,
-            antialiased=antialiased, pose_delta=d, **sizes,
+    # Projection per camera in a Python loop (K is small and static): under a vmap, the
+    # backward pass would sum the K cameras' cotangents of every shared Gaussian
+    # quantity with reductions over the camera axis, which XLA:CPU runs far slower
+    # than the K-term adds an unrolled loop gives.
+    # The camera-independent terms are computed once for all cameras.
+    terms = _gaussian_terms(gaussians)
+    views = []
+    for i in range(k):
+        cam = jaxlie.SE3.exp(delta[i]) @ jaxlie.SE3(pose[i])
+        sh_i = terms.sh if sh is None else jnp.where(terms.valid[:, None, None], sh[i], 0.0)
+        views.append(_project_terms(terms, sh_i, cam, intrinsics[i], width, height, antialiased))
+    params, radii, visible, valid = (jnp.stack(x) for x in zip(*views, strict=True))
+    p_sg = jax.lax.stop_gradient(params)
+
+    def bin_one(p, r, v):
+        return tiles.bin_gaussians(
+            cfg, p[:, :2], r, p[:, 9], v, conics=p[:, 2:5], opacities=p[:, 5]
         )
 
-    return jax.vmap(one)(cam_from_world.wxyz_xyz, jnp.asarray(intrinsics), bg, delta)
+    binning = jax.vmap(bin_one)(p_sg, radii, visible)
+    rgbd, trans = tiles.composite(cfg, tiles.pool_views(cfg, binning), params)
+    return _result(gaussians, bg, rgbd, trans, params, radii, visible, valid, binning)
+
+
+def _result(gaussians, bg, rgbd, trans, params, radii, visible, valid, binning):
+    """`RenderResult` from composited ``rgbd [..., H, W, 4]`` and ``trans [..., H, W]``."""
+    alpha = 1.0 - trans
+    a_ok = alpha > 0
+    depth = jnp.where(a_ok, rgbd[..., 3] / jnp.where(a_ok, alpha, 1.0), 0.0)
+    rgb = rgbd[..., :3] + trans[..., None] * bg[..., None, None, :]
+    return RenderResult(
+        rgb=rgb,
+        depth=depth,
+        alpha=alpha,
+        visible=visible,
+        radius=jnp.max(radii, axis=-1),
+        means2d=params[..., :2],
+        num_intersections=binning.num_intersections,
+        overflow=binning.overflow,
+        truncated_pixels=binning.truncated_pixels,
+        num_invalid=jnp.sum(jnp.broadcast_to(gaussians.alive, valid.shape) & ~valid,
+                            axis=-1).astype(jnp.int32),
+    )

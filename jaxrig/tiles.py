@@ -17,7 +17,13 @@ Work balancing
   crowded tile simply owns many units. Units are processed in batches of ``batch``
   units (a ``while_loop`` whose trip count is the number of *occupied* batches, so
   work follows the real intersection count, not the capacity), each batch looping
-  over its slots with ``batch × tile × tile`` pixels vectorised.
+  over its slots with ``batch × tile × tile`` pixels vectorised. The K cameras of a
+  rig are composited together: `pool_views` merges their units into one pool (tile
+  and Gaussian ids offset per view), so one loop serves all views and its trip
+  count follows their total work (a ``vmap`` of the loops would instead run every
+  view for the longest view's trip count, with selects over whole carried buffers).
+  Slot parameters are gathered per batch inside the loop, and results are written
+  straight to their units, so the loop touches only occupied batches.
 
   Compositing is exact (gsplat semantics, stop rule included) in two passes:
 
@@ -41,9 +47,9 @@ Backward (custom VJP)
   scattered to the Gaussians. Residual memory is O(units × tile²), no per-slot
   state is stored.
 
-Packed per-Gaussian parameters (``params [N, 10]``, columns): ``mean_x, mean_y``
-(pixels, centres at +0.5), conic ``a, b, c`` (``Σ₂⁻¹ = [[a, b], [b, c]]``), opacity,
-``r, g, b``, camera depth ``z``.
+Packed per-Gaussian parameters (``params [N, 10]``, or ``[V, N, 10]`` for V pooled
+views; columns): ``mean_x, mean_y`` (pixels, centres at +0.5), conic ``a, b, c``
+(``Σ₂⁻¹ = [[a, b], [b, c]]``), opacity, ``r, g, b``, camera depth ``z``.
 """
 
 from __future__ import annotations
@@ -54,9 +60,10 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array, lax
 
-__all__ = ["Binning", "RasterConfig", "bin_gaussians", "composite", "NUM_PARAMS"]
+__all__ = ["Binning", "RasterConfig", "bin_gaussians", "composite", "pool_views", "NUM_PARAMS"]
 
 NUM_PARAMS = 10
 ALPHA_MIN = 1.0 / 255.0
@@ -77,6 +84,8 @@ class RasterConfig:
       max_intersections: capacity of the (tile, Gaussian) intersection list.
       num_gaussians: N, the Gaussian capacity.
       force_two_key_sort: use the two-key sort even when a packed key fits (tests).
+      num_views: V views composited together from one pool of work units (see
+        `pool_views`); `bin_gaussians` bins one view at a time whatever V is.
     """
 
     width: int
@@ -87,6 +96,7 @@ class RasterConfig:
     max_intersections: int
     num_gaussians: int
     force_two_key_sort: bool = False
+    num_views: int = 1
 
     @property
     def tiles_x(self) -> int:
@@ -313,27 +323,65 @@ def bin_gaussians(
     )
 
 
+# ----------------------------------------------------------------------------- views
+
+
+def pool_views(cfg: RasterConfig, binning: Binning) -> Binning:
+    """Pool the work units of ``V = cfg.num_views`` views into one set of ``V·U`` units.
+
+    ``binning`` is `bin_gaussians` vmapped over the views (every field with a leading
+    ``[V]``). In the pool, view ``v``'s tile ``t`` is tile ``v·T + t`` (``T`` tiles per
+    view, sentinel ``V·T``) and its Gaussian ``i`` is row ``v·N + i`` of the views'
+    stacked parameters ``[V·N, 10]`` (sentinel ``V·N``), so one `composite` call
+    balances the work of all views at once (a crowded view or tile simply owns more
+    units). Counters (``num_intersections``, ``overflow``, ``truncated_pixels``) stay
+    per view, ``[V]``; ``num_units`` is the pool's total.
+    """
+    v = binning.unit_tile.shape[0]
+    nt, n = cfg.num_tiles, cfg.num_gaussians
+    view = jnp.arange(v, dtype=jnp.int32)
+    tile = jnp.where(binning.unit_tile < nt, binning.unit_tile + (view * nt)[:, None], v * nt)
+    gid = jnp.where(
+        binning.unit_gid < n, binning.unit_gid + (view * n)[:, None, None], v * n
+    )
+    return Binning(
+        unit_tile=tile.reshape(-1),
+        unit_first=binning.unit_first.reshape(-1),
+        unit_last=binning.unit_last.reshape(-1),
+        unit_count=binning.unit_count.reshape(-1),
+        unit_gid=gid.reshape(-1, gid.shape[-1]),
+        num_units=jnp.sum(binning.num_units).astype(jnp.int32),
+        num_intersections=binning.num_intersections,
+        overflow=binning.overflow,
+        truncated_pixels=binning.truncated_pixels,
+    )
+
+
 # ----------------------------------------------------------------------------- core
 
 
 def _unit_pixels(cfg: RasterConfig, unit_tile: Array, dtype) -> tuple[Array, Array]:
-    """Pixel-centre coordinates ``px, py [U, ts*ts]`` of each unit's tile (row-major)."""
+    """Pixel-centre coordinates ``px, py [..., ts*ts]`` of units' tiles (row-major).
+
+    ``unit_tile [...]`` are pool tile ids (``view · T + tile``; sentinels clamp).
+    """
     ts = cfg.tile
-    t = jnp.minimum(unit_tile, cfg.num_tiles - 1)
+    t = jnp.minimum(unit_tile, cfg.num_views * cfg.num_tiles - 1) % cfg.num_tiles
     lx = jnp.tile(jnp.arange(ts, dtype=dtype), ts) + 0.5
     ly = jnp.repeat(jnp.arange(ts, dtype=dtype), ts) + 0.5
     ox = ((t % cfg.tiles_x) * ts).astype(dtype)
     oy = ((t // cfg.tiles_x) * ts).astype(dtype)
-    return ox[:, None] + lx[None, :], oy[:, None] + ly[None, :]
+    shape = (1,) * ox.ndim + lx.shape
+    return ox[..., None] + lx.reshape(shape), oy[..., None] + ly.reshape(shape)
 
 
 def _alpha_block(tab: Array, px: Array, py: Array):
-    """Alphas of a batch: ``tab [C, 10, B]``, ``px, py [B, P]`` → arrays ``[C, B, P]``.
+    """Alphas of a batch: ``tab [10, C, B]``, ``px, py [B, P]`` → arrays ``[C, B, P]``.
 
-    Returns ``(dx, dy, e^{-σ}, o e^{-σ}, α)`` with ``α = 0`` where the slot is skipped
+    Returns ``(e^{-σ}, o e^{-σ}, α)`` with ``α = 0`` where the slot is skipped
     (``σ < 0`` or ``α < 1/255``; empty slots have opacity 0).
     """
-    mx, my, ca, cb, cc, op = (tab[:, i, :, None] for i in range(6))
+    mx, my, ca, cb, cc, op = (tab[i][..., None] for i in range(6))
     dx = mx - px[None]
     dy = my - py[None]
     sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
@@ -341,33 +389,31 @@ def _alpha_block(tab: Array, px: Array, py: Array):
     g = op * e
     alpha = jnp.minimum(ALPHA_MAX, g)
     ok = (sigma >= 0) & (alpha >= ALPHA_MIN)
-    return dx, dy, e, g, jnp.where(ok, alpha, 0.0)
+    return e, g, jnp.where(ok, alpha, 0.0)
 
 
 def _weights(alpha: Array, t_in: Array, kmax: Array):
-    """Compositing weights of a batch with gsplat's skip and stop rules.
+    """Compositing weights ``α_k T_k`` of a batch with gsplat's skip and stop rules.
 
     ``alpha [C, B, P]`` with skipped slots already at 0, ``t_in [B, P]`` the un-stopped
-    transmittance in front of the unit, ``kmax`` the slots to visit. Returns
-    ``(before [C, B, P], inc [C, B, P] bool)``: the transmittance in front of every slot
-    and whether it is composited. Since transmittance never increases, "stop before
-    the Gaussian that brings T to <= 1e-4" is exactly "include iff the un-stopped
-    product through it is > 1e-4", so only the un-stopped product is carried (a
-    sequential loop over the slots; everything else is vectorised around it).
+    transmittance in front of the unit, ``kmax`` the slots to visit (later ones are
+    empty). Since transmittance never increases, "stop before the Gaussian that brings
+    T to <= 1e-4" is exactly "include iff the un-stopped product through it is
+    > 1e-4", so only the un-stopped product is carried (a sequential loop over the
+    slots, everything else vectorised around it). Returns ``(Σ_k w_k [B, P], w [C, B, P])``
+    with ``w = 0`` where not composited.
     """
-    c = alpha.shape[0]
 
     def slot(k, st):
-        t, before, inc = st
+        t, wsum, wgt = st
         a = alpha[k]
         tn = t * (1.0 - a)
-        before = lax.dynamic_update_index_in_dim(before, t, k, 0)
-        inc = lax.dynamic_update_index_in_dim(inc, tn > T_MIN, k, 0)
-        return jnp.maximum(tn, 1e-30), before, inc
+        w = jnp.where(tn > T_MIN, a * t, 0.0)
+        wgt = lax.dynamic_update_index_in_dim(wgt, w, k, 0)
+        return jnp.maximum(tn, 1e-30), wsum + w, wgt
 
-    init = (t_in, jnp.zeros_like(alpha), jnp.zeros(alpha.shape, bool))
-    _, before, inc = lax.fori_loop(0, jnp.minimum(kmax, c), slot, init)
-    return before, inc & (alpha > 0)
+    init = (t_in, jnp.zeros_like(t_in), jnp.zeros_like(alpha))
+    return lax.fori_loop(0, jnp.minimum(kmax, alpha.shape[0]), slot, init)[1:]
 
 
 def _backward_slots(alpha: Array, gdot: Array, t_in: Array, a_start: Array, kmax: Array):
@@ -378,7 +424,6 @@ def _backward_slots(alpha: Array, gdot: Array, t_in: Array, a_start: Array, kmax
     the unit. With ``A_k`` what lies behind slot k (later contributions and the final
     transmittance), ``dL/dα_k = T_k gdot_k − A_k / (1 − α_k)``.
     """
-    c = alpha.shape[0]
 
     def slot(k, st):
         t, acc, wgt, d_alpha = st
@@ -393,39 +438,38 @@ def _backward_slots(alpha: Array, gdot: Array, t_in: Array, a_start: Array, kmax
         return jnp.maximum(tn, 1e-30), acc, wgt, d_alpha
 
     init = (t_in, a_start, jnp.zeros_like(alpha), jnp.zeros_like(alpha))
-    return lax.fori_loop(0, jnp.minimum(kmax, c), slot, init)[2:]
+    return lax.fori_loop(0, jnp.minimum(kmax, alpha.shape[0]), slot, init)[2:]
 
 
 class _Work(eqx.Module):
-    """Units in processing order: the first ``n`` of ``perm``, sorted by slot count."""
+    """Units in processing order: the first ``n`` of ``perm``, longest first."""
 
     perm: Array  # [U] unit ids
     n: Array  # [] how many of them need processing
-    table: Array  # [nb, C, 10, B] slot parameters (empty slots: opacity 0)
-    px: Array  # [nb, B, P]
-    py: Array  # [nb, B, P]
+    gid: Array  # [nb, C, B] parameter row of every slot (empty slots: the zero row)
+    tile: Array  # [nb, B] pool tile id of every unit
     kmax: Array  # [nb] occupied slots per batch
 
 
-def _work(cfg: RasterConfig, binning: Binning, params: Array, need: Array) -> _Work:
-    """Gather the slot parameters of the units with ``need`` (those first)."""
+def _work(cfg: RasterConfig, binning: Binning, need: Array) -> _Work:
+    """Order the units with ``need`` first (longest first, so slot loops are short)."""
     b, c = cfg.batch, cfg.chunk
-    nb = cfg.max_units // b
-    f = params.dtype
-    # Needed units first, longest first, so that each batch's slot loop is short.
+    u = binning.unit_tile.shape[0]
+    nb = u // b
     cnt = jnp.where(need, binning.unit_count, -1)
     perm = jnp.argsort(-cnt, stable=True).astype(jnp.int32)
-    ext = jnp.concatenate([params, jnp.zeros((1, NUM_PARAMS), f)], axis=0)
-    gid = binning.unit_gid[perm].reshape(nb, b, c).transpose(0, 2, 1)  # [nb, C, B]
-    px, py = _unit_pixels(cfg, binning.unit_tile[perm], f)
     return _Work(
         perm=perm,
         n=jnp.sum(need).astype(jnp.int32),
-        table=ext[gid].transpose(0, 1, 3, 2),
-        px=px.reshape(nb, b, -1),
-        py=py.reshape(nb, b, -1),
+        gid=binning.unit_gid[perm].reshape(nb, b, c).transpose(0, 2, 1),
+        tile=binning.unit_tile[perm].reshape(nb, b),
         kmax=jnp.maximum(cnt[perm], 0).reshape(nb, b).max(axis=1),
     )
+
+
+def _table(ext: Array, gid: Array) -> Array:
+    """Slot parameters ``[10, C, B]`` of one batch (``ext [R + 1, 10]``, ``gid [C, B]``)."""
+    return jnp.moveaxis(ext[gid], -1, 0)
 
 
 def _unpermute(perm: Array, x: Array, fill) -> Array:
@@ -459,19 +503,28 @@ def _segmented_scan(op, values: Array, flags: Array, reverse: bool = False) -> A
     return lax.associative_scan(combine, (fl, values), reverse=reverse)[1]
 
 
+def _extended(params: Array) -> Array:
+    """``[..., N, 10]`` → ``[R + 1, 10]`` rows of all views plus a zero row (empty slots)."""
+    flat = params.reshape(-1, NUM_PARAMS)
+    return jnp.concatenate([flat, jnp.zeros((1, NUM_PARAMS), flat.dtype)], axis=0)
+
+
 def _forward(cfg: RasterConfig, binning: Binning, params: Array):
     ts, b = cfg.tile, cfg.batch
     npx = ts * ts
-    u = cfg.max_units
+    u = binning.unit_tile.shape[0]
     nb = u // b
+    nt = cfg.num_views * cfg.num_tiles
     f = params.dtype
-    valid = jnp.arange(u) < binning.num_units
+    ext = _extended(params)
+    valid = binning.unit_tile < nt
 
     # Pass 1: transmittance product of every unit that has a successor (no stop rule).
-    w1 = _work(cfg, binning, params, valid & ~binning.unit_last)
+    w1 = _work(cfg, binning, valid & ~binning.unit_last)
 
     def body1(i, prod):
-        alpha = _alpha_block(w1.table[i], w1.px[i], w1.py[i])[4]
+        px, py = _unit_pixels(cfg, w1.tile[i], f)
+        alpha = _alpha_block(_table(ext, w1.gid[i]), px, py)[2]
         pr = jnp.prod(1.0 - alpha, axis=0)
         return lax.dynamic_update_index_in_dim(prod, pr, i, 0)
 
@@ -483,55 +536,67 @@ def _forward(cfg: RasterConfig, binning: Binning, params: Array):
 
     # Pass 2: composite every unit that is not hidden, from its incoming transmittance.
     active = valid & jnp.any(t_in > T_MIN, axis=1)
-    w2 = _work(cfg, binning, params, active)
+    w2 = _work(cfg, binning, active)
     t_in_b = t_in[w2.perm].reshape(nb, b, npx)
+
+    perm2 = w2.perm.reshape(nb, b)
 
     def body2(i, acc):
         contrib, t_end = acc
-        tab = w2.table[i]
-        alpha = _alpha_block(tab, w2.px[i], w2.py[i])[4]
-        before, inc = _weights(alpha, t_in_b[i], w2.kmax[i])
-        wgt = jnp.where(inc, alpha * before, 0.0)
-        rgbd = jnp.einsum("kbp,kcb->bcp", wgt, tab[:, 6:10, :])
-        te = t_in_b[i] - jnp.sum(wgt, axis=0)  # Σ α_i T_i telescopes to T_in − T_end
-        contrib = lax.dynamic_update_index_in_dim(contrib, rgbd, i, 0)
-        t_end = lax.dynamic_update_index_in_dim(t_end, te, i, 0)
+        tab = _table(ext, w2.gid[i])
+        px, py = _unit_pixels(cfg, w2.tile[i], f)
+        alpha = _alpha_block(tab, px, py)[2]
+        wsum, wgt = _weights(alpha, t_in_b[i], w2.kmax[i])
+        rgbd = jnp.einsum("kbp,ckb->bcp", wgt, tab[6:10])
+        te = t_in_b[i] - wsum  # Σ α_i T_i telescopes to T_in − T_end
+        # Results go straight to their units (in-place row scatters of this batch).
+        contrib = contrib.at[perm2[i]].set(rgbd, unique_indices=True)
+        t_end = t_end.at[perm2[i]].set(te, unique_indices=True)
         return contrib, t_end
 
     contrib, t_end = _batched(
-        cfg, w2.n, body2, (jnp.zeros((nb, b, 4, npx), f), jnp.ones((nb, b, npx), f))
+        cfg, w2.n, body2, (jnp.zeros((u, 4, npx), f), jnp.ones((u, npx), f))
     )
-    contrib = _unpermute(w2.perm, contrib, 0.0)
-    t_end = _unpermute(w2.perm, t_end, 1.0)
-    nt = cfg.num_tiles
     tile_rgbd = jnp.zeros((nt, 4, npx), f).at[binning.unit_tile].add(contrib, mode="drop")
     t_fin_u = jnp.where(t_in > T_MIN, t_end, 1.0)
     tile_t = jnp.ones((nt, npx), f).at[binning.unit_tile].min(t_fin_u, mode="drop")
-    tile_rgbd = tile_rgbd.reshape(nt, 4, ts, ts)
-    tile_t = tile_t.reshape(nt, ts, ts)
     return tile_rgbd, tile_t, (t_in, contrib, active)
 
 
 def _tiles_to_image(cfg: RasterConfig, x: Array) -> Array:
-    """``[nt, ..., ts, ts]`` → ``[H, W, ...]``."""
-    ts, tx, ty = cfg.tile, cfg.tiles_x, cfg.tiles_y
-    extra = x.shape[1:-2]
-    x = x.reshape((ty, tx) + extra + (ts, ts))
+    """``[V·T, ..., ts·ts]`` → ``[V, H, W, ...]``."""
+    ts, tx, ty, v = cfg.tile, cfg.tiles_x, cfg.tiles_y, cfg.num_views
+    extra = x.shape[1:-1]
     nd = len(extra)
-    perm = (0, nd + 2, 1, nd + 3) + tuple(range(2, 2 + nd))
-    x = x.transpose(perm).reshape((ty * ts, tx * ts) + extra)
-    return x[: cfg.height, : cfg.width]
+    x = x.reshape((v, ty, tx) + extra + (ts, ts))
+    perm = (0, 1, nd + 3, 2, nd + 4) + tuple(range(3, 3 + nd))
+    x = x.transpose(perm).reshape((v, ty * ts, tx * ts) + extra)
+    return x[:, : cfg.height, : cfg.width]
 
 
 def _image_to_tiles(cfg: RasterConfig, x: Array) -> Array:
-    """``[H, W, ...]`` → ``[nt, ..., ts, ts]`` (zero padded); inverse of `_tiles_to_image`."""
-    ts, tx, ty = cfg.tile, cfg.tiles_x, cfg.tiles_y
-    extra = x.shape[2:]
-    pad = [(0, ty * ts - cfg.height), (0, tx * ts - cfg.width)] + [(0, 0)] * len(extra)
-    x = jnp.pad(x, pad).reshape((ty, ts, tx, ts) + extra)
+    """``[V, H, W, ...]`` → ``[V·T, ..., ts·ts]`` (zero padded); inverse of `_tiles_to_image`."""
+    ts, tx, ty, v = cfg.tile, cfg.tiles_x, cfg.tiles_y, cfg.num_views
+    extra = x.shape[3:]
     nd = len(extra)
-    perm = (0, 2) + tuple(range(4, 4 + nd)) + (1, 3)
-    return x.transpose(perm).reshape((ty * tx,) + extra + (ts, ts))
+    pad = [(0, 0), (0, ty * ts - cfg.height), (0, tx * ts - cfg.width)] + [(0, 0)] * nd
+    x = jnp.pad(x, pad).reshape((v, ty, ts, tx, ts) + extra)
+    perm = (0, 1, 3) + tuple(range(5, 5 + nd)) + (2, 4)
+    return x.transpose(perm).reshape((v * ty * tx,) + extra + (ts * ts,))
+
+
+def _views_shape(cfg: RasterConfig, params: Array) -> tuple[int, ...]:
+    lead = params.shape[:-2]
+    if int(np.prod(lead)) != cfg.num_views:
+        raise ValueError(f"composite: params {params.shape} for {cfg.num_views} views")
+    return lead
+
+
+def _outputs(cfg: RasterConfig, params: Array, tile_rgbd: Array, tile_t: Array):
+    lead = _views_shape(cfg, params)
+    hw = (cfg.height, cfg.width)
+    rgbd = _tiles_to_image(cfg, tile_rgbd).reshape(lead + hw + (4,))
+    return rgbd, _tiles_to_image(cfg, tile_t).reshape(lead + hw)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -540,44 +605,48 @@ def composite(cfg: RasterConfig, binning: Binning, params: Array) -> tuple[Array
 
     Args:
       cfg: static sizes.
-      binning: from `bin_gaussians` (not differentiated).
-      params: ``[N, 10]`` packed per-Gaussian parameters (see the module docstring).
+      binning: from `bin_gaussians` (one view) or `pool_views` (``cfg.num_views``
+        views); not differentiated.
+      params: ``[N, 10]`` packed per-Gaussian parameters (see the module docstring),
+        or ``[V, N, 10]`` for a pool of ``V = cfg.num_views`` views.
 
     Returns:
-      ``(rgbd [H, W, 4], transmittance [H, W])``: ``Σ w_i (r, g, b, z)_i`` with
-      ``w_i = α_i T_i`` and the final transmittance (``alpha = 1 − T``).
+      ``(rgbd [..., H, W, 4], transmittance [..., H, W])`` with the leading dims of
+      ``params``: ``Σ w_i (r, g, b, z)_i`` with ``w_i = α_i T_i`` and the final
+      transmittance (``alpha = 1 − T``).
     """
     tile_rgbd, tile_t, _ = _forward(cfg, binning, params)
-    return _tiles_to_image(cfg, tile_rgbd), _tiles_to_image(cfg, tile_t)
+    return _outputs(cfg, params, tile_rgbd, tile_t)
 
 
 def _composite_fwd(cfg, binning, params):
     tile_rgbd, tile_t, (t_in, contrib, active) = _forward(cfg, binning, params)
-    out = (_tiles_to_image(cfg, tile_rgbd), _tiles_to_image(cfg, tile_t))
+    out = _outputs(cfg, params, tile_rgbd, tile_t)
     return out, (binning, params, t_in, contrib, active, tile_t)
 
 
 def _composite_bwd(cfg, res, cts):
     binning, params, t_in, contrib, active, tile_t = res
     g_rgbd, g_t = cts
-    ts, b, u, c = cfg.tile, cfg.batch, cfg.max_units, cfg.chunk
+    ts, b = cfg.tile, cfg.batch
+    u = binning.unit_tile.shape[0]
     npx = ts * ts
     nb = u // b
-    nt = cfg.num_tiles
+    nt = cfg.num_views * cfg.num_tiles
     f = params.dtype
-    g_rgbd = _image_to_tiles(cfg, g_rgbd.astype(f)).reshape(nt, 4, npx)
-    g_t = _image_to_tiles(cfg, g_t.astype(f)).reshape(nt, npx)
-    tile_t = tile_t.reshape(nt, npx)
+    hw = (cfg.height, cfg.width)
+    g_rgbd = _image_to_tiles(cfg, g_rgbd.astype(f).reshape((cfg.num_views,) + hw + (4,)))
+    g_t = _image_to_tiles(cfg, g_t.astype(f).reshape((cfg.num_views,) + hw))
     ut = jnp.minimum(binning.unit_tile, nt - 1)
     g_u = g_rgbd[ut]  # [U, 4, P]
     q = jnp.sum(g_u * contrib, axis=1)  # [U, P]
     # A at the start of every unit: everything it and the units behind it add, plus T_final.
     a_start = _segmented_scan(jnp.add, q, binning.unit_last, reverse=True) + (g_t * tile_t)[ut]
 
-    wk = _work(cfg, binning, params, active)
+    ext = _extended(params)
+    wk = _work(cfg, binning, active)
     t_in_b = t_in[wk.perm].reshape(nb, b, npx)
     a_b = a_start[wk.perm].reshape(nb, b, npx)
-    g_b = g_u[wk.perm].reshape(nb, b, 4, npx)
 
     # Pixel-centre moments (1, x, y, x², xy, y²) in tile-local coordinates: the
     # per-slot sums Σ_p dσ·(dx, dy, dx², dx dy, dy²) with dx = m_x − p_x are
@@ -586,24 +655,28 @@ def _composite_bwd(cfg, res, cts):
     ly = jnp.repeat(jnp.arange(ts, dtype=f), ts) + 0.5
     moments = jnp.stack([jnp.ones_like(lx), lx, ly, lx * lx, lx * ly, ly * ly], axis=1)  # [P, 6]
 
-    def body(i, grads):
-        tab = wk.table[i]
-        pxi, pyi = wk.px[i], wk.py[i]
-        _, _, e, g, alpha = _alpha_block(tab, pxi, pyi)
-        gi = g_b[i]  # [B, 4, P]
-        gdot = sum(gi[None, :, k, :] * tab[:, 6 + k, :, None] for k in range(4))
+    def body(i, d_params):
+        gid = wk.gid[i]
+        tab = _table(ext, gid)
+        ut_i = jnp.minimum(wk.tile[i], nt - 1)
+        pxi, pyi = _unit_pixels(cfg, wk.tile[i], f)
+        _, g, alpha = _alpha_block(tab, pxi, pyi)
+        gi = g_rgbd[ut_i]  # [B, 4, P]
+        gdot = sum(gi[None, :, k, :] * tab[6 + k][..., None] for k in range(4))
         wgt, d_alpha = _backward_slots(alpha, gdot, t_in_b[i], a_b[i], wk.kmax[i])
         d_g = jnp.where(g < ALPHA_MAX, d_alpha, 0.0)
         d_sigma = -d_g * g
-        s = jnp.einsum("kbp,pm->mkb", d_sigma, moments)  # [6, C, B]
-        mx = tab[:, 0, :] - (pxi[:, 0] - 0.5)[None, :]  # local mean [C, B]
-        my = tab[:, 1, :] - (pyi[:, 0] - 0.5)[None, :]
+        cb_ = d_sigma.shape[:2]
+        s = jnp.dot(d_sigma.reshape(-1, npx), moments).reshape(cb_ + (6,))
+        s = jnp.moveaxis(s, -1, 0)  # [6, C, B]
+        mx = tab[0] - (pxi[:, 0] - 0.5)[None, :]  # local mean [C, B]
+        my = tab[1] - (pyi[:, 0] - 0.5)[None, :]
         sdx = mx * s[0] - s[1]
         sdy = my * s[0] - s[2]
         sdxx = mx * mx * s[0] - 2.0 * mx * s[1] + s[3]
         sdxy = mx * my * s[0] - mx * s[2] - my * s[1] + s[4]
         sdyy = my * my * s[0] - 2.0 * my * s[2] + s[5]
-        ca, cb, cc = tab[:, 2, :], tab[:, 3, :], tab[:, 4, :]
+        ca, cb, cc = tab[2], tab[3], tab[4]
         geo = jnp.stack(
             [
                 ca * sdx + cb * sdy,
@@ -611,19 +684,17 @@ def _composite_bwd(cfg, res, cts):
                 0.5 * sdxx,
                 sdxy,
                 0.5 * sdyy,
-                jnp.sum(d_g * e, axis=2),
+                # Σ_p dα/do: dσ-weighted sum / (−o) (d_g·e = −dσ/o; empty slots have o = 0)
+                -s[0] / jnp.where(tab[5] > 0, tab[5], 1.0),
             ],
-            axis=1,
-        )  # [C, 6, B]
-        d_col = jnp.einsum("kbp,bcp->kcb", wgt, gi)  # [C, 4, B]
-        out = jnp.concatenate([geo, d_col], axis=1)
-        return lax.dynamic_update_index_in_dim(grads, out, i, 0)
+            axis=-1,
+        )  # [C, B, 6]
+        d_col = jnp.einsum("kbp,bcp->kbc", wgt, gi)  # [C, B, 4]
+        out = jnp.concatenate([geo, d_col], axis=-1)  # [C, B, 10]
+        return d_params.at[gid.reshape(-1)].add(out.reshape(-1, NUM_PARAMS))
 
-    grads = _batched(cfg, wk.n, body, jnp.zeros((nb, c, NUM_PARAMS, b), f))
-    gid = binning.unit_gid[wk.perm].reshape(nb, b, c).transpose(0, 2, 1).reshape(-1)
-    grads = grads.transpose(0, 1, 3, 2).reshape(-1, NUM_PARAMS)
-    d_params = jnp.zeros_like(params).at[gid].add(grads, mode="drop")
-    return None, d_params
+    d_ext = _batched(cfg, wk.n, body, jnp.zeros_like(ext))
+    return None, d_ext[:-1].reshape(params.shape)
 
 
 composite.defvjp(_composite_fwd, _composite_bwd)
