@@ -11,8 +11,13 @@ JSON line each: ``{"method", "ate_pct" [K], "central_ate_pct", "rpe_trans_pct" [
 "registered", "images", "wall_s", ...}``.
 """
 
-import json
 import os
+
+# Small host matrices (descriptor distances, triangulation): a multi-threaded BLAS spins
+# against XLA's threads on a busy CPU (measured 15x slower for a 300x128x300 product).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import json  # noqa: E402
 import sys
 import tempfile
 import time

@@ -9,8 +9,13 @@ the first ``--warmup`` (compilation). With ``SCENE/gt`` it adds ``"eval"``: cent
 per-camera ATE (Sim(3), % of the GT path length) and RPE.
 """
 
-import json
 import os
+
+# Small host matrices (descriptor distances, triangulation): a multi-threaded BLAS spins
+# against XLA's threads on a busy CPU (measured 15x slower for a 300x128x300 product).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import json  # noqa: E402
 import sys
 
 import numpy as np

@@ -11,8 +11,8 @@ camera from feature matches alone:
    only against its own point subset ``subset[k]`` (capped at ``subset_size`` points,
    refreshed at every keyframe from the points visible in camera k, its own points
    first), searching a window of ``search_radius_px`` around each point's predicted
-   projection. The correspondences are padded to a power-of-two bucket ``[K, N]`` so the
-   solve compiles a handful of times per run.
+   projection. The correspondences are padded to a fixed ``[K, max_matches]`` so the
+   solve has one compiled shape per rig (the fixed-size Jacobian of the paper).
 4. **Rig BA (Eq. 3)**, `rig_pose_lm`: only ``central_from_world(t)`` is solved for; camera
    k is ``cam_from_central[k] @ central_from_world(t)`` with ``cam_from_central`` held
    fixed. Levenberg–Marquardt through optimistix on the 6-dof left tangent delta, in
@@ -128,7 +128,8 @@ class TrackConfig:
     Attributes:
       features: extraction settings (the map's descriptors come from the same extractor).
       min_features: a camera frame with fewer keypoints is treated as blocked (weight 0).
-      subset_size: points per camera subset (the fixed Jacobian size per camera).
+      subset_size: points per camera subset.
+      max_matches: correspondences per camera in the solve (the fixed Jacobian size).
       subset_max_age: subset candidates must have been seen within this many timesteps.
       search_radius_px: guided-matching window around each predicted projection.
       wide_radius_px: second, wider window when the first gives too few matches.
@@ -151,6 +152,8 @@ class TrackConfig:
       stereo: rig-stereo triangulation between overlapping cameras of one timestep.
       window_ba: windowed refinement after each keyframe.
       window_keyframes: keyframes in the window.
+      window_max_points: capacity of the window BA (the most observed points are kept;
+        observations capacity is 4x).
       refine_rig: let the window BA refine ``cam_from_central`` (damped, slow).
       rig_refine_rate: fraction of the window BA's rig correction applied per keyframe.
       single_ba: ablation, each camera tracked independently (no rig constraint).
@@ -161,6 +164,7 @@ class TrackConfig:
     features: ft.FeatureConfig = ft.FeatureConfig()
     min_features: int = 30
     subset_size: int = 768
+    max_matches: int = 512
     subset_max_age: int = 40
     search_radius_px: float = 16.0
     wide_radius_px: float = 48.0
@@ -193,6 +197,7 @@ class TrackConfig:
     stereo: bool = True
     window_ba: bool = True
     window_keyframes: int = 6
+    window_max_points: int = 2048
     refine_rig: bool = False
     rig_refine_rate: float = 0.1
     single_ba: bool = False
@@ -1117,21 +1122,23 @@ def _match_cameras(state, feats, cam_pred, radius, config, subset=None):
     return out
 
 
-def _pack(state, feats, matches):
-    """``[K, N]`` padded arrays for the solver."""
+def _pack(state, feats, matches, capacity):
+    """``[K, N]`` padded arrays for the solver, ``N = capacity`` (one compiled shape per
+    rig). Matches beyond the capacity are dropped (the subset is priority-ordered: own,
+    recent points first), and so are they from ``matches`` (in place)."""
     K = state.num_cameras
-    N = _bucket(max([len(m[0]) for m in matches] + [1]))
+    N = capacity
     pts = np.zeros((K, N, 3), np.float32)
     uv = np.zeros((K, N, 2), np.float32)
     mask = np.zeros((K, N), bool)
     for k, (pid, kj) in enumerate(matches):
+        pid, kj = pid[:N], kj[:N]
+        matches[k] = (pid, kj)
         n = len(pid)
         if n:
             pts[k, :n] = state.points.xyz[pid]
             uv[k, :n] = feats[k].uv[kj]
             mask[k, :n] = True
-    # Padding: a finite point in front of every camera keeps the kernel NaN-free.
-    pts[~mask] = 0.0
     return pts, uv, mask
 
 
@@ -1240,7 +1247,7 @@ def _relocalise(state, feats, weight, config, key):
         matches.append((ids[pi], kj))
     if max(len(m[0]) for m in matches) < 12:
         return None
-    pts, uv, mask = _pack(state, feats, matches)
+    pts, uv, mask = _pack(state, feats, matches, config.max_matches)
     sizes = {tuple(s) for s in state.image_sizes}
     principal = jnp.asarray(state.principal[0], jnp.float32)
     if len(sizes) > 1:
@@ -1344,7 +1351,7 @@ def track_timestep(
         matches = _match_cameras(state, [f if weight[k] > 0 else None
                                          for k, f in enumerate(feats)], start_cams, radius,
                                  config)
-        pts, uv, mask = _pack(state, feats, matches)
+        pts, uv, mask = _pack(state, feats, matches, config.max_matches)
         ms["matching"] += (time.perf_counter() - tm) * 1e3
         tb = time.perf_counter()
         sol = _solve(state, start, pts, uv, mask, weight * cons, config, key)
@@ -1589,9 +1596,18 @@ def _window_ba(state: TrackState, config: TrackConfig) -> dict:
     op, ok_, oj, ouv, inv = op[multi], ok_[multi], oj[multi], ouv[multi], inv[multi]
     if len(op) < 20:
         return {}
+    # Fixed capacity (one compiled shape): keep the most observed points.
+    uniq, inv, cnt = np.unique(op, return_inverse=True, return_counts=True)
+    Pb, Ob = config.window_max_points, 4 * config.window_max_points
+    if len(uniq) > Pb:
+        top = np.zeros(len(uniq), bool)
+        top[np.argsort(-cnt, kind="stable")[:Pb]] = True
+        sel = top[inv]
+        op, ok_, oj, ouv = op[sel], ok_[sel], oj[sel], ouv[sel]
+    if len(op) > Ob:
+        op, ok_, oj, ouv = op[:Ob], ok_[:Ob], oj[:Ob], ouv[:Ob]
     pts_ids, loc = np.unique(op, return_inverse=True)
     P = len(pts_ids)
-    Pb, Ob = _bucket(P, 256), _bucket(len(op), 512)
     n = len(op)
 
     def pad(a, size, dtype):
