@@ -55,6 +55,8 @@ _TIMEOUT = flags.DEFINE_integer("run_timeout", 0, "seconds per run (0: 1800; qui
 _CACHE = flags.DEFINE_string("cache_dir", "~/.cache/jaxrig/scenes", "synthetic scene cache")
 _BUDGET = flags.DEFINE_integer("budget_s", -1, "total seconds for all runs; runs that no longer "
                                "fit are recorded as skipped (-1: none, quick 780)")
+_REUSE = flags.DEFINE_string("reuse", "", "records.json of an earlier run: its ok records with "
+                              "the same settings are kept instead of rerun (resume)")
 _WORKER = flags.DEFINE_string("worker", "", "internal: JSON spec of one run")
 _MIN_RUN_S = 45  # a run is not started with less time than this left in the budget
 
@@ -95,6 +97,19 @@ def _settings(quick: bool) -> Settings:
     if _TIMEOUT.value:
         s = dataclasses.replace(s, timeout_s=_TIMEOUT.value)
     return s
+
+
+def _reusable(path: str, settings: Settings) -> dict:
+    """``{(scene, method): record}`` of the ok records of an earlier run with equal settings."""
+    if not path:
+        return {}
+    with open(os.path.expanduser(path)) as f:
+        old = json.load(f)
+    if old.get("meta", {}).get("settings") != json.loads(json.dumps(dataclasses.asdict(settings))):
+        print(f"paper_tables: {path} has other settings; nothing reused", file=sys.stderr)
+        return {}
+    return {(r["scene"], r["method"]): r for r in old.get("records", [])
+            if r.get("status") == "ok"}
 
 
 def _run_order(scenes, methods, colmap: bool, quick: bool) -> list[tuple[str, str]]:
@@ -171,7 +186,11 @@ def main(argv):
     budget = _BUDGET.value if _BUDGET.value >= 0 else (780 if _QUICK.value else 0)
     start = time.perf_counter()
     records, paths = [], {}
+    reuse = _reusable(_REUSE.value, settings)
     for scene, m in _run_order(scenes, methods, _COLMAP.value, _QUICK.value):
+        if (scene, m) in reuse:
+            records.append(reuse[(scene, m)])
+            continue
         left = budget - (time.perf_counter() - start) if budget else math.inf
         if left < _MIN_RUN_S:
             records.append({"scene": scene, "method": m, "status":

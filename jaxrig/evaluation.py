@@ -388,6 +388,10 @@ def table_nvs(records: Sequence[Mapping], scenes: Sequence[str],
             r = idx.get((s, m))
             row += [_get(r, which, "psnr"), _get(r, which, "ssim"), _get(r, which, "lpips"),
                     _get(r, "seconds")]
+            cov = _get(r, "coverage", which)
+            if cov and cov[0] < cov[1]:
+                t.notes.append(f"partial: {s} / {m} scored {cov[0]} of {cov[1]} views (the rest "
+                               "had no pose: tracking lost)")
         t.rows.append(row)
     t.notes += [f"not available: {x}" for x in _failures(records, scenes, methods)]
     return t
@@ -778,7 +782,7 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings) -> dict
                 imgs = _frame_images(scene_path, t)
             test_rows.append({"timestep": t, "camera": names[k],
                               **score(view(pose_k, intr_k), imgs[k])})
-    novel_rows = []
+    novel_rows, novel_expected = [], []
     if s.views:
         from jaxrig.io.synthetic.novel_views import novel_intrinsics, read_novel_views
 
@@ -788,6 +792,7 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings) -> dict
             if v.name not in s.views:
                 continue
             for f in nvs.frames:
+                novel_expected.append((v.name, f))
                 if (f, c) not in est_pose:
                     continue
                 pose_v = novel_view_pose(est_pose[(f, c)], nvs.central_from_view[v.name],
@@ -818,12 +823,15 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings) -> dict
         "streams": k_all, "keyframes": p.num_keyframes, "timesteps": num_t,
         "test": mean_metrics(test_rows), "novel": mean_metrics(novel_rows),
         "novel_by_view": by_view, "pose": pose,
+        "coverage": {"test": [len(test_rows), len(test_ts) * k_all],
+                     "novel": [len(novel_rows), len(novel_expected)]},
         "stage_ms": {k_: v / nkf for k_, v in p.stage_ms.items()},
         "gaussians": {"avg": float(np.mean(counts)) if counts else None,
                       "peak": int(max(counts)) if counts else None,
                       "final": int(p.num_gaussians)},
         "memory_mb": {"state": round(state_bytes / 2**20, 1)},
-        "series": {"timestep": [row["timestep"] for row in log],
+        "series": {"timestep": [row["timestep"] / k_all if method == "sequential"
+                                else row["timestep"] for row in log],  # rig timesteps
                    "psnr": [row.get("psnr_last_step") for row in log],
                    "gaussians": [row.get("gaussians") for row in log]},
         "trajectory": traj, "test_rows": test_rows, "novel_rows": novel_rows,

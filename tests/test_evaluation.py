@@ -206,9 +206,11 @@ def test_write_tables_layout_and_values(records, tmp_path):
 
 
 def test_tables_with_missing_runs(tmp_path):
-    recs = [_record("street:front3", "full", 21.0),
+    recs = [_record("street:front3", "full", 21.0, coverage={"test": [3, 6], "novel": [9, 9]}),
             {"scene": "street:front3", "method": "mono", "status": "error: lost at t=5"}]
     out = ev.write_tables(recs, str(tmp_path))
+    assert "partial: street:front3 / full scored 3 of 6 views" in out["table1_nvs"]
+    assert "partial" not in out["table1b_novel_views"]
     assert "street:front3 / mono: error: lost at t=5" in out["table1_nvs"]
     assert "street:front3 / sequential: not run" in out["table1_nvs"]
     assert "street:front3 / no_merging: not run" in out["table5_memory"]
