@@ -219,6 +219,7 @@ def main(argv):
                           "elapsed_s": round(time.perf_counter() - start, 1)}), flush=True)
         records.append(rec)
     meta = {"settings": dataclasses.asdict(settings), "scenes": scenes, "methods": methods,
+            "git": _git_describe(),
             "quick": _QUICK.value, "seconds": round(time.perf_counter() - start, 1),
             "protocol": ev.PROTOCOL}
     with open(os.path.join(out, "records.json"), "w") as f:
@@ -226,7 +227,7 @@ def main(argv):
     tables = ev.write_tables(records, out, scenes)
     with open(os.path.join(out, "tables.md"), "a") as f:
         f.write(f"\nProtocol: {ev.PROTOCOL}\n\nSettings: {json.dumps(meta['settings'])}; "
-                f"total wall time {meta['seconds']} s.\n")
+                f"code {meta['git']}; total wall time {meta['seconds']} s.\n")
     ev.write_plots(records, os.path.join(out, "plots"), scenes)
     for name, md in tables.items():
         print(json.dumps({"figure": name, "markdown": md}))
@@ -314,6 +315,18 @@ def _colmap_record(scene: str, path: str, s: Settings) -> dict:
         return {**base, "status": "ok", "seconds": round(seconds, 2), "pose": pose,
                 "notes": f"{model.num_reg_images()}/{len(files)} images registered in the "
                          f"largest of {len(models)} models; {len(est)} central poses"}
+
+
+def _git_describe() -> str:
+    """``HEAD`` commit (+ ``-dirty``): the code the records were made with."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("-dirty" if dirty else "")
 
 
 def _json_default(o):
