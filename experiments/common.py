@@ -275,8 +275,8 @@ def run_job(config, workdir: str, log=print) -> dict:
                         f.write(json.dumps(o.metrics) + "\n")
             ms = pipe.keyframe_ms[-1] if pipe.keyframe_ms else 0.0
             last = pipe.log[-1].get("psnr_last_step") if pipe.log else None
-            bar.update(done, kf=pipe.num_keyframes, gaussians=pipe.num_gaussians,
-                       ms_per_kf=f"{ms:.0f}", psnr=last)
+            bar.update(done, phase=outs[-1].phase if outs else "-", kf=pipe.num_keyframes,
+                       gaussians=pipe.num_gaussians, ms_per_kf=f"{ms:.0f}", psnr=last)
             if (every > 0 and pipe.bootstrapped
                     and pipe.num_keyframes - kf_at_ckpt >= every):
                 checkpoint_save(ckpt, pipe, config)
@@ -367,6 +367,7 @@ def write_metrics(workdir: str, pipe, gt, seconds: float, partial: bool = False)
         "ms_per_keyframe_warm": (float(np.median(pipe.keyframe_ms[len(pipe.keyframe_ms) // 2:]))
                                  if pipe.keyframe_ms else None),
         "stage_ms": {k: v / n_kf for k, v in pipe.stage_ms.items()},
+        "bootstrap_ms": pipe.bootstrap_ms,
         "seconds": seconds,
         "partial": partial,
         "per_view": rows,
@@ -430,6 +431,8 @@ def export_all(workdir: str, pipe, config, gt=None) -> dict:
         "cameras": list(pipe.names), "central_index": pipe.rig.central,
         "central_camera": pipe.names[pipe.rig.central], "tree": pipe.rig.tree,
         "pose_source": pipe.config.pose_source,
+        "trajectory_timesteps": [int(t) for t in ts],
+        "test_timesteps": [int(t) for t in pipe.test_timesteps],
         "intrinsics": {n: dict(zip(("fx", "fy", "cx", "cy"),
                                    map(float, np.asarray(pipe.state.optim.keyframes.intrinsics)[k]),
                                    strict=True)) | {"width": pipe.width, "height": pipe.height}

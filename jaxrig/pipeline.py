@@ -551,6 +551,7 @@ class Pipeline:
         self.stage_ms = {s: 0.0 for s in STAGES}
         self.keyframe_ms: list[float] = []
         self._pending: list = []  # bootstrap frames
+        self.bootstrap_ms = 0.0
         self._train_since_kf = 0
         self._seen = 0
 
@@ -696,7 +697,7 @@ class Pipeline:
                     # slide the window: keep the newest half
                     self._pending = self._pending[-(need // 2):]
                     return [StepOutput(t, "bootstrap")]
-                self._boot_ms = 1e3 * (time.perf_counter() - t0)
+                self.bootstrap_ms = 1e3 * (time.perf_counter() - t0)
                 self._pending = self._pending[-need:]
             pending, self._pending = self._pending, []
             outs = []
@@ -936,6 +937,19 @@ class Pipeline:
         return {t: np.asarray(_compose(rel, jnp.asarray(p))) for t, p in
                 self.central_poses().items()}
 
+    def render_timestep(self, t: int) -> np.ndarray:
+        """Render the K cameras at timestep ``t``'s pose: ``[K, H, W, 3]`` float in [0, 1]."""
+        if t not in self.trajectory:
+            raise PipelineError(f"timestep {t} has no pose")
+        poses = self.camera_poses_at(t)
+        return np.asarray(self.steps.views(self.state.gaussians(), jnp.asarray(poses),
+                                           self.state.optim.keyframes.intrinsics))
+
+    def camera_poses_at(self, t: int) -> np.ndarray:
+        """``cam_from_world [K, 7]`` of timestep ``t`` (optimised for keyframes)."""
+        central = self.central_poses()[t]
+        return np.asarray(_compose(_current_rel(self.state.optim), jnp.asarray(central)))
+
     def evaluate_test(self) -> list[dict]:
         """`evaluate_views` on the held-out timesteps seen so far."""
         frames, ts = [], []
@@ -963,6 +977,7 @@ class Pipeline:
             "scene_scale": self.scene_scale,
             "train_since_kf": self._train_since_kf,
             "seen": self._seen,
+            "bootstrap_ms": self.bootstrap_ms,
             "rig": None if self.rig is None else {
                 "names": list(self.rig.names), "central": self.rig.central,
                 "intrinsics": self.rig.intrinsics.tolist(),
@@ -985,6 +1000,7 @@ class Pipeline:
         self.scene_scale = float(host["scene_scale"])
         self._train_since_kf = int(host["train_since_kf"])
         self._seen = int(host["seen"])
+        self.bootstrap_ms = float(host.get("bootstrap_ms", 0.0))
         r = host["rig"]
         self.rig = Rig(tuple(r["names"]), int(r["central"]), np.asarray(r["intrinsics"],
                        np.float32), np.asarray(r["cam_from_central"], np.float32), r["tree"])

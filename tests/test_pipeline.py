@@ -209,3 +209,32 @@ def test_interrupt_and_resume_equals_uninterrupted(cache, tmp_path):
         ta = np.loadtxt(ref / "trajectory" / f"cam{k}.txt")
         tb = np.loadtxt(wd / "trajectory" / f"cam{k}.txt")
         np.testing.assert_allclose(ta, tb, atol=1e-6)
+
+
+def test_render_command_rerenders_from_exports(tiny_run, tmp_path):
+    """`experiments.render` re-renders the held-out views from the PLY + trajectory +
+    rig.json alone, identically to the job's own renders (8-bit)."""
+    wd, _ = tiny_run
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-m", "experiments.render", f"--workdir={wd}",
+                           f"--out={tmp_path / 'rr'}"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["views"] == 3 and out["max_abs_diff_vs_job_renders"] <= 1
+    assert len(list((tmp_path / "rr").glob("*.png"))) == 3
+
+
+@pytest.mark.slow
+def test_quickstart_notebook_runs(tmp_path):
+    """Execute the notebook's code cells in order (no Jupyter needed)."""
+    script = ("import json, matplotlib\nmatplotlib.use('Agg')\n"
+              "nb = json.load(open('notebooks/quickstart.ipynb'))\ng = {}\n"
+              "for c in nb['cells']:\n    if c['cell_type'] == 'code':\n"
+              "        exec(compile(''.join(c['source']), '<cell>', 'exec'), g)\n"
+              "print('PSNR', sum(r['psnr'] for r in g['rows']) / len(g['rows']))\n")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "PSNR" in proc.stdout
