@@ -68,7 +68,13 @@ def get_config() -> ml_collections.ConfigDict:
     config.optim.optimize_poses = True
     config.optim.exposure = False
     config.optim.sh_degree = 0
-    config.optim.gaussian_capacity = 32768
+    # One capacity bucket for the whole default run: every growth recompiles the training
+    # step (one compile per LOD level, ~50 s each at load 9 on 2 cores).
+    config.optim.gaussian_capacity = 131072
+    # Static (tile, Gaussian) pair capacity per camera at full resolution (coarser LOD
+    # levels divide it by n^2); 0: the renderer's default (16 x capacity). Overflow is
+    # counted in the log ("overflow").
+    config.optim.max_intersections = 1 << 20
     config.optim.keyframe_capacity = 64
     config.optim.refine_iters = 0  # offline refinement after the stream
 

@@ -22,6 +22,7 @@ def get_config():
     config.optim.iters_per_keyframe = 3
     config.optim.lod_factors = (2, 1)
     config.optim.gaussian_capacity = 4096
+    config.optim.max_intersections = 0  # the renderer default (16 x capacity)
     config.optim.keyframe_capacity = 4
     config.checkpoint.every = 1
     config.export.colmap_points = 500

@@ -130,7 +130,9 @@ def pipeline_config(config):
     optim = opt.OptimConfig(lod_factors=tuple(c.optim.lod_factors),
                             prune_every=int(c.optim.prune_every),
                             optimize_poses=bool(c.optim.optimize_poses),
-                            exposure=bool(c.optim.exposure), **lr_rel)
+                            exposure=bool(c.optim.exposure),
+                            max_intersections=int(c.optim.get("max_intersections", 0)) or None,
+                            **lr_rel)
     return pl.PipelineConfig(
         pose_source=c.pose.source, mode=c.mode, test_every=int(c.data.test_every),
         test_offset=int(c.data.test_offset), keyframe_every=int(c.pose.keyframe_every),
@@ -236,7 +238,7 @@ def run_job(config, workdir: str, log=print) -> dict:
     config). KeyboardInterrupt: checkpoint + exports of what exists, then re-raised.
     """
     from jaxrig import pipeline as pl
-    from jaxrig.checkpoint import Checkpointer
+    from jaxrig.checkpoint import Checkpointer, CheckpointWriteError
 
     path, generated, scene, gt = _scene_and_gt(config)
     pcfg = pipeline_config(config)
@@ -279,7 +281,10 @@ def run_job(config, workdir: str, log=print) -> dict:
                        gaussians=pipe.num_gaussians, ms_per_kf=f"{ms:.0f}", psnr=last)
             if (every > 0 and pipe.bootstrapped
                     and pipe.num_keyframes - kf_at_ckpt >= every):
-                checkpoint_save(ckpt, pipe, config)
+                try:
+                    checkpoint_save(ckpt, pipe, config)
+                except CheckpointWriteError as e:  # e.g. disk full: keep going, warn
+                    log(f"warning: {' '.join(str(e).split())}")
                 kf_at_ckpt = pipe.num_keyframes
                 write_metrics(workdir, pipe, gt, time.perf_counter() - t_start, partial=True)
         bar.close()

@@ -6,10 +6,12 @@ The public API is curated here; submodules are importable directly too.
 from jaxrig import ba as ba
 from jaxrig import bootstrap as bootstrap
 from jaxrig import camera as camera
+from jaxrig import checkpoint as checkpoint
 from jaxrig import depth as depth
 from jaxrig import features as features
 from jaxrig import metrics as metrics
 from jaxrig import optimize as optimize
+from jaxrig import pipeline as pipeline
 from jaxrig import ransac as ransac
 from jaxrig import rig as rig
 from jaxrig import sampling as sampling

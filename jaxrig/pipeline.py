@@ -888,6 +888,8 @@ class Pipeline:
                    "merged": int(jnp.sum(cnt.merged)),
                    "depth_valid": round(float(jnp.mean(dres.valid)), 4),
                    "psnr_last_step": round(float(m["psnr"]), 3) if m else None,
+                   "overflow": int(m["overflow"]) if m else 0,
+                   "capacity": int(optim.alive.shape[0]),
                    "level_last": levels[-1] if levels else None}
         return state, ms, metrics
 

@@ -21,10 +21,12 @@ binary files as written by common tools, and ignores extra properties.
 from __future__ import annotations
 
 import os
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jaxrig.gaussians import Gaussians, num_sh_coeffs, sh_degree_of
+if TYPE_CHECKING:  # jax is imported only when a PLY is read or written
+    from jaxrig.gaussians import Gaussians
 
 __all__ = ["PlyError", "ply_property_names", "read_ply", "write_ply"]
 
@@ -41,6 +43,8 @@ class PlyError(ValueError):
 
 def ply_property_names(sh_degree: int) -> list[str]:
     """The property names in file order for SH degree ``sh_degree``."""
+    from jaxrig.gaussians import num_sh_coeffs
+
     rest = 3 * (num_sh_coeffs(sh_degree) - 1)
     return (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
             + [f"f_rest_{i}" for i in range(rest)]
@@ -52,6 +56,8 @@ def write_ply(path: str | os.PathLike, gaussians: Gaussians) -> int:
 
     Returns the number of vertices written.
     """
+    from jaxrig.gaussians import sh_degree_of
+
     alive = np.asarray(gaussians.alive, bool)
     means = np.asarray(gaussians.means, np.float32)[alive]
     n = means.shape[0]
@@ -115,6 +121,8 @@ def read_ply(path: str | os.PathLike, capacity: int | None = None) -> Gaussians:
     Raises `PlyError` naming the file when it is not a vertex file with the 3DGS
     properties (x, y, z, f_dc_*, opacity, scale_*, rot_*; f_rest_* optional).
     """
+    from jaxrig.gaussians import Gaussians, sh_degree_of
+
     path = os.fspath(path)
     with open(path, "rb") as f:
         fmt, elements = _parse_header(f, path)
