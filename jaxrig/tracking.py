@@ -1561,7 +1561,8 @@ def _window_ba(state: TrackState, config: TrackConfig) -> dict:
     """Windowed refinement of the last ``window_keyframes`` keyframes (rig BA, Schur LM).
 
     Unknowns: the keyframes' central poses except the two oldest (held fixed: they fix
-    the gauge and the scale) and every point observed at least twice in the window;
+    the gauge and the scale) and every point observed at least twice in the window
+    (``single_ba``: every camera's own pose per keyframe instead, no rig constraint);
     focal lengths fixed; ``cam_from_central`` fixed, or (``refine_rig``) estimated by the
     BA and blended into the state at rate ``rig_refine_rate``. Points seen once keep
     their position. Updates the map, the keyframe views' poses and the latest poses of
@@ -1570,8 +1571,6 @@ def _window_ba(state: TrackState, config: TrackConfig) -> dict:
     Returns:
       diagnostics (``points``, ``observations``, ``rmse_px``) or ``{}`` when skipped.
     """
-    if config.single_ba:
-        return {}
     views = state.keyframes[-config.window_keyframes:]
     W = len(views)
     K = state.num_cameras
@@ -1616,10 +1615,20 @@ def _window_ba(state: TrackState, config: TrackConfig) -> dict:
         return out
 
     X = pad(state.points.xyz[pts_ids], Pb, np.float32)
-    cams_c = np.stack([_inv(state.cam_from_central[state.central]) @ v.cam_from_world[
-        state.central] for v in views])
+    single = config.single_ba
+    if single:
+        # No rig constraint: every (keyframe, camera) pose is its own "central" pose with
+        # an identity rig transform (frame index j * K + k).
+        cams_c = np.stack([v.cam_from_world[k] for v in views for k in range(K)])
+        cfc0 = np.tile(np.eye(4), (K, 1, 1))
+        oj = oj * K + ok_
+    else:
+        cams_c = np.stack([_inv(state.cam_from_central[state.central]) @ v.cam_from_world[
+            state.central] for v in views])
+        cfc0 = state.cam_from_central
+    nf = len(cams_c)
     rig_cams = ba.RigCams(jnp.log(jnp.asarray(state.focal, jnp.float32)),
-                          jaxlie.SE3(jnp.asarray(_to_wxyz_xyz(state.cam_from_central))),
+                          jaxlie.SE3(jnp.asarray(_to_wxyz_xyz(cfc0))),
                           jaxlie.SE3(jnp.asarray(_to_wxyz_xyz(cams_c))))
     cam_idx = jnp.asarray(pad(ok_, Ob, np.int32))
     frame_idx = jnp.asarray(pad(oj, Ob, np.int32))
@@ -1627,19 +1636,19 @@ def _window_ba(state: TrackState, config: TrackConfig) -> dict:
            "principal": jnp.asarray(state.principal[0], jnp.float32),
            "cols": ba.rig_cols(cam_idx, frame_idx, K)}
     mask = np.arange(Ob) < n
-    free = np.ones(7 * K + 6 * W, bool)
+    free = np.ones(7 * K + 6 * nf, bool)
     free[: 7 * K] = False
-    if config.refine_rig:
+    if config.refine_rig and not single:
         free[K: 7 * K] = True
         free[K + 6 * state.central: K + 6 * state.central + 6] = False
-    free[7 * K: 7 * K + 12] = False
+    free[7 * K: 7 * K + 12 * (nf // W)] = False  # the two oldest keyframes
     cams_o, X_o, info = _window_lm(rig_cams, jnp.asarray(X), jnp.asarray(pad(loc, Ob, np.int32)),
                                    obs, jnp.asarray(mask), jnp.asarray(free), _WINDOW_LM)
     Xn = np.asarray(X_o, np.float64)[:P]
     cen = _from_wxyz_xyz(np.asarray(cams_o.central_from_world.wxyz_xyz))
     if not (np.isfinite(Xn).all() and np.isfinite(cen).all()):
         return {"skipped": "non-finite"}
-    if config.refine_rig:
+    if config.refine_rig and not single:
         cfc_est = _from_wxyz_xyz(np.asarray(cams_o.cam_from_central.wxyz_xyz))
         state.cam_from_central = _blend(state.cam_from_central, cfc_est, config.rig_refine_rate)
     # Points whose observations were all rejected keep their old position.
@@ -1647,6 +1656,18 @@ def _window_ba(state: TrackState, config: TrackConfig) -> dict:
     good = np.zeros(P, bool)
     np.logical_or.at(good, loc[inl], True)
     state.points.xyz[pts_ids[good]] = Xn[good]
+    diag = {"points": int(P), "observations": int(n), "rmse_px": float(info.rmse_px)}
+    if single:
+        poses = cen.reshape(W, K, 4, 4)
+        for j, v in enumerate(views):
+            v.cam_from_world = poses[j]
+        corr = np.einsum("kij,kjl->kil", poses[-1], _inv(state.cam_from_world[-1]))
+        state.cam_from_world[-1] = poses[-1]
+        if len(state.cam_from_world) > 1:
+            state.cam_from_world[-2] = np.einsum("kij,kjl->kil", corr, state.cam_from_world[-2])
+            state.central_from_world[-2] = state.cam_from_world[-2][state.central]
+        state.central_from_world[-1] = poses[-1][state.central]
+        return diag
     old_last = state.central_from_world[-1].copy()
     for j, v in enumerate(views):
         v.cam_from_world = np.einsum("kij,jl->kil", state.cam_from_central, cen[j])
@@ -1660,7 +1681,7 @@ def _window_ba(state: TrackState, config: TrackConfig) -> dict:
     if len(state.cam_from_world) > 1:
         state.cam_from_world[-2] = np.einsum("kij,jl->kil", state.cam_from_central,
                                              state.central_from_world[-2])
-    return {"points": int(P), "observations": int(n), "rmse_px": float(info.rmse_px)}
+    return diag
 
 
 def _blend(old: np.ndarray, new: np.ndarray, rate: float) -> np.ndarray:
