@@ -57,6 +57,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 __all__ = [
@@ -94,9 +95,17 @@ def spectral_mass(images: Array) -> Array:
     """
     x = jnp.asarray(images, jnp.float32)
     h, w = x.shape[-3], x.shape[-2]
-    f = jnp.fft.fft2(jnp.moveaxis(x, -1, -3))  # [..., 3, h, w] complex
-    mag = jnp.sqrt(jnp.sum(jnp.real(f) ** 2 + jnp.imag(f) ** 2, axis=-3))
-    return jnp.sum(mag, axis=(-2, -1)) / (h * w)
+    # Real input: F(i, j) = conj F(−i, −j), so the sum over all columns is the sum over
+    # the rfft2 half with the columns 0 < j < w/2 counted twice (half the FFT work).
+    f = jnp.fft.rfft2(jnp.moveaxis(x, -1, -3))  # [..., 3, h, w // 2 + 1] complex
+    p = jnp.real(f) ** 2 + jnp.imag(f) ** 2
+    mag = jnp.sqrt(p[..., 0, :, :] + p[..., 1, :, :] + p[..., 2, :, :])  # [..., h, w//2+1]
+    wt = np.full((w // 2 + 1,), 2.0, np.float32)
+    wt[0] = 1.0
+    if w % 2 == 0:
+        wt[-1] = 1.0
+    col = jnp.sum(mag, axis=-2)  # [..., w // 2 + 1]
+    return (col @ jnp.asarray(wt)) / (h * w)
 
 
 def gt_spectral_pyramid(images: Array, factors: tuple[int, ...]) -> Array:
