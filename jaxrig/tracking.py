@@ -104,6 +104,7 @@ __all__ = [
     "TrackState",
     "TrackingError",
     "TrackingWarning",
+    "finish_tracking",
     "guided_match",
     "init_tracking",
     "rig_pose_lm",
@@ -631,6 +632,7 @@ class TrackState:
         two consecutively tracked timesteps; identity after a relocalisation (the motion
         into it is unknown), unchanged over lost timesteps. ``None``: from the history.
       cam_velocity: ``[K, 4, 4]`` the same per camera (single_ba).
+      pending_window: a dispatched window BA not yet applied (see `finish_tracking`).
       step: number of `track_timestep` calls (PRNG stream).
     """
 
@@ -653,6 +655,7 @@ class TrackState:
     consistency: np.ndarray | None = None
     velocity: np.ndarray | None = None
     cam_velocity: np.ndarray | None = None
+    pending_window: dict | None = None
     step: int = 0
 
     @property
@@ -1301,7 +1304,8 @@ def track_timestep(
         raise TrackingError(f"timestep {t} is not after the last tracked timestep "
                             f"{state.timesteps[-1]}")
     msgs: list = []
-    ms: dict = {}
+    ms: dict = {"window_ba": 0.0}
+    wb = {}
     key = jax.random.fold_in(jax.random.PRNGKey(config.seed), state.step)
     state.step += 1
     # 1. Features.
@@ -1339,6 +1343,13 @@ def track_timestep(
     if state.consistency is None:
         state.consistency = np.ones(K)
     cons = np.clip(state.consistency, 0.05, 1.0) if config.desync_ratio > 0 else np.ones(K)
+    if state.pending_window:
+        # The previous keyframe's window BA ran during this timestep's feature extraction
+        # (async dispatch); collect it before predicting.
+        tw = time.perf_counter()
+        wb = _window_ba_apply(state, state.pending_window, config)
+        state.pending_window = None
+        ms["window_ba"] = (time.perf_counter() - tw) * 1e3
     # 2. Prediction.
     pred_c = _predict(state)
     pred = _predict_cams(state) if config.single_ba else pred_c
@@ -1465,7 +1476,6 @@ def track_timestep(
             state.last_kf_inliers.sum(), 1)
         is_kf = bool((enough and np.isfinite(disp) and disp > thr) or starving)
     ms["triangulation"] = 0.0
-    ms["window_ba"] = 0.0
     if is_kf:
         ttri = time.perf_counter()
         uvs, dss, pids = [], [], []
@@ -1498,13 +1508,10 @@ def track_timestep(
         ms["triangulation"] = (time.perf_counter() - ttri) * 1e3
         if config.window_ba:
             tw = time.perf_counter()
-            wb = _window_ba(state, config)
-            ms["window_ba"] = (time.perf_counter() - tw) * 1e3
+            state.pending_window = _window_ba(state, config)
+            ms["window_ba"] += (time.perf_counter() - tw) * 1e3
     else:
         n_new = 0
-        wb = {}
-    if not config.window_ba:
-        wb = {}
     ms["total"] = (time.perf_counter() - t_start) * 1e3
     info = {
         "num_keypoints": [0 if f is None else len(f) for f in feats],
@@ -1558,7 +1565,8 @@ def _window_lm(cams, points, pt_idx, obs, mask, free, config):
 
 
 def _window_ba(state: TrackState, config: TrackConfig) -> dict:
-    """Windowed refinement of the last ``window_keyframes`` keyframes (rig BA, Schur LM).
+    """Dispatch the windowed refinement of the last ``window_keyframes`` keyframes (rig BA,
+    Schur LM); `_window_ba_apply` collects it (at the start of the next timestep).
 
     Unknowns: the keyframes' central poses except the two oldest (held fixed: they fix
     the gauge and the scale) and every point observed at least twice in the window
@@ -1569,7 +1577,7 @@ def _window_ba(state: TrackState, config: TrackConfig) -> dict:
     the state's trajectory in place.
 
     Returns:
-      diagnostics (``points``, ``observations``, ``rmse_px``) or ``{}`` when skipped.
+      the pending solve, or ``{}`` when skipped.
     """
     views = state.keyframes[-config.window_keyframes:]
     W = len(views)
@@ -1642,8 +1650,24 @@ def _window_ba(state: TrackState, config: TrackConfig) -> dict:
         free[K: 7 * K] = True
         free[K + 6 * state.central: K + 6 * state.central + 6] = False
     free[7 * K: 7 * K + 12 * (nf // W)] = False  # the two oldest keyframes
-    cams_o, X_o, info = _window_lm(rig_cams, jnp.asarray(X), jnp.asarray(pad(loc, Ob, np.int32)),
-                                   obs, jnp.asarray(mask), jnp.asarray(free), _WINDOW_LM)
+    out = _window_lm(rig_cams, jnp.asarray(X), jnp.asarray(pad(loc, Ob, np.int32)), obs,
+                     jnp.asarray(mask), jnp.asarray(free), _WINDOW_LM)
+    # JAX dispatches asynchronously: the solve runs while the host goes on (the next
+    # timestep's feature extraction); `_window_ba_apply` collects it.
+    return {"out": out, "views": views, "pts_ids": pts_ids, "loc": loc, "P": P, "n": n,
+            "single": single, "W": W, "t": state.timesteps[-1]}
+
+
+def _window_ba_apply(state: TrackState, pending: dict, config: TrackConfig) -> dict:
+    """Collect a dispatched window BA and write it into the state (see `_window_ba`)."""
+    if not pending or "out" not in pending:
+        return pending or {}
+    cams_o, X_o, info = pending["out"]
+    views, pts_ids, loc = pending["views"], pending["pts_ids"], pending["loc"]
+    P, n, single, W = pending["P"], pending["n"], pending["single"], pending["W"]
+    K = state.num_cameras
+    if state.timesteps[-1] != pending["t"]:
+        raise TrackingError("internal: window BA applied after another timestep")
     Xn = np.asarray(X_o, np.float64)[:P]
     cen = _from_wxyz_xyz(np.asarray(cams_o.central_from_world.wxyz_xyz))
     if not (np.isfinite(Xn).all() and np.isfinite(cen).all()):
@@ -1692,6 +1716,14 @@ def _blend(old: np.ndarray, new: np.ndarray, rate: float) -> np.ndarray:
         step = jaxlie.SE3.exp(rate * d.log())
         out[k] = _from_wxyz_xyz(np.asarray(step.wxyz_xyz)) @ old[k]
     return out
+
+
+def finish_tracking(state: TrackState, config: TrackConfig = TrackConfig()) -> TrackState:
+    """Apply a window BA still in flight (call before reading the map or checkpointing)."""
+    if state.pending_window:
+        _window_ba_apply(state, state.pending_window, config)
+        state.pending_window = None
+    return state
 
 
 # ----------------------------------------------------------------------------- driver
@@ -1748,4 +1780,4 @@ def track_sequence(
         if callback is not None:
             callback(t, out)
         t += 1
-    return state, boot, outputs
+    return finish_tracking(state, config), boot, outputs

@@ -388,3 +388,33 @@ def test_lost_in_all_cameras_then_relocalised(sequence):
     assert not any(outs[t].lost for t in range(14, N_FRAMES))
     # The lost timesteps' poses are predictions by contract: the others must be right.
     assert _ate_pct(sequence, state, skip_lost=True) < 1.0
+
+
+def test_random_camera_linearisation_recovers_known_pose():
+    # The paper's speed-up: one random camera's Jacobian per LM iteration, cost over all.
+    cfc = _rig(3)
+    pts, uv, mask = _observations(cfc, GT, [100, 80, 60], noise=0.3, outliers=0.1, N=128)
+    start = _se3(_rot("z", 1.0) @ _rot("y", -2.0), [0.1, 0.05, -0.2]) @ GT
+    kw = tk._solver_kwargs(tk.TrackConfig(max_steps=30))
+    res = tk._rig_pose_random_jit(
+        jax.random.PRNGKey(0), jaxlie.SE3(jnp.asarray(tk._to_wxyz_xyz(start))),
+        jaxlie.SE3(jnp.asarray(tk._to_wxyz_xyz(cfc))), jnp.full((3,), 150.0),
+        jnp.tile(jnp.array([[W / 2, H / 2]]), (3, 1)), jnp.asarray(pts, jnp.float32),
+        jnp.asarray(uv, jnp.float32), jnp.asarray(mask), jnp.ones((3,)), **kw)
+    est = tk._from_wxyz_xyz(np.asarray(res.central_from_world.wxyz_xyz))
+    ang, tr = _pose_error(est, GT)
+    assert ang < 0.1 and tr < 0.02, (ang, tr)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", [{"single_ba": True}, {"refine_rig": True},
+                                     {"random_camera_grad": True}])
+def test_variants_track_the_clean_sequence(sequence, variant):
+    state, outs = _track(sequence, config=tk.TrackConfig(**variant))
+    assert not any(o.lost for o in outs.values()) and _finite(outs)
+    assert _ate_pct(sequence, state) < 1.5
+    if variant.get("single_ba"):
+        # No rig constraint: the cameras' poses are not tied by cam_from_central.
+        o = outs[N_FRAMES - 1]
+        rig = np.einsum("kij,jl->kil", state.cam_from_central, o.central_from_world)
+        assert not np.allclose(o.cam_from_world, rig, atol=1e-6)
