@@ -64,7 +64,10 @@ def run(scene, out_dir="", max_frames=0, n_init=8, warmup=5, seed=0, **overrides
         "timesteps": len(ts), "keyframes": len(state.keyframe_timesteps),
         "lost": int(sum(o.lost for o in outs)),
         "ms_per_timestep": round(float(np.mean([o.ms["total"] for o in timed])), 2),
+        "ms_median": round(float(np.median([o.ms["total"] for o in timed])), 2),
+        "cpu_ms_per_timestep": round(float(np.mean([o.ms["cpu"] for o in timed])), 2),
         "ms_breakdown": {k: round(float(np.mean([o.ms[k] for o in timed])), 2) for k in keys},
+        "load": [round(x, 2) for x in os.getloadavg()],
         "single_ba": cfg.single_ba,
     }
     if os.path.isdir(os.path.join(scene, "gt")):

@@ -693,7 +693,8 @@ class TrackOutput:
       camera_weight: ``[K]`` weight each camera had in the solve (0 missing / blocked,
         < 1 down-weighted as inconsistent, e.g. desynchronised).
       ms: wall milliseconds per stage (features, matching, ransac, ba, triangulation,
-        window_ba, total).
+        window_ba, total) and ``cpu``: CPU milliseconds of the whole process (all threads)
+        during the call, less sensitive than wall time to other load on the machine.
       info: per-camera ``num_keypoints``, ``num_matches``, ``num_inliers``,
         ``median_error_px``, ``balance_weight``; ``warnings`` (list of str); ``fallback``.
     """
@@ -1296,6 +1297,7 @@ def track_timestep(
         (names camera and frame).
     """
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     K = state.num_cameras
     names = state.names
     if len(images_t) != K:
@@ -1513,6 +1515,7 @@ def track_timestep(
     else:
         n_new = 0
     ms["total"] = (time.perf_counter() - t_start) * 1e3
+    ms["cpu"] = (time.process_time() - cpu_start) * 1e3  # all threads of the process
     info = {
         "num_keypoints": [0 if f is None else len(f) for f in feats],
         "num_matches": [len(m[0]) for m in matches],
