@@ -241,11 +241,6 @@ def _from_wxyz_xyz(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def _rot_angle_deg(R: np.ndarray) -> float:
-    c = (np.trace(R) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 # ----------------------------------------------------------------------------- JAX kernels
 
 

@@ -418,3 +418,16 @@ def test_variants_track_the_clean_sequence(sequence, variant):
         o = outs[N_FRAMES - 1]
         rig = np.einsum("kij,jl->kil", state.cam_from_central, o.central_from_world)
         assert not np.allclose(o.cam_from_world, rig, atol=1e-6)
+
+
+def test_state_pickles_and_resumes_identically(sequence):
+    import pickle
+
+    cfg = tk.TrackConfig()
+    state, _ = _track(sequence, t_end=N_FRAMES - 1, config=cfg)
+    copy = pickle.loads(pickle.dumps(state))
+    imgs = sequence["frames"][N_FRAMES - 1]
+    _, a = tk.track_timestep(state, list(imgs), N_FRAMES - 1, cfg)
+    _, b = tk.track_timestep(copy, list(imgs), N_FRAMES - 1, cfg)
+    np.testing.assert_array_equal(a.cam_from_world, b.cam_from_world)
+    assert a.is_keyframe == b.is_keyframe and a.info["num_inliers"] == b.info["num_inliers"]
