@@ -1420,6 +1420,9 @@ def track_timestep(
         state.consistency = np.where(seen, state.consistency + rate * (desync - state.consistency),
                                      state.consistency)
     map_weight = weight * (cons * desync if not lost else 1.0)
+    if config.single_ba:
+        # A camera whose own solve failed keeps its prediction: it must not feed the map.
+        map_weight = map_weight * okk
     # Reported weight: also 0 for a camera left with too few inliers to count.
     camera_weight = map_weight * (sol["balance_weight"] > 0 if not lost else 1.0)
     state.camera_status = status
@@ -1440,6 +1443,8 @@ def track_timestep(
     inl_kp = []
     for k, (pid, kj) in enumerate(matches):
         keep = np.asarray(sol_inl[k])[: len(pid)] if len(pid) else np.zeros(0, bool)
+        if config.single_ba and not okk[k]:
+            keep = np.zeros(len(pid), bool)
         inl_pid.append(pid[keep])
         inl_kp.append(kj[keep])
         if not lost and len(pid):
@@ -1518,6 +1523,7 @@ def track_timestep(
         "median_error_px": [float(x) for x in sol["median_error_px"]],
         "balance_weight": [float(x) for x in sol["balance_weight"]],
         "fallback": fallback,
+        "camera_tracked": (okk if config.single_ba else np.full(K, not lost)).tolist(),
         "keyframe_displacement_px": disp,
         "new_points": int(n_new),
         "num_points": int(pm.alive.sum()),
