@@ -23,6 +23,7 @@ Usage: ``python -m experiments.bench_optimize --scene_dir DIR [--frames 24] ...`
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import subprocess
@@ -41,7 +42,7 @@ from jaxrig import optimize as opt
 from jaxrig import sampling
 from jaxrig import scheduler as sch
 from jaxrig.gaussians import Gaussians
-from jaxrig.render import render_rig
+from jaxrig.render import count_intersections, render_rig
 
 FILL_STRIDE = 5
 
@@ -94,12 +95,17 @@ def _insert_fn(max_samples):
     return jax.jit(lambda g, *a: sampling.insert_timestep(g, *a, config=cfg))
 
 
+_count = jax.jit(opt.keyframe_intersections, static_argnums=2)
+_count_view = jax.jit(count_intersections, static_argnums=(3, 4))
+
+
 def _insert(insert_fn, state, slot, images_u8, depth, max_samples, sky_depth, render_fn):
     """Insert keyframe ``slot``'s Gaussians (swap point for the real depth module)."""
     kf = state.keyframes
     cams = opt.camera_poses(state.params, kf, slot)
     mats = jnp.stack([jnp.asarray(_mat(c)) for c in cams])
-    renders, alpha = render_fn(state.params, state.alive, kf, jnp.asarray(slot))
+    cap = opt.intersection_bucket(_count(state, jnp.asarray(slot), 2), 2.0)
+    renders, alpha = render_fn(state.params, state.alive, kf, jnp.asarray(slot), cap)
     img = jnp.asarray(images_u8, jnp.float32) / 255.0
     d = np.where(np.isfinite(depth), depth, sky_depth).astype(np.float32)
     conf = np.ones_like(d)
@@ -154,8 +160,13 @@ def _fill(g, images_u8, depth, cams7, intr, alpha, stride, sky_depth):
 
 def _psnr_test(state, test_poses, test_images, intr, render_test):
     vals = []
+    g = state.gaussians()
+    w, h = test_images[0].shape[2], test_images[0].shape[1]
+    need = max(int(_count_view(g, jaxlie.SE3(jnp.asarray(p)), jnp.asarray(k), w, h))
+               for poses in test_poses for p, k in zip(poses, intr, strict=True))
+    cap = opt.intersection_bucket(need, 2.0)
     for poses, imgs in zip(test_poses, test_images, strict=True):
-        rgb = render_test(state.gaussians(), jnp.asarray(poses), jnp.asarray(intr))
+        rgb = render_test(g, jnp.asarray(poses), jnp.asarray(intr), cap)
         gt = imgs.astype(np.float32) / 255.0
         mse = np.mean((np.clip(np.asarray(rgb), 0, 1) - gt) ** 2, axis=(1, 2, 3))
         vals.extend(-10 * np.log10(mse))
@@ -182,15 +193,15 @@ def run(args):
     insert_fn = _insert_fn(args.max_samples)
     step = jax.jit(opt.optimize_step)
 
-    @jax.jit
-    def render_fn(params, alive, kf, slot):
+    @functools.partial(jax.jit, static_argnums=4)
+    def render_fn(params, alive, kf, slot, cap):
         c = dict(params)
-        rgb, res = opt.render_keyframe(c, alive, kf, slot, 2, base)
+        rgb, res = opt.render_keyframe(c, alive, kf, slot, 2, base, cap)
         return rgb, res.alpha
 
-    @jax.jit
-    def render_test(g, poses, intr_):
-        return render_rig(g, jaxlie.SE3(poses), intr_, w, h).rgb
+    @functools.partial(jax.jit, static_argnums=3)
+    def render_test(g, poses, intr_, cap):
+        return render_rig(g, jaxlie.SE3(poses), intr_, w, h, max_intersections=cap).rgb
 
     test_poses = [cam_from_world[t] for t in test_t]
     test_images = [images[t] for t in test_t]
@@ -208,6 +219,7 @@ def run(args):
         sample = jax.jit(s.sample)
         st = fresh(config, perturb)
         ss = s.init(cap_kf)
+        caps = {}
         key = jax.random.PRNGKey(seed)
         t0 = time.time()
         nsteps = 0
@@ -222,7 +234,7 @@ def run(args):
                 key, sk = jax.random.split(key)
                 kf = int(sample(ss, sk))
                 lvl = int(ss.level[kf])
-                st, m = step(st, opt.Batch(jnp.asarray(kf, jnp.int32), lvl))
+                st, m = opt.capacity_step(step, st, kf, lvl, caps)
                 ss = upd(ss, kf, lvl, m["render_x"])
                 nsteps += 1
             print(f"keyframe {slot} t={t} steps={nsteps} {time.time() - t0:.0f}s "
@@ -235,11 +247,12 @@ def run(args):
         st = opt.add_keyframe(st, 0, images[0], c_from_w[0])
         st, _ = _insert(insert_fn, st, 0, images[0], depths[0], args.max_samples,
                         args.sky_depth, render_fn)
-        b = opt.Batch(jnp.asarray(0, jnp.int32), 2)
+        caps = {}
         t0 = time.time()
-        st1, m = step(st, b)
+        st1, m = opt.capacity_step(step, st, 0, 2, caps)
         jax.block_until_ready(m["loss"])
         compile_s = time.time() - t0
+        b = opt.Batch(jnp.asarray(0, jnp.int32), 2, caps[2])
         reps = []
         for _ in range(3):
             t0 = time.time()
@@ -254,7 +267,8 @@ def run(args):
         def fb(g):
             return eqx.filter_value_and_grad(
                 lambda gg: jnp.mean(render_rig(gg, jaxlie.SE3(cams), st.keyframes.intrinsics,
-                                               w, h).rgb))(g)
+                                               w, h, tile_size=base.tile_size,
+                                               max_intersections=caps[2]).rgb))(g)
 
         jax.block_until_ready(fb(st.gaussians()))
         t0 = time.time()
@@ -265,6 +279,8 @@ def run(args):
         _emit(figure="step_time", what="10 steps, 1 keyframe x 3 cams, 320x240 full res",
               render_fwd_bwd_only_10x_s=render_only,
               num_gaussians=int(jnp.sum(st.alive)), capacity=st.alive.shape[0],
+              max_intersections=caps[2], num_intersections=int(m["num_intersections"]),
+              ms_per_step=1e3 * min(reps) / 10, load_1min=os.getloadavg()[0],
               seconds_min=min(reps), seconds_all=reps, first_call_s=compile_s)
         s = sch.frequency_scheduler()
         ss = s.add(s.init(cap_kf), 0, jnp.ones(4))
@@ -291,7 +307,7 @@ def run(args):
 
     results = {}
     if "onthefly" in args.figures:
-        for sched in (True, False):
+        for sched in {"both": (True, False), "on": (True,), "off": (False,)}[args.scheduling]:
             st, ss, n, secs = stream(base, sched, args.seed)
             p = _psnr_test(st, test_poses, test_images, intr, render_test)
             results[sched] = (st, n)
@@ -310,8 +326,9 @@ def run(args):
         n = args.ceiling_factor * args.iters * len(train_t)
         t0 = time.time()
         chunk = args.iters * len(train_t)
+        caps = {}
         for c in range(args.ceiling_factor):
-            st, _ = opt.refine(step, st, chunk, jax.random.PRNGKey(100 + c))
+            st, _ = opt.refine(step, st, chunk, jax.random.PRNGKey(100 + c), capacities=caps)
             p = _psnr_test(st, test_poses, test_images, intr, render_test)
             _emit(figure="ceiling", factor_done=c + 1, factor_target=args.ceiling_factor,
                   steps=(c + 1) * chunk, psnr_test=p, num_gaussians=int(jnp.sum(st.alive)),
@@ -381,6 +398,8 @@ def main():
     ap.add_argument("--lr_pose_rot", type=float, default=1e-3)
     ap.add_argument("--lr_pose_trans", type=float, default=4e-4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scheduling", default="both", choices=("both", "on", "off"),
+                    help="on_the_fly figure: which scheduler settings to run")
     ap.add_argument("--figures", default="timing,onthefly,ceiling,pose")
     run(ap.parse_args())
 

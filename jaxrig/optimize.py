@@ -49,6 +49,12 @@ translation / rotation, relative translation / rotation, exposure.
 ``prune_min_opacity`` or its screen radius in this step's cameras (in full-resolution
 pixels) exceeds ``prune_max_radius``.
 
+**Rendering cost**: the K cameras are rendered as one pool of work
+(`jaxrig.render.render_rig`); the per-camera (tile, Gaussian) capacity sets the size
+of the binning sort, so callers should pass a tight ``Batch.max_intersections``
+per LOD level — `capacity_step` manages that on the host (power-of-two buckets, a
+step that overflows is redone with a larger one, so every step is exact).
+
 **Buffers**: keyframe images are stored at full resolution as uint8 in a
 fixed-capacity `KeyframeBuffer` ``[C, K, H, W, 3]`` with a ``valid`` mask; Gaussians
 are the capacity-padded `Gaussians` (power-of-two buckets from `jaxrig.sampling`).
@@ -60,6 +66,7 @@ Nothing is jitted here.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -70,8 +77,8 @@ import optax
 from jax import Array
 
 from jaxrig.gaussians import Gaussians, eval_sh
-from jaxrig.metrics import ssim_map
-from jaxrig.render import render
+from jaxrig.metrics import gaussian_kernel_1d
+from jaxrig.render import count_intersections, render_rig
 from jaxrig.scheduler import downsample, spectral_mass
 
 __all__ = [
@@ -81,8 +88,11 @@ __all__ = [
     "OptimState",
     "add_keyframe",
     "camera_poses",
+    "capacity_step",
     "dssim",
     "init_state",
+    "intersection_bucket",
+    "keyframe_intersections",
     "make_optimizer",
     "optimize_step",
     "photometric_loss",
@@ -133,7 +143,8 @@ class OptimConfig:
     """Screen radius in full-res pixels above which a Gaussian is pruned (0 = off)."""
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     antialiased: bool = False
-    tile_size: int = 16
+    tile_size: int = 8
+    """Rasterizer tile side (8: fewer wasted pixel evaluations than 16 on CPU)."""
     max_intersections: int | None = None
     """Static (tile, Gaussian) capacity per camera at full resolution (None: render's
     default); coarser levels use it divided by n²."""
@@ -195,10 +206,30 @@ class OptimState(eqx.Module):
 
 
 class Batch(eqx.Module):
-    """One step's work: keyframe slot ``keyframe [] int32`` at LOD ``level`` (static)."""
+    """One step's work: keyframe slot ``keyframe [] int32`` at LOD ``level`` (static).
+
+    ``max_intersections`` (static, optional): the per-camera (tile, Gaussian) capacity
+    of this step's renders at this level. It sets the size of the binning sort, so a
+    tight value matters for speed; pick it with `intersection_bucket` from the
+    ``num_intersections`` metric of an earlier step at the same level (a
+    power-of-two bucket keeps recompiles to a handful). ``None``: the config's
+    ``max_intersections / n²``, else `jaxrig.render`'s default (``16 N``, slow for
+    large capacities). Overflow is never silent: see the ``overflow`` metric.
+    """
 
     keyframe: Array
     level: int = eqx.field(static=True)
+    max_intersections: int | None = eqx.field(static=True, default=None)
+
+
+def intersection_bucket(num_intersections, headroom: float = 1.25, minimum: int = 4096) -> int:
+    """Power-of-two (tile, Gaussian) capacity ``>= headroom × num_intersections``.
+
+    ``num_intersections``: a count (e.g. the ``num_intersections`` metric of
+    `optimize_step`, or `jaxrig.render.count_intersections`), host int or array.
+    """
+    need = max(int(np.ceil(float(np.max(np.asarray(num_intersections))) * headroom)), minimum)
+    return 1 << (need - 1).bit_length()
 
 
 def _gaussians(params: dict, alive: Array) -> Gaussians:
@@ -459,8 +490,12 @@ def render_keyframe(
     slot,
     level: int,
     config: OptimConfig,
+    max_intersections: int | None = None,
 ):
     """Render keyframe ``slot``'s K cameras at LOD ``level`` (camera grads SH-detached).
+
+    All K cameras are composited together (`jaxrig.render.render_rig`, one pool of
+    work). ``max_intersections``: per-camera capacity at this level (see `Batch`).
 
     Returns ``(rgb [K, h, w, 3] with exposure applied, RenderResult with leading [K])``,
     ``h, w = H // n, W // n`` for ``n = config.lod_factors[level]``.
@@ -473,25 +508,17 @@ def render_keyframe(
     intr = keyframes.intrinsics / n
     bg = jnp.asarray(config.background, jnp.float32)
     sizes = {"tile_size": config.tile_size}
-    if config.max_intersections is not None:
+    if max_intersections is not None:
+        sizes["max_intersections"] = int(max_intersections)
+    elif config.max_intersections is not None:
         sizes["max_intersections"] = max(int(config.max_intersections) // (n * n), 1024)
+    sh = None
     if g.sh_degree > 0:
-        baked = jax.vmap(lambda p: _bake_sh(g, p))(poses)  # [K, N, 1, 3]
-        flat = eqx.tree_at(lambda x: x.sh, g, g.sh[:, :1])
-
-        def one(p, i, sh_k):
-            gk = eqx.tree_at(lambda x: x.sh, flat, sh_k)
-            return render(gk, jaxlie.SE3(p), i, w, h, bg, antialiased=config.antialiased,
-                          **sizes)
-
-        res = jax.vmap(one)(poses, intr, baked)
-    else:
-
-        def one(p, i):
-            return render(g, jaxlie.SE3(p), i, w, h, bg, antialiased=config.antialiased,
-                          **sizes)
-
-        res = jax.vmap(one)(poses, intr)
+        # Per camera in a Python loop (K is static): see `render_rig` on vmap.
+        sh = jnp.stack([_bake_sh(g, poses[k]) for k in range(poses.shape[0])])  # [K, N, 1, 3]
+        g = eqx.tree_at(lambda x: x.sh, g, g.sh[:, :1])
+    res = render_rig(g, jaxlie.SE3(poses), intr, w, h, bg, antialiased=config.antialiased,
+                     sh=sh, **sizes)
     rgb = res.rgb
     if config.exposure:
         ex = params["exposure"][slot]  # [K, 3, 4]
@@ -502,9 +529,90 @@ def render_keyframe(
 # ------------------------------------------------------------------------------- loss
 
 
+_SSIM_TAPS = gaussian_kernel_1d(1.5)  # 11 taps, as scikit-image's SSIM
+
+
+def _shifted_sum(xp: Array, taps, axis: int, n: int) -> Array:
+    """``Σ_i taps[i] · xp[i : i + n]`` along ``axis`` (one fused loop)."""
+    out = None
+    for i, w in enumerate(taps):
+        sl = [slice(None)] * xp.ndim
+        sl[axis] = slice(i, i + n)
+        term = jnp.asarray(w, xp.dtype) * xp[tuple(sl)]
+        out = term if out is None else out + term
+    return out
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _blur(x: Array, axis: int) -> Array:
+    """Correlation with the SSIM Gaussian along ``axis``, half-sample symmetric borders.
+
+    The same operator as `jaxrig.metrics` uses (scipy ``reflect``), with a hand-written
+    VJP: autodiff of the 11 shifted slices gives 11 full-size pad-and-add fusions that
+    XLA:CPU runs an order of magnitude slower than the forward. The taps are
+    symmetric, so the adjoint is the same shifted sum over the zero-padded cotangent,
+    followed by folding the reflected border back.
+    """
+    r = (len(_SSIM_TAPS) - 1) // 2
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (r, r)
+    return _shifted_sum(jnp.pad(x, pad, mode="symmetric"), _SSIM_TAPS, axis, x.shape[axis])
+
+
+def _blur_fwd(x, axis):
+    return _blur(x, axis), None
+
+
+def _blur_bwd(axis, _, ct):
+    r = (len(_SSIM_TAPS) - 1) // 2
+    n = ct.shape[axis]
+    pad = [(0, 0)] * ct.ndim
+    pad[axis] = (2 * r, 2 * r)
+    g = _shifted_sum(jnp.pad(ct, pad), _SSIM_TAPS, axis, n + 2 * r)  # cotangent of x_pad
+
+    def sl(a, b):
+        idx = [slice(None)] * ct.ndim
+        idx[axis] = slice(a, b)
+        return g[tuple(idx)]
+
+    left = jnp.flip(sl(0, r), axis)  # x_pad[k] = x[r − 1 − k] for k < r
+    right = jnp.flip(sl(n + r, n + 2 * r), axis)  # x_pad[n + r + k] = x[n − 1 − k]
+    pl = [(0, 0)] * ct.ndim
+    pl[axis] = (0, n - r)
+    pr = [(0, 0)] * ct.ndim
+    pr[axis] = (n - r, 0)
+    return (sl(r, n + r) + jnp.pad(left, pl) + jnp.pad(right, pr),)
+
+
+_blur.defvjp(_blur_fwd, _blur_bwd)
+
+
+def _mean_hwc(x: Array) -> Array:
+    """Mean over the last three axes (as one flat reduction)."""
+    return jnp.mean(x.reshape(x.shape[:-3] + (-1,)), axis=-1)
+
+
 def dssim(img_a: Array, img_b: Array) -> Array:
-    """D-SSIM ``1 − mean(ssim_map)`` over ``[..., H, W, C]`` (whole map, no border crop)."""
-    return 1.0 - jnp.mean(ssim_map(img_a, img_b), axis=(-3, -2, -1))
+    """D-SSIM ``1 − mean(ssim_map)`` over ``[..., H, W, C]`` (whole map, no border crop).
+
+    ``ssim_map`` is `jaxrig.metrics.ssim_map` (scikit-image's Gaussian-weighted SSIM),
+    computed here with the five local moments blurred together and a hand-written
+    VJP for the blur (see `_blur`); ``H, W > 5`` (the window radius).
+    """
+    x = jnp.asarray(img_a, jnp.float32)
+    y = jnp.asarray(img_b, jnp.float32)
+    if x.shape != y.shape or x.ndim < 3:
+        raise ValueError(f"dssim: need equal [..., H, W, C] shapes, got {x.shape}, {y.shape}")
+    m = jnp.stack([x, y, x * x, y * y, x * y])  # [5, ..., H, W, C]
+    m = _blur(_blur(m, m.ndim - 3), m.ndim - 2)
+    ux, uy = m[0], m[1]
+    vx = m[2] - ux * ux
+    vy = m[3] - uy * uy
+    vxy = m[4] - ux * uy
+    c1, c2 = 0.01**2, 0.03**2
+    num = (2.0 * ux * uy + c1) * (2.0 * vxy + c2)
+    den = (ux * ux + uy * uy + c1) * (vx + vy + c2)
+    return 1.0 - _mean_hwc(num / den)
 
 
 def photometric_loss(
@@ -513,7 +621,7 @@ def photometric_loss(
     lambda_dssim: float = 0.2,
 ) -> Array:
     """``(1 − λ)·L1 + λ·D-SSIM`` per image ``[..., H, W, 3] -> [...]``."""
-    l1 = jnp.mean(jnp.abs(render_rgb - gt), axis=(-3, -2, -1))
+    l1 = _mean_hwc(jnp.abs(render_rgb - gt))
     return (1.0 - lambda_dssim) * l1 + lambda_dssim * dssim(render_rgb, gt)
 
 
@@ -522,9 +630,9 @@ def _gt_at_level(keyframes: KeyframeBuffer, slot, n: int) -> Array:
     return downsample(img, n)
 
 
-def _loss(params, alive, keyframes, slot, level, config):
+def _loss(params, alive, keyframes, slot, level, config, max_intersections=None):
     n = int(config.lod_factors[level])
-    rgb, res = render_keyframe(params, alive, keyframes, slot, level, config)
+    rgb, res = render_keyframe(params, alive, keyframes, slot, level, config, max_intersections)
     gt = _gt_at_level(keyframes, slot, n)
     per_cam = photometric_loss(rgb, gt, config.lambda_dssim)
     loss = jnp.mean(per_cam)
@@ -542,13 +650,15 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
 
     Returns ``(state, metrics)`` with metrics ``loss``, ``psnr`` (mean over cameras, at
     this level), ``render_x [K]`` (spectral mass of the renders, for the scheduler),
-    ``num_alive``, ``pruned``, ``overflow``, ``truncated_pixels``.
+    ``num_alive``, ``pruned``, ``overflow``, ``truncated_pixels`` (summed over cameras)
+    and ``num_intersections`` (the most (tile, Gaussian) pairs of one camera: feed it
+    to `intersection_bucket` for the next ``Batch.max_intersections`` at this level).
     """
     config = state.config
     kf = state.keyframes
     slot = batch.keyframe
     (loss, (rgb, gt, res)), grads = jax.value_and_grad(_loss, has_aux=True)(
-        state.params, state.alive, kf, slot, batch.level, config
+        state.params, state.alive, kf, slot, batch.level, config, batch.max_intersections
     )
     k = kf.num_cameras
     is_central = (jnp.arange(k) == kf.central)[:, None]
@@ -571,7 +681,7 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
         alive = alive & ~kill
         pruned = jnp.sum(kill).astype(jnp.int32)
 
-    mse = jnp.mean((jnp.clip(rgb, 0, 1) - gt) ** 2, axis=(-3, -2, -1))
+    mse = _mean_hwc((jnp.clip(rgb, 0, 1) - gt) ** 2)
     metrics = {
         "loss": loss,
         "psnr": jnp.mean(-10.0 * jnp.log10(jnp.maximum(mse, 1e-12))),
@@ -580,6 +690,7 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
         "pruned": pruned,
         "overflow": jnp.sum(res.overflow),
         "truncated_pixels": jnp.sum(res.truncated_pixels),
+        "num_intersections": jnp.max(res.num_intersections),
     }
     new = dataclasses.replace(
         state, params=params, alive=alive, opt_state=opt_state, step=state.step + 1
@@ -587,11 +698,68 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
     return new, metrics
 
 
-def refine(step_fn, state: OptimState, num_steps: int, key: Array, level: int | None = None):
+def keyframe_intersections(state: OptimState, slot, level: int) -> Array:
+    """``[]`` int32: the most (tile, Gaussian) pairs one camera of keyframe ``slot`` needs
+    at LOD ``level`` (projection only, no sort: cheap). Jit with ``level`` static."""
+    config = state.config
+    kf = state.keyframes
+    n = int(config.lod_factors[level])
+    w_full, h_full = kf.image_size
+    g = state.gaussians()
+    poses = camera_poses(state.params, kf, slot)
+    counts = [
+        count_intersections(g, jaxlie.SE3(poses[k]), kf.intrinsics[k] / n, w_full // n,
+                            h_full // n, antialiased=config.antialiased,
+                            tile_size=config.tile_size)
+        for k in range(kf.num_cameras)
+    ]
+    return jnp.max(jnp.stack(counts))
+
+
+_count_jit = jax.jit(keyframe_intersections, static_argnums=2)
+
+
+def capacity_step(
+    step_fn, state: OptimState, keyframe, level: int, capacities: dict, headroom: float = 2.0
+):
+    """One exact step with a per-level (tile, Gaussian) capacity chosen on the host.
+
+    ``capacities`` maps LOD level → ``Batch.max_intersections`` (a power-of-two bucket)
+    and is updated in place. A level without an entry is sized by
+    `keyframe_intersections`; when a step overflows its capacity, the bucket grows
+    (`intersection_bucket` with ``headroom``) and the step is redone from the same
+    input state, so every returned step rendered exactly. A generous headroom means
+    fewer buckets, hence fewer compiles of ``step_fn`` (the caller's jitted
+    `optimize_step`), at the price of a larger sort. Returns ``(state, metrics)``.
+    """
+    kf = jnp.asarray(keyframe, jnp.int32)
+    if level not in capacities:
+        capacities[level] = intersection_bucket(_count_jit(state, kf, level), headroom)
+    while True:
+        cap = capacities[level]
+        new, metrics = step_fn(state, Batch(kf, level, cap))
+        need = int(metrics["num_intersections"])
+        over = int(metrics["overflow"])
+        if over or need * headroom > 2 * cap:  # overflowed or close to it: grow
+            capacities[level] = intersection_bucket(need, headroom)
+        if over == 0:
+            return new, metrics
+
+
+def refine(
+    step_fn,
+    state: OptimState,
+    num_steps: int,
+    key: Array,
+    level: int | None = None,
+    capacities: dict | None = None,
+):
     """Offline refinement after the stream: ``num_steps`` steps over all valid keyframes.
 
     Host loop; keyframes are drawn uniformly at LOD ``level`` (default: full resolution).
-    ``step_fn`` is the caller's jitted `optimize_step`. Returns ``(state, last metrics)``.
+    ``step_fn`` is the caller's jitted `optimize_step`. With ``capacities`` (a dict,
+    see `capacity_step`), intersection capacities are managed per level; without it
+    every step uses the state's config. Returns ``(state, last metrics)``.
     """
     if level is None:
         level = len(state.config.lod_factors) - 1
@@ -601,6 +769,8 @@ def refine(step_fn, state: OptimState, num_steps: int, key: Array, level: int | 
     slots = np.asarray(jax.random.choice(key, jnp.asarray(valid), (num_steps,)))
     metrics = {}
     for s in slots:
-        state, metrics = step_fn(state, Batch(jnp.asarray(s, jnp.int32), level))
+        if capacities is None:
+            state, metrics = step_fn(state, Batch(jnp.asarray(s, jnp.int32), level))
+        else:
+            state, metrics = capacity_step(step_fn, state, s, level, capacities)
     return state, metrics
-

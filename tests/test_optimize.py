@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from skimage.metrics import structural_similarity
 
+from jaxrig import metrics
 from jaxrig import optimize as opt
 from jaxrig.gaussians import Gaussians
 from jaxrig.render import render, render_rig
@@ -83,6 +84,21 @@ def test_dssim_equals_skimage():
     l1 = np.abs(a - b).mean()
     np.testing.assert_allclose(float(opt.photometric_loss(a, b)),
                                0.8 * l1 + 0.2 * (1.0 - smap.mean()), atol=1e-5)
+
+
+def test_dssim_gradient_matches_autodiff_of_reference_ssim():
+    """The hand-written blur VJP against plain autodiff of `jaxrig.metrics.ssim_map`."""
+    rng = np.random.default_rng(1)
+    a = jnp.asarray(rng.uniform(0, 1, (2, 17, 23, 3)), jnp.float32)
+    b = jnp.asarray(rng.uniform(0, 1, (2, 17, 23, 3)), jnp.float32)
+    wts = jnp.asarray([0.3, 1.7], jnp.float32)
+
+    def ref(x):
+        return jnp.sum(wts * (1.0 - jnp.mean(metrics.ssim_map(x, b), axis=(-3, -2, -1))))
+
+    got = jax.jit(jax.grad(lambda x: jnp.sum(wts * opt.dssim(x, b))))(a)
+    want = jax.jit(jax.grad(ref))(a)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-7)
 
 
 def _grads(st, slot=0, level=1):
@@ -184,28 +200,29 @@ def test_sh_detached_from_camera_update():
     # constants, so there is no SH input to differentiate.)
 
 
+# One jitted step and one config shared by the step tests (each new static config or
+# shape costs a full compile of the step, which dominates this file's run time).
+STEP_CONFIG = opt.OptimConfig(lod_factors=(2, 1), lr_means=1e-3, lr_sh_dc=2e-2, prune_every=2,
+                              exposure=True)
+STEP = jax.jit(opt.optimize_step)
+CAP = 256  # Gaussian capacity of the step tests
+
+
 def test_second_step_same_bucket_does_not_recompile():
-    g = _gaussians()
-    st = _state(g, dataclasses.replace(g, means=g.means + 0.02))
-    traces = []
-
-    def counted(s, b):
-        traces.append(b.level)
-        return opt.optimize_step(s, b)
-
-    step = jax.jit(counted)
-    st, _ = step(st, opt.Batch(jnp.asarray(0, jnp.int32), 0))
-    st, _ = step(st, opt.Batch(jnp.asarray(1, jnp.int32), 0))  # other keyframe, same level
-    st, _ = step(st, opt.Batch(jnp.asarray(0, jnp.int32), 0))
-    assert traces == [0]
-    st, _ = step(st, opt.Batch(jnp.asarray(1, jnp.int32), 1))  # new level: one new trace
-    st, _ = step(st, opt.Batch(jnp.asarray(0, jnp.int32), 1))
-    assert traces == [0, 1]
-    assert step._cache_size() == 2
+    g = _gaussians(n=250, capacity=CAP)
+    st = _state(g, dataclasses.replace(g, means=g.means + 0.02), config=STEP_CONFIG)
+    st, _ = STEP(st, opt.Batch(jnp.asarray(0, jnp.int32), 1))
+    size = STEP._cache_size()
+    st, _ = STEP(st, opt.Batch(jnp.asarray(1, jnp.int32), 1))  # other keyframe, same level
+    st, _ = STEP(st, opt.Batch(jnp.asarray(0, jnp.int32), 1))
+    assert STEP._cache_size() == size
+    st, _ = STEP(st, opt.Batch(jnp.asarray(1, jnp.int32), 0))  # new level: one new compile
+    st, _ = STEP(st, opt.Batch(jnp.asarray(0, jnp.int32), 0))
+    assert STEP._cache_size() == size + 1
 
 
 def test_loss_decreases_on_tiny_scene():
-    g = _gaussians(n=250)
+    g = _gaussians(n=250, capacity=CAP)
     rng = np.random.default_rng(3)
     g_init = dataclasses.replace(
         g,
@@ -213,27 +230,23 @@ def test_loss_decreases_on_tiny_scene():
         sh=g.sh + jnp.asarray(rng.normal(0, 0.3, g.sh.shape), jnp.float32),
         opacity_logits=g.opacity_logits - 1.0,
     )
-    cfg = opt.OptimConfig(lod_factors=(2, 1), lr_means=1e-3, lr_sh_dc=2e-2)
-    st = _state(g, g_init, config=cfg)
-    step = jax.jit(opt.optimize_step)
+    st = _state(g, g_init, config=STEP_CONFIG)
     losses = []
     for i in range(40):
-        st, m = step(st, opt.Batch(jnp.asarray(i % 2, jnp.int32), 1))
+        st, m = STEP(st, opt.Batch(jnp.asarray(i % 2, jnp.int32), 1))
         losses.append(float(m["loss"]))
     assert np.all(np.isfinite(losses))
     assert np.mean(losses[-4:]) < 0.6 * np.mean(losses[:2]), losses
 
 
 def test_pruning_at_cadence_and_exposure_gradient():
-    g = _gaussians(n=200)
+    g = _gaussians(n=200, capacity=CAP)
     faint = g.opacity_logits.at[:20].set(-9.0)  # opacity ~1e-4 < 5e-3
     g_init = dataclasses.replace(g, opacity_logits=faint)
-    cfg = opt.OptimConfig(lod_factors=(2, 1), prune_every=2, exposure=True)
-    st = _state(g, g_init, config=cfg)
-    step = jax.jit(opt.optimize_step)
-    st1, m1 = step(st, opt.Batch(jnp.asarray(0, jnp.int32), 1))
+    st = _state(g, g_init, config=STEP_CONFIG)
+    st1, m1 = STEP(st, opt.Batch(jnp.asarray(0, jnp.int32), 1))
     assert int(m1["pruned"]) == 0 and int(m1["num_alive"]) == 200  # not at the cadence
-    st2, m2 = step(st1, opt.Batch(jnp.asarray(0, jnp.int32), 1))
+    st2, m2 = STEP(st1, opt.Batch(jnp.asarray(0, jnp.int32), 1))
     assert int(m2["pruned"]) == 20 and not np.any(np.asarray(st2.alive[:20]))
     ex0 = np.asarray(st.params["exposure"])
     ex2 = np.asarray(st2.params["exposure"])
@@ -241,6 +254,24 @@ def test_pruning_at_cadence_and_exposure_gradient():
     assert np.all(ex2[1] == ex0[1])  # the other keyframe's did not
 
 
+@pytest.mark.slow
+def test_capacity_step_is_exact_and_grows_on_overflow():
+    g = _gaussians(n=250, capacity=CAP)
+    st = _state(g, g, config=STEP_CONFIG)
+    caps = {1: 64}  # deliberately too small: the step must grow it and redo
+    need = int(jax.jit(opt.keyframe_intersections, static_argnums=2)(st, jnp.asarray(0), 1))
+    assert need > 64
+    st2, m = opt.capacity_step(STEP, st, 0, 1, caps)
+    assert int(m["overflow"]) == 0 and int(m["num_intersections"]) == need
+    assert caps[1] == opt.intersection_bucket(need, 2.0) >= need
+    ref, m_ref = STEP(st, opt.Batch(jnp.asarray(0, jnp.int32), 1))  # default capacity: exact
+    assert int(m_ref["overflow"]) == 0
+    np.testing.assert_allclose(float(m["loss"]), float(m_ref["loss"]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(st2.params["means"]), np.asarray(ref.params["means"]),
+                               rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.slow
 def test_set_gaussians_grows_and_resets_moments():
     g = _gaussians(n=100, capacity=128)
     st = _state(g, g)
@@ -262,7 +293,8 @@ def test_set_gaussians_grows_and_resets_moments():
 def test_lod_level_renders_downsampled(level):
     g = _gaussians()
     st = _state(g, g)
-    rgb, _ = opt.render_keyframe(st.params, st.alive, st.keyframes, 0, level, st.config)
+    fn = jax.jit(lambda p, a, kf: opt.render_keyframe(p, a, kf, 0, level, st.config)[0])
+    rgb = fn(st.params, st.alive, st.keyframes)
     assert rgb.shape == (K, H // 2, W // 2, 3)
     # the coarse render of the true model is close to the box-downsampled ground truth
     gt = opt._gt_at_level(st.keyframes, 0, 2)
