@@ -101,9 +101,18 @@ def main(argv):
     from experiments.common import setup_jax
 
     setup_jax()
-    summary = run(os.path.abspath(argv[1]), _OUT.value, _MAX.value, _N_INIT.value,
-                  _WARMUP.value, _SEED.value, single_ba=_SINGLE.value, window_ba=_WINDOW.value,
-                  random_camera_grad=_RANDOM.value)
+    from jaxrig.bootstrap import BootstrapError
+    from jaxrig.tracking import TrackingError
+
+    try:
+        summary = run(os.path.abspath(argv[1]), _OUT.value, _MAX.value, _N_INIT.value,
+                      _WARMUP.value, _SEED.value, single_ba=_SINGLE.value,
+                      window_ba=_WINDOW.value, random_camera_grad=_RANDOM.value)
+    except (BootstrapError, TrackingError) as e:
+        # E.g. a camera the bootstrap cannot register in the first n_init frames: say so
+        # (try a larger --n_init) instead of a traceback.
+        print(json.dumps({"error": type(e).__name__, "message": str(e)}))
+        return 1
     print(json.dumps(summary))
     return 0
 
