@@ -185,6 +185,7 @@ def main(argv):
         return 2
     budget = _BUDGET.value if _BUDGET.value >= 0 else (780 if _QUICK.value else 0)
     start = time.perf_counter()
+    code_at_start = _git_describe()
     records, paths = [], {}
     reuse = _reusable(_REUSE.value, settings)
     for scene, m in _run_order(scenes, methods, _COLMAP.value, _QUICK.value):
@@ -219,7 +220,8 @@ def main(argv):
                           "elapsed_s": round(time.perf_counter() - start, 1)}), flush=True)
         records.append(rec)
     meta = {"settings": dataclasses.asdict(settings), "scenes": scenes, "methods": methods,
-            "git": _git_describe(),
+            "git": code_at_start if code_at_start == _git_describe() else
+            f"{code_at_start} .. {_git_describe()} (the tree changed during the runs)",
             "quick": _QUICK.value, "seconds": round(time.perf_counter() - start, 1),
             "protocol": ev.PROTOCOL}
     with open(os.path.join(out, "records.json"), "w") as f:
