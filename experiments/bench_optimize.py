@@ -3,7 +3,8 @@
 Prints one JSON line per figure. Figures:
 
 * ``step_time``: 10 iterations of one 3-camera keyframe at full resolution, warm, min of
-  repeats (``uptime`` load included).
+  repeats, wall and this process's CPU time (``uptime`` load included; on a shared
+  machine the CPU time is the better estimate of the unloaded wall time).
 * ``scheduler_update_time``: one `scheduler.update` (jitted) per keyframe.
 * ``on_the_fly``: known (GT) poses, keyframes streamed in order, insertion then
   ``iters`` steps per keyframe (one step = all K cameras of one keyframe), scheduler
@@ -253,14 +254,15 @@ def run(args):
         jax.block_until_ready(m["loss"])
         compile_s = time.time() - t0
         b = opt.Batch(jnp.asarray(0, jnp.int32), 2, caps[2])
-        reps = []
+        reps, cpu = [], []
         for _ in range(3):
-            t0 = time.time()
+            t0, c0 = time.time(), time.process_time()
             s2 = st1
             for _ in range(10):
                 s2, m = step(s2, b)
             jax.block_until_ready(m["loss"])
             reps.append(time.time() - t0)
+            cpu.append(time.process_time() - c0)
         cams = opt.camera_poses(st.params, st.keyframes, 0)
 
         @eqx.filter_jit
@@ -280,7 +282,8 @@ def run(args):
               render_fwd_bwd_only_10x_s=render_only,
               num_gaussians=int(jnp.sum(st.alive)), capacity=st.alive.shape[0],
               max_intersections=caps[2], num_intersections=int(m["num_intersections"]),
-              ms_per_step=1e3 * min(reps) / 10, load_1min=os.getloadavg()[0],
+              ms_per_step=1e3 * min(reps) / 10, cpu_ms_per_step=1e3 * min(cpu) / 10,
+              load_1min=os.getloadavg()[0],
               seconds_min=min(reps), seconds_all=reps, first_call_s=compile_s)
         s = sch.frequency_scheduler()
         ss = s.add(s.init(cap_kf), 0, jnp.ones(4))
