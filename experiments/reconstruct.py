@@ -17,6 +17,7 @@ line on stderr and exit code 2. The last stdout line is the metrics as JSON.
 
 import json
 import os
+import signal
 import sys
 
 from absl import app, flags, logging
@@ -31,6 +32,14 @@ _WORKDIR = flags.DEFINE_string("workdir", "", "output folder (default: a temp fo
 def main(argv):
     del argv
     logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    # SIGTERM (kill, timeouts) and SIGINT (also when started in the background by a
+    # non-interactive shell, which ignores it) both mean: checkpoint, export, exit 130
+    signal.signal(signal.SIGTERM, interrupt)
+    signal.signal(signal.SIGINT, interrupt)
     common.setup_jax()
     config = _CONFIG.value
     workdir = _WORKDIR.value or common.prepare_workdir("", config)
@@ -41,7 +50,7 @@ def main(argv):
     try:
         metrics = common.run_job(config, workdir, log=lambda s: print(s, file=sys.stderr))
     except KeyboardInterrupt as e:
-        print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
+        print(f"interrupted ({e})" if str(e) else "interrupted", file=sys.stderr)
         sys.exit(130)
     except (ValueError, OSError, common.JobError, ConfigMismatchError,
             CheckpointWriteError) as e:  # SceneError is a ValueError: one clear line
