@@ -16,6 +16,7 @@ from jaxrig import ransac as ransac
 from jaxrig import rig as rig
 from jaxrig import sampling as sampling
 from jaxrig import scheduler as scheduler
+from jaxrig import tracking as tracking
 from jaxrig.gaussians import Gaussians as Gaussians
 from jaxrig.render import render as render
 from jaxrig.render import render_rig as render_rig
