@@ -300,6 +300,28 @@ def count_intersections(
     return jnp.sum((x1 - x0) * (y1 - y0)).astype(jnp.int32)
 
 
+def _raster_config(
+    n: int, width: int, height: int, tile_size: int, chunk: int, batch: int,
+    max_intersections: int | None, num_views: int = 1,
+) -> tiles.RasterConfig:
+    """Static rasterizer settings for ``n`` Gaussian slots; ``max_intersections`` (tile
+    pairs per view) defaults to ``16 n`` (at least 2^16), never more than every slot in
+    every tile."""
+    if max_intersections is None:
+        nt = (-(-width // tile_size)) * (-(-height // tile_size))
+        max_intersections = min(max(16 * n, 2**16), max(n * nt, 1))
+    return tiles.RasterConfig(
+        width=width,
+        height=height,
+        tile=tile_size,
+        chunk=chunk,
+        batch=batch,
+        max_intersections=int(max_intersections),
+        num_gaussians=n,
+        num_views=num_views,
+    )
+
+
 def render(
     gaussians: Gaussians,
     cam_from_world: jaxlie.SE3,
@@ -343,19 +365,8 @@ def render(
     if pose_delta is not None:
         cam_from_world = jaxlie.SE3.exp(jnp.asarray(pose_delta)) @ cam_from_world
     bg = jnp.zeros((3,), f) if background is None else jnp.asarray(background, f)
-    n = gaussians.capacity
-    nt = (-(-width // tile_size)) * (-(-height // tile_size))
-    if max_intersections is None:
-        max_intersections = min(max(16 * n, 2**16), max(n * nt, 1))
-    cfg = tiles.RasterConfig(
-        width=width,
-        height=height,
-        tile=tile_size,
-        chunk=chunk,
-        batch=batch,
-        max_intersections=int(max_intersections),
-        num_gaussians=n,
-    )
+    cfg = _raster_config(gaussians.capacity, width, height, tile_size, chunk, batch,
+                         max_intersections)
     return _render_cfg(gaussians, cam_from_world, intrinsics, bg, cfg, antialiased)
 
 
@@ -441,20 +452,8 @@ def render_rig(
     bg = jnp.zeros((3,), f) if background is None else jnp.asarray(background, f)
     bg = jnp.broadcast_to(bg, (k, 3))
     delta = jnp.zeros((k, 6), f) if pose_delta is None else jnp.asarray(pose_delta)
-    n = gaussians.capacity
-    nt = (-(-width // tile_size)) * (-(-height // tile_size))
-    if max_intersections is None:
-        max_intersections = min(max(16 * n, 2**16), max(n * nt, 1))
-    cfg = tiles.RasterConfig(
-        width=width,
-        height=height,
-        tile=tile_size,
-        chunk=chunk,
-        batch=batch,
-        max_intersections=int(max_intersections),
-        num_gaussians=n,
-        num_views=k,
-    )
+    cfg = _raster_config(gaussians.capacity, width, height, tile_size, chunk, batch,
+                         max_intersections, num_views=k)
 
     # Projection per camera in a Python loop (K is small and static): under a vmap, the
     # backward pass would sum the K cameras' cotangents of every shared Gaussian
