@@ -14,7 +14,7 @@ import os
 import cv2
 import numpy as np
 import pytest
-from test_synthetic import _bilinear, _planar
+from test_synthetic import check_consistent
 
 from jaxrig.io import synthetic as syn
 from jaxrig.io.synthetic import novel_views as nv
@@ -42,38 +42,6 @@ def _rig_image(out, cam, f):
     return cv2.imread(os.path.join(out, cam, f"{f:06d}.png"))[..., ::-1].astype(np.float64) / 255
 
 
-def _check_consistent(img_i, d_i, k_i, world_from_i, img_j, d_j, k_j, world_from_j,
-                      min_overlap):
-    """View i's GT, unprojected and projected into camera j, agrees with j's GT."""
-    h, w = d_i.shape
-    vv, uu = np.mgrid[0:h, 0:w] + 0.5
-    p_i = np.stack([(uu - k_i[2]) / k_i[0] * d_i, (vv - k_i[3]) / k_i[1] * d_i, d_i], -1)
-    ok = _planar(d_i)
-    p_i = np.where(ok[..., None], p_i, 1.0)
-    j_from_i = np.linalg.inv(world_from_j) @ world_from_i
-    p_j = p_i @ j_from_i[:3, :3].T + j_from_i[:3, 3]
-    z = p_j[..., 2]
-    u_j = k_j[0] * p_j[..., 0] / np.maximum(z, 1e-6) + k_j[2]
-    v_j = k_j[1] * p_j[..., 1] / np.maximum(z, 1e-6) + k_j[3]
-    inside = ok & (z > 0.5) & (u_j > 1) & (u_j < w - 1) & (v_j > 1) & (v_j < h - 1)
-    col = np.clip(np.floor(u_j).astype(int), 0, w - 1)
-    row = np.clip(np.floor(v_j).astype(int), 0, h - 1)
-    cand = inside & _planar(d_j)[row, col]
-    d_look = 1.0 / _bilinear(np.where(np.isfinite(d_j), 1.0 / d_j, 1e-9), u_j, v_j)
-    occluded = z > d_look * 1.02
-    seen_through = z < d_look * 0.98
-    vis = cand & ~occluded
-    assert vis.sum() > min_overlap * w * h, f"too little overlap ({vis.sum()} px)"
-    assert seen_through[cand].mean() < 0.02
-    rel = np.abs(z - d_look)[vis] / d_look[vis]
-    assert np.median(rel) < 1e-4 and np.percentile(rel, 95) < 5e-3
-    c_j = _bilinear(img_j, u_j, v_j)
-    unsat = (img_i.max(-1) < 0.85) & (c_j.max(-1) < 0.85)
-    diff = np.abs(img_i - c_j).mean(-1)[vis & unsat]
-    assert np.median(diff) < 0.02, f"colour median diff {np.median(diff):.3f}"
-    assert np.percentile(diff, 90) < 0.06
-
-
 @pytest.mark.parametrize("view, cam, min_overlap", [
     ("yaw+30", "cam1", 0.1), ("yaw+30", "cam2", 0.1), ("lat-1.0", "cam1", 0.1),
     ("lat-1.0", "cam0", 0.05), ("wide", "cam1", 0.1), ("wide", "cam0", 0.05)])
@@ -86,9 +54,9 @@ def test_novel_views_consistent_with_rig_cameras(written, view, cam, min_overlap
     for i, f in enumerate(views.frames):
         img_i = views.image(view, f).astype(np.float64) / 255
         d_j = np.load(os.path.join(out, "gt", "depth", cam, f"{f:06d}.npy"))
-        _check_consistent(img_i, views.depth(view, f), views.intrinsics[view],
-                          views.world_from_view[view][i], _rig_image(out, cam, f), d_j, k_j,
-                          world_from_j[f], min_overlap)
+        check_consistent(img_i, views.depth(view, f), views.intrinsics[view],
+                         views.world_from_view[view][i], _rig_image(out, cam, f), d_j, k_j,
+                         world_from_j[f], min_overlap, label=f"{view} -> {cam}, frame {f}")
 
 
 def test_zero_displacement_reproduces_the_central_camera(written):

@@ -88,7 +88,6 @@ def _planar(depth, tol=0.01):
 
 def _check_pair(out, rig, gains, cam_i, cam_j, frames, min_overlap=0.1):
     """GT of camera i, unprojected and projected into camera j, agrees with j's GT."""
-    h, w = rig.height, rig.width
     intr = json.load(open(os.path.join(out, "gt", "intrinsics.json")))
     names = rig.camera_names
     ki = np.array([intr[names[cam_i]][k] for k in ("fx", "fy", "cx", "cy")])
@@ -99,34 +98,44 @@ def _check_pair(out, rig, gains, cam_i, cam_j, frames, min_overlap=0.1):
         d_i, d_j = _depth(out, names[cam_i], f), _depth(out, names[cam_j], f)
         img_i = _image(out, names[cam_i], f) / gains[cam_i]
         img_j = _image(out, names[cam_j], f) / gains[cam_j]
-        vv, uu = np.mgrid[0:h, 0:w] + 0.5
-        # Unproject camera i's pixel centres at their GT z-depth (plain NumPy pinhole).
-        p_i = np.stack([(uu - ki[2]) / ki[0] * d_i, (vv - ki[3]) / ki[1] * d_i, d_i], -1)
-        ok = _planar(d_i)
-        p_i = np.where(ok[..., None], p_i, 1.0)
-        j_from_i = np.linalg.inv(world_from_j[f]) @ world_from_i[f]
-        p_j = p_i @ j_from_i[:3, :3].T + j_from_i[:3, 3]
-        z = p_j[..., 2]
-        u_j = kj[0] * p_j[..., 0] / np.maximum(z, 1e-6) + kj[2]
-        v_j = kj[1] * p_j[..., 1] / np.maximum(z, 1e-6) + kj[3]
-        inside = ok & (z > 0.5) & (u_j > 1) & (u_j < w - 1) & (v_j > 1) & (v_j < h - 1)
-        col = np.clip(np.floor(u_j).astype(int), 0, w - 1)
-        row = np.clip(np.floor(v_j).astype(int), 0, h - 1)
-        cand = inside & _planar(d_j)[row, col]
-        # Bilinear in inverse depth: exact on a plane.
-        d_look = 1.0 / _bilinear(np.where(np.isfinite(d_j), 1.0 / d_j, 1e-9), u_j, v_j)
-        occluded = z > d_look * 1.02  # something nearer in camera j
-        seen_through = z < d_look * 0.98  # camera j sees past a surface camera i saw
-        vis = cand & ~occluded
-        assert vis.sum() > min_overlap * w * h, f"frame {f}: too little overlap ({vis.sum()} px)"
-        assert seen_through[cand].mean() < 0.02
-        rel = np.abs(z - d_look)[vis] / d_look[vis]
-        assert np.median(rel) < 1e-4 and np.percentile(rel, 95) < 5e-3
-        c_j = _bilinear(img_j, u_j, v_j)
-        unsat = (img_i.max(-1) < 0.85) & (c_j.max(-1) < 0.85)
-        diff = np.abs(img_i - c_j).mean(-1)[vis & unsat]
-        assert np.median(diff) < 0.02, f"frame {f}: colour median diff {np.median(diff):.3f}"
-        assert np.percentile(diff, 90) < 0.06
+        check_consistent(img_i, d_i, ki, world_from_i[f], img_j, d_j, kj, world_from_j[f],
+                         min_overlap, label=f"frame {f}")
+
+
+def check_consistent(img_i, d_i, k_i, world_from_i, img_j, d_j, k_j, world_from_j,
+                     min_overlap, label=""):
+    """View i's GT (image ``[H, W, 3]``, z-depth ``[H, W]``, intrinsics fx, fy, cx, cy,
+    world_from_cam ``[4, 4]``), unprojected and projected into view j, agrees with j's GT.
+    Also used by tests/test_novel_views.py."""
+    h, w = d_i.shape
+    vv, uu = np.mgrid[0:h, 0:w] + 0.5
+    # Unproject camera i's pixel centres at their GT z-depth (plain NumPy pinhole).
+    p_i = np.stack([(uu - k_i[2]) / k_i[0] * d_i, (vv - k_i[3]) / k_i[1] * d_i, d_i], -1)
+    ok = _planar(d_i)
+    p_i = np.where(ok[..., None], p_i, 1.0)
+    j_from_i = np.linalg.inv(world_from_j) @ world_from_i
+    p_j = p_i @ j_from_i[:3, :3].T + j_from_i[:3, 3]
+    z = p_j[..., 2]
+    u_j = k_j[0] * p_j[..., 0] / np.maximum(z, 1e-6) + k_j[2]
+    v_j = k_j[1] * p_j[..., 1] / np.maximum(z, 1e-6) + k_j[3]
+    inside = ok & (z > 0.5) & (u_j > 1) & (u_j < w - 1) & (v_j > 1) & (v_j < h - 1)
+    col = np.clip(np.floor(u_j).astype(int), 0, w - 1)
+    row = np.clip(np.floor(v_j).astype(int), 0, h - 1)
+    cand = inside & _planar(d_j)[row, col]
+    # Bilinear in inverse depth: exact on a plane.
+    d_look = 1.0 / _bilinear(np.where(np.isfinite(d_j), 1.0 / d_j, 1e-9), u_j, v_j)
+    occluded = z > d_look * 1.02  # something nearer in camera j
+    seen_through = z < d_look * 0.98  # camera j sees past a surface camera i saw
+    vis = cand & ~occluded
+    assert vis.sum() > min_overlap * w * h, f"{label}: too little overlap ({vis.sum()} px)"
+    assert seen_through[cand].mean() < 0.02
+    rel = np.abs(z - d_look)[vis] / d_look[vis]
+    assert np.median(rel) < 1e-4 and np.percentile(rel, 95) < 5e-3
+    c_j = _bilinear(img_j, u_j, v_j)
+    unsat = (img_i.max(-1) < 0.85) & (c_j.max(-1) < 0.85)
+    diff = np.abs(img_i - c_j).mean(-1)[vis & unsat]
+    assert np.median(diff) < 0.02, f"{label}: colour median diff {np.median(diff):.3f}"
+    assert np.percentile(diff, 90) < 0.06
 
 
 @pytest.mark.parametrize("cam_i, cam_j", [(1, 0), (1, 2), (0, 1)])
