@@ -412,6 +412,7 @@ def export_all(workdir: str, pipe, config, gt=None) -> dict:
     import jax.numpy as jnp
     import jaxlie
 
+    from jaxrig import pipeline as pl
     from jaxrig.io.ply import write_ply
     from jaxrig.io.tum import TumTrajectory, write_tum
 
@@ -434,7 +435,7 @@ def export_all(workdir: str, pipe, config, gt=None) -> dict:
     rel = np.asarray(pl_rel(pipe))
     rig = {
         "cameras": list(pipe.names), "central_index": pipe.rig.central,
-        "central_camera": pipe.names[pipe.rig.central], "tree": pipe.rig.tree,
+        "central_camera": pipe.names[pipe.rig.central], "tree": pl.tree_json(pipe.rig.tree),
         "pose_source": pipe.config.pose_source,
         "trajectory_timesteps": [int(t) for t in ts],
         "test_timesteps": [int(t) for t in pipe.test_timesteps],

@@ -984,7 +984,7 @@ class Pipeline:
                 "names": list(self.rig.names), "central": self.rig.central,
                 "intrinsics": self.rig.intrinsics.tolist(),
                 "cam_from_central": self.rig.cam_from_central.tolist(),
-                "tree": _tree_json(self.rig.tree)},
+                "tree": tree_json(self.rig.tree)},
             "shapes": None if self.state is None else {
                 "gaussians": self.state.gaussian_capacity,
                 "keyframes": self.state.keyframe_capacity,
@@ -1036,15 +1036,15 @@ def _debug(*args) -> None:
         print("[pipeline]", *args, file=sys.stderr, flush=True)
 
 
-def _tree_json(tree) -> Any:
+def tree_json(tree) -> Any:
+    """The bootstrap's camera tree as JSON-able data (``None``, a dict or a list pass
+    through; a `jaxrig.rig.CameraTree` becomes a dict of its fields, tuples as lists)."""
     if tree is None or isinstance(tree, dict | list):
         return tree
-    out = {}
-    for f in ("central", "parent", "layers", "order"):
-        v = getattr(tree, f, None)
-        if v is not None:
-            out[f] = np.asarray(v).tolist() if not isinstance(v, int | list) else v
-    return out or repr(tree)
+    if dataclasses.is_dataclass(tree):
+        return {k: (list(v) if isinstance(v, tuple) else v)
+                for k, v in dataclasses.asdict(tree).items()}
+    raise TypeError(f"camera tree of type {type(tree).__name__} is not JSON-able")
 
 
 def _track_call(track_state, images, t, config):

@@ -224,3 +224,19 @@ def test_interrupt_and_resume_equals_uninterrupted(cache, tmp_path):
         tb = np.loadtxt(wd / "trajectory" / f"cam{k}.txt")
         assert ta.shape == tb.shape
         np.testing.assert_allclose(ta, tb, atol=1e-4)
+
+
+def test_tree_json_of_a_camera_tree_is_json():
+    """rig.json / checkpoint host state carry the bootstrap's tree (a frozen dataclass
+    of tuples): it must serialise, with every field kept."""
+    import json
+
+    from jaxrig.pipeline import tree_json
+    from jaxrig.rig import CameraTree
+
+    tree = CameraTree(central=1, parent=(1, -1, 1), layer=(1, 0, 1), order=(1, 0, 2),
+                      layer_roots=(1,), dropped=())
+    d = json.loads(json.dumps(tree_json(tree)))
+    assert d == {"central": 1, "parent": [1, -1, 1], "layer": [1, 0, 1], "order": [1, 0, 2],
+                 "layer_roots": [1], "dropped": []}
+    assert tree_json(None) is None and tree_json(d) is d
