@@ -183,6 +183,31 @@ def _knn2(d1: np.ndarray, d2: np.ndarray, norm: int) -> tuple[np.ndarray, np.nda
     return best, d_best, d_second
 
 
+def _knn2_unit(d1: np.ndarray, d2: np.ndarray):
+    """`_knn2` both ways for unit-norm float descriptors from one matrix product.
+
+    ``|a - b|² = 2 - 2 a·b``: the best and second best of each row and each column of the
+    similarity matrix give both directions' nearest neighbours (what ``cv2.BFMatcher``
+    with ``NORM_L2`` returns, up to float rounding), at one GEMM instead of two brute-force
+    searches.
+    """
+    s = d1 @ d2.T
+
+    def top2(m):
+        i = np.argmax(m, axis=1)
+        r = np.arange(m.shape[0])
+        b1 = m[r, i].copy()
+        m[r, i] = -np.inf
+        b2 = np.max(m, axis=1)
+        m[r, i] = b1
+        to_d = lambda x: np.sqrt(np.maximum(2.0 - 2.0 * x, 0.0)).astype(np.float32)
+        return i.astype(np.int64), to_d(b1), to_d(b2)
+
+    fwd = top2(s)
+    st = np.ascontiguousarray(s.T)
+    return fwd, top2(st)
+
+
 def match(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) -> np.ndarray:
     """Putative matches: mutual nearest neighbours passing the ratio test both ways.
 
@@ -192,10 +217,16 @@ def match(a: Features, b: Features, config: FeatureConfig = FeatureConfig()) -> 
     if len(a) < 2 or len(b) < 2:
         return np.zeros((0, 2), np.int32)
     norm = _norm(a.method)
-    ab, dab, dab2 = _knn2(a.desc, b.desc, norm)
+    if a.method == "sift":
+        (ab, dab, dab2), (ba_u, dba_u, dba2_u) = _knn2_unit(a.desc, b.desc)
+    else:
+        ab, dab, dab2 = _knn2(a.desc, b.desc, norm)
     keep = dab < config.ratio * dab2
     if config.mutual:
-        ba_, dba, dba2 = _knn2(b.desc, a.desc, norm)
+        if a.method == "sift":
+            ba_, dba, dba2 = ba_u, dba_u, dba2_u
+        else:
+            ba_, dba, dba2 = _knn2(b.desc, a.desc, norm)
         ok_b = dba < config.ratio * dba2
         ia = np.nonzero(keep)[0]
         back = ba_[ab[ia]]

@@ -112,3 +112,23 @@ def test_distance_matrix_orders_overlap():
     assert np.isfinite(dist[0, 1])
     assert dist[0, 1] < dist[0, 2]
     assert pairs[(0, 1)].num_verified > 100
+
+
+def test_gemm_knn_matches_opencv_bruteforce():
+    # The SIFT path finds both directions' two nearest neighbours from one matrix product;
+    # OpenCV's brute-force matcher is the reference.
+    from jaxrig.features import _knn2, _knn2_unit
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(300, 128)).astype(np.float32)
+    b = np.concatenate([a[:150] + 0.05 * rng.normal(size=(150, 128)),
+                        rng.normal(size=(200, 128))]).astype(np.float32)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    (i1, d1, e1), (j1, f1, g1) = _knn2_unit(a, b)
+    i0, d0, e0 = _knn2(a, b, cv2.NORM_L2)
+    j0, f0, g0 = _knn2(b, a, cv2.NORM_L2)
+    np.testing.assert_array_equal(i1, i0)
+    np.testing.assert_array_equal(j1, j0)
+    for x, y in ((d1, d0), (e1, e0), (f1, f0), (g1, g0)):
+        np.testing.assert_allclose(x, y, atol=2e-3)
