@@ -189,9 +189,12 @@ def _knn2_unit(d1: np.ndarray, d2: np.ndarray):
     ``|a - b|² = 2 - 2 a·b``: the best and second best of each row and each column of the
     similarity matrix give both directions' nearest neighbours (what ``cv2.BFMatcher``
     with ``NORM_L2`` returns, up to float rounding), at one GEMM instead of two brute-force
-    searches.
+    searches. The product is OpenCV's (``cv2.gemm``): NumPy's multithreaded BLAS took 8-16 ms
+    instead of 0.3-0.5 ms for 450 x 450 descriptors at load 6 (thread contention on the
+    shared 2 cores), cv2's brute-force search 10 ms.
     """
-    s = d1 @ d2.T
+    s = cv2.gemm(np.ascontiguousarray(d1, np.float32), np.ascontiguousarray(d2, np.float32),
+                 1.0, None, 0.0, flags=cv2.GEMM_2_T)
 
     def top2(m):
         i = np.argmax(m, axis=1)
