@@ -138,7 +138,8 @@ def splat_sparse_depth(
 def _box_sum(x: Array, r: int) -> Array:
     """Sum over ``(2r+1)^2`` windows of the last two axes (zero padding), separable.
 
-    Two 1-D ``reduce_window`` passes; much faster on CPU than a 2-D window or cumsums.
+    Two 1-D ``reduce_window`` passes; faster on CPU than a 2-D window, cumsums,
+    shifted-slice sums or a convolution (measured).
     """
     k = 2 * r + 1
     lead = (1,) * (x.ndim - 2)
@@ -151,15 +152,13 @@ def _box_sum(x: Array, r: int) -> Array:
     )
 
 
-def _bilinear(img: Array, uv: Array) -> tuple[Array, Array]:
-    """Sample ``img [H, W]`` at continuous pixel coordinates ``uv [..., 2]`` (centres +0.5).
+def _bilinear_flat(flat, h: int, w: int, u: Array, v: Array) -> tuple[Array, Array]:
+    """`_bilinear` of an ``h x w`` image (``flat``: the image raveled) at ``u, v [...]``.
 
-    Returns ``(values [...], inside [...])``; ``inside`` is False (value 0) when any of the
-    four taps falls outside the image or ``uv`` is not finite.
+    Four scalar gathers (measured faster on XLA CPU than one gather of packed 2x2 rows).
     """
-    h, w = img.shape
-    x = uv[..., 0] - 0.5
-    y = uv[..., 1] - 0.5
+    x = u - 0.5
+    y = v - 0.5
     finite = jnp.isfinite(x) & jnp.isfinite(y)
     x = jnp.where(finite, x, -10.0)
     y = jnp.where(finite, y, -10.0)
@@ -168,16 +167,25 @@ def _bilinear(img: Array, uv: Array) -> tuple[Array, Array]:
     y0 = jnp.clip(jnp.floor(y), 0, h - 2)
     fx = jnp.clip(x - x0, 0.0, 1.0)
     fy = jnp.clip(y - y0, 0.0, 1.0)
-    i = (y0.astype(jnp.int32) * w + x0.astype(jnp.int32)).ravel()
-    flat = img.ravel()
-    v00 = flat[i].reshape(x.shape)
-    v01 = flat[i + 1].reshape(x.shape)
-    v10 = flat[i + w].reshape(x.shape)
-    v11 = flat[i + w + 1].reshape(x.shape)
+    i = y0.astype(jnp.int32) * w + x0.astype(jnp.int32)
+    v00 = flat[i]
+    v01 = flat[i + 1]
+    v10 = flat[i + w]
+    v11 = flat[i + w + 1]
     top = v00 + fx * (v01 - v00)
     bot = v10 + fx * (v11 - v10)
     val = top + fy * (bot - top)
     return jnp.where(inside, val, 0.0), inside
+
+
+def _bilinear(img: Array, uv: Array) -> tuple[Array, Array]:
+    """Sample ``img [H, W]`` at continuous pixel coordinates ``uv [..., 2]`` (centres +0.5).
+
+    Returns ``(values [...], inside [...])``; ``inside`` is False (value 0) when any of the
+    four taps falls outside the image or ``uv`` is not finite.
+    """
+    h, w = img.shape
+    return _bilinear_flat(img.ravel(), h, w, uv[..., 0], uv[..., 1])
 
 
 def _warp_terms(src_from_ref: Array, k_ref: Array, k_src: Array, uv: Array):
@@ -207,6 +215,31 @@ def _project_hyp(a: Array, b: Array, depth: Array) -> tuple[Array, Array]:
     return uv, z
 
 
+def _ref_stats(ref: Array, radius: int):
+    """Box statistics of the reference, computed once per level: ``(inv_taps, mean, var,
+    usable)`` (``[H, W]`` or scalars); ``usable`` is False where the patch leaves the image."""
+    hh, ww = ref.shape
+    n = float((2 * radius + 1) ** 2)
+    iy = jnp.arange(hh)[:, None]
+    ix = jnp.arange(ww)[None, :]
+    usable = (iy >= radius) & (iy < hh - radius) & (ix >= radius) & (ix < ww - radius)
+    mr = _box_sum(ref, radius) / n
+    vr = jnp.maximum(_box_sum(ref * ref, radius) / n - mr * mr, 0.0)
+    return 1.0 / n, mr, vr, usable
+
+
+def _zncc(ref: Array, stats, warped: Array, radius: int, eps: float = 1e-6):
+    """ZNCC ``[D, H, W]`` of the reference patches (`_ref_stats`) against ``warped
+    [D, H, W]``, and the mask ``(vw > eps) & (vr > eps) & usable``. Three separate box
+    sums: stacking them into one array was measured 2x slower on XLA CPU."""
+    inv_taps, mr, vr, usable = stats
+    mw = _box_sum(warped, radius) * inv_taps
+    vw = jnp.maximum(_box_sum(warped * warped, radius) * inv_taps - mw * mw, 0.0)
+    cov = _box_sum(warped * ref[None], radius) * inv_taps - mw * mr[None]
+    z = cov * jax.lax.rsqrt(jnp.maximum(vr[None] * vw, eps * eps))
+    return jnp.clip(z, -1.0, 1.0), (vw > eps) & ((vr > eps) & usable)[None]
+
+
 def zncc_volume(
     ref: Array, warped: Array, inside: Array, radius: int, eps: float = 1e-6,
     patch_inside: bool = False,
@@ -217,30 +250,22 @@ def zncc_volume(
     tap of the warped patch was ``inside`` and both patches have non-zero variance. With
     ``patch_inside=True`` the caller's ``inside`` already says that per patch (no box sum).
     """
-    n = float((2 * radius + 1) ** 2)
-    mr = _box_sum(ref, radius) / n
-    vr = jnp.maximum(_box_sum(ref * ref, radius) / n - mr * mr, 0.0)
-    mw = _box_sum(warped, radius) / n
-    vw = jnp.maximum(_box_sum(warped * warped, radius) / n - mw * mw, 0.0)
-    cov = _box_sum(warped * ref[None], radius) / n - mw * mr[None]
+    stats = _ref_stats(ref, radius)
+    z, nonflat = _zncc(ref, stats, warped, radius, eps)
     if patch_inside:
         full = inside
     else:
+        n = float((2 * radius + 1) ** 2)
         full = _box_sum(inside.astype(jnp.float32), radius) > n - 0.5
-    # border pixels whose patch leaves the reference image are not ok either
-    hh, ww = ref.shape
-    iy = jnp.arange(hh)[:, None]
-    ix = jnp.arange(ww)[None, :]
-    border = (iy >= radius) & (iy < hh - radius) & (ix >= radius) & (ix < ww - radius)
-    ok = full & (vw > eps) & (vr > eps)[None] & border[None]
-    z = cov / jnp.sqrt(jnp.maximum(vr[None] * vw, eps * eps))
-    return jnp.where(ok, jnp.clip(z, -1.0, 1.0), -1.0), ok, jnp.sqrt(vr)
+    ok = full & nonflat
+    return jnp.where(ok, z, -1.0), ok, jnp.sqrt(stats[2])
 
 
-def _sweep(ref, srcs, a_s, b_s, depth_hyp, radius, par_ref):
+def _sweep(ref, stats, srcs, a_s, b_s, depth_hyp, radius, par_ref):
     """Parallax-weighted mean ZNCC over sources ``[D, H, W]`` and valid-source count.
 
-    Each source's weight is its pixel motion per unit log depth at the hypothesis,
+    ``srcs`` are the flattened source images (``(flat, h, w)`` per source). Each
+    source's weight is its pixel motion per unit log depth at the hypothesis,
     ``d |a_xy b_z − b_xy a_z| / h_z²``, divided by ``par_ref`` and clipped to [0.05, 1],
     so a tiny-baseline source cannot outvote a wide one. Sources where the patch does
     not project fully inside the image (or has no variance) are left out.
@@ -250,22 +275,23 @@ def _sweep(ref, srcs, a_s, b_s, depth_hyp, radius, par_ref):
     per_src = []
     wsum = jnp.zeros(depth_hyp.shape, jnp.float32)
     count = jnp.zeros(depth_hyp.shape, jnp.float32)
-    ref_std = None
-    for s in range(srcs.shape[0]):
+    for s, (flat, hs, ws) in enumerate(srcs):
         a, b = a_s[s], b_s[s]
-        uv, z = _project_hyp(a, b, depth_hyp)
-        val, _ = _bilinear(srcs[s], uv)
+        hz = depth_hyp * a[None, ..., 2] + b[2]
+        iz = 1.0 / jnp.where(hz > 1e-3, hz, 1e-3)
+        u = (depth_hyp * a[None, ..., 0] + b[0]) * iz
+        v = (depth_hyp * a[None, ..., 1] + b[1]) * iz
+        val, _ = _bilinear_flat(flat, hs, ws, u, v)
         # the patch is inside when its centre is, with a margin of radius + 1 pixels
         # (neighbouring pixels land about one pixel apart): saves a box sum
-        hs, ws = srcs.shape[1:]
         m = radius + 1.0
-        inside = (z > 1e-3) & (uv[..., 0] >= m) & (uv[..., 1] >= m)
-        inside = inside & (uv[..., 0] <= ws - m) & (uv[..., 1] <= hs - m)
-        zn, ok, ref_std = zncc_volume(ref, val, inside, radius, patch_inside=True)
+        inside = (hz > 1e-3) & (u >= m) & (v >= m) & (u <= ws - m) & (v <= hs - m)
+        zn, nonflat = _zncc(ref, stats, val, radius)
+        ok = inside & nonflat
         cross = a[..., :2] * b[2] - b[None, None, :2] * a[..., 2:3]  # [H, W, 2]
-        zs = jnp.where(z > 1e-3, z, 1e-3)
-        par = depth_hyp * jnp.linalg.norm(cross, axis=-1)[None] / (zs * zs)
+        par = depth_hyp * jnp.linalg.norm(cross, axis=-1)[None] * (iz * iz)
         wgt = jnp.where(ok, jnp.clip(par / par_ref, 0.05, 1.0), 0.0)
+        zn = jnp.where(ok, zn, -1.0)
         total = total + wgt * zn
         informative = ok & (par >= par_ref)
         worst = jnp.where(informative, jnp.minimum(worst, zn), worst)
@@ -273,7 +299,7 @@ def _sweep(ref, srcs, a_s, b_s, depth_hyp, radius, par_ref):
         wsum = wsum + wgt
         count = count + ok.astype(jnp.float32)
     mean = jnp.where(count > 0, total / jnp.maximum(wsum, 1e-6), -1.0)
-    return mean, count, ref_std, worst, per_src
+    return mean, count, jnp.sqrt(stats[2]), worst, per_src
 
 
 def _downsample(x: Array, f: int) -> Array:
@@ -349,8 +375,9 @@ def plane_sweep_depth(
       radius, coarse_radius: ZNCC patch half-sizes at full and coarse resolution.
       coarse_factor: downsampling of the coarse sweep (static, divides H and W).
       coarse_chunk_size: planes per `jax.lax.map` step of the coarse sweep (static).
-      coarse_sources: use only the first this many sources in the coarse sweep (static;
-        e.g. the previous keyframes, whose baselines are widest); None: all.
+      coarse_sources: use only the first this many *valid* sources (``src_valid``, order
+        kept) in the coarse sweep (static; e.g. the previous keyframes, whose baselines
+        are widest, and the other cameras until they exist); None: all.
       fine_span: width of the guided window around the coarse winner, in coarse planes.
       refine_passes: guided passes (static); each further pass narrows the window to
         +-1 step of the previous one.
@@ -391,19 +418,29 @@ def plane_sweep_depth(
     kc = ref_intrinsics / cf
     kcs = src_intrinsics / cf
     uv_c = _pixel_grid(w // cf, h // cf)
+    if nc < num_src and src_valid is not None:
+        # the coarse sweep takes the first nc *valid* sources (order kept): with the
+        # previous keyframes first, the other cameras stand in until they exist
+        order = jnp.argsort((~src_valid).astype(jnp.int32), stable=True)[:nc]
+    else:
+        order = jnp.arange(nc)
     a_c, b_c = [], []
-    for s in range(num_src):
-        a, b = _warp_terms(src_from_ref[s], kc, kcs[s], uv_c)
+    for s in range(nc):
+        a, b = _warp_terms(src_from_ref[order[s]], kc, kcs[order[s]], uv_c)
         a_c.append(a)
         b_c.append(b)
     inv_lo, inv_hi = 1.0 / max_depth, 1.0 / min_depth
     inv_planes = inv_lo + (inv_hi - inv_lo) * jnp.linspace(0.0, 1.0, num_depths)
     inv_step = (inv_hi - inv_lo) / (num_depths - 1)
     hyp_c = jnp.broadcast_to((1.0 / inv_planes)[:, None, None], (num_depths, h // cf, w // cf))
-    ref_c, src_c = _downsample(ref_g, cf), _downsample(src_g[:nc], cf)
+    ref_c, src_c = _downsample(ref_g, cf), _downsample(src_g[order], cf)
+
+    stats_c = _ref_stats(ref_c, coarse_radius)
+    flat_c = [(src_c[s].ravel(), h // cf, w // cf) for s in range(nc)]
 
     def coarse_chunk(hyp):
-        return _sweep(ref_c, src_c, a_c[:nc], b_c[:nc], hyp, coarse_radius, min_parallax / cf)[0]
+        return _sweep(ref_c, stats_c, flat_c, a_c, b_c, hyp, coarse_radius,
+                      min_parallax / cf)[0]
 
     # planes in chunks (lax.map): the working set stays in cache, ~1.5x faster on CPU
     chunk = coarse_chunk_size if num_depths % coarse_chunk_size == 0 else num_depths
@@ -460,9 +497,12 @@ def plane_sweep_depth(
         a_f.append(a)
         b_f.append(b)
 
+    stats_f = _ref_stats(ref_g, radius)
+    flat_f = [(src_g[s].ravel(), h, w) for s in range(num_src)]
+
     def refine(inv_hyp, step):
         score_f, count_f, ref_std, worst_f, per_src = _sweep(
-            ref_g, src_g, a_f, b_f, 1.0 / inv_hyp, radius, min_parallax
+            ref_g, stats_f, flat_f, a_f, b_f, 1.0 / inv_hyp, radius, min_parallax
         )
         j = jnp.argmax(score_f, axis=0)
         s0 = jnp.max(score_f, axis=0)
@@ -499,7 +539,8 @@ def plane_sweep_depth(
     for s in range(num_src):
         uv0, z0 = _project_hyp(a_f[s], b_f[s], depth[None])
         uv1, z1 = _project_hyp(a_f[s], b_f[s], depth[None] * 1.01)
-        _, ins = _bilinear(src_g[s], uv0[0])
+        u0, v0 = uv0[0, ..., 0], uv0[0, ..., 1]
+        ins = (u0 >= 0.5) & (v0 >= 0.5) & (u0 <= w - 0.5) & (v0 <= h - 0.5)
         ok = ins & (z0[0] > 1e-3) & (z1[0] > 1e-3)
         if src_valid is not None:
             ok = ok & src_valid[s]
