@@ -55,6 +55,8 @@ def test_tiny_end_to_end_outputs(tiny_run):
         assert key in m and key in out, key
     # tiny: 4 timesteps, t = 2 held out -> keyframes at t = 0, 1, 3
     assert m["keyframes"] == 3 and m["test_views"] == 3
+    assert out["generated"] is True  # the built-in scene, rendered into the cache
+    assert out["image_sizes"] == [[64, 48]] * 3 and len(out["cameras"]) == 3
     assert set(m["stage_ms"]) == {"features_tracking", "depth", "insertion", "optimization",
                                   "scheduling"}
     assert m["num_gaussians"] > 0 and m["peak_gaussians"] >= m["num_gaussians"]
@@ -103,6 +105,7 @@ def test_rerun_resumes_and_other_config_refuses(tiny_run, cache):
     again = _run(f"--config.data.cache_dir={cache}", f"--workdir={wd}")
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resuming" in again.stderr
+    assert json.loads(again.stdout.strip().splitlines()[-1])["generated"] is False  # cached
     after = json.loads((wd / "metrics.json").read_text())
     assert after["num_gaussians"] == before["num_gaussians"]
     assert after["test_psnr"] == pytest.approx(before["test_psnr"], abs=1e-6)
@@ -240,3 +243,23 @@ def test_tree_json_of_a_camera_tree_is_json():
     assert d == {"central": 1, "parent": [1, -1, 1], "layer": [1, 0, 1], "order": [1, 0, 2],
                  "layer_roots": [1], "dropped": []}
     assert tree_json(None) is None and tree_json(d) is d
+
+
+@pytest.mark.slow
+def test_tiny_track_end_to_end_writes_every_export(cache, tmp_path):
+    """The real method (bootstrap + tracking, `configs/tiny_track.py`) through the exports:
+    the README's default run is this mode, and rig.json then carries the camera tree."""
+    wd = tmp_path / "wd"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-m", "experiments.reconstruct",
+                           "--config=configs/tiny_track.py", f"--config.data.cache_dir={cache}",
+                           f"--workdir={wd}"], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    rig = json.loads((wd / "rig.json").read_text())
+    assert rig["pose_source"] == "track" and rig["tree"]["central"] == rig["central_index"]
+    assert len(rig["tree"]["parent"]) == 3
+    m = json.loads((wd / "metrics.json").read_text())
+    assert m["keyframes"] >= 1 and np.isfinite(m["test_psnr"])
+    for name in ("point_cloud.ply", "flythrough.mp4", "colmap/cameras.txt"):
+        assert (wd / name).is_file(), name
