@@ -71,10 +71,11 @@ def get_config() -> ml_collections.ConfigDict:
     # One capacity bucket for the whole default run: every growth recompiles the training
     # step (one compile per LOD level, ~50 s each at load 9 on 2 cores).
     config.optim.gaussian_capacity = 131072
-    # Static (tile, Gaussian) pair capacity per camera at full resolution (coarser LOD
-    # levels divide it by n^2); 0: the renderer's default (16 x capacity). Overflow is
-    # counted in the log ("overflow").
-    config.optim.max_intersections = 1 << 20
+    # Starting (tile, Gaussian) pair capacity per camera at full resolution (LOD level
+    # with factor n starts at this / n); a step that needs more is redone exactly with
+    # the next power-of-two bucket (one compile each). 0: size every level from a first
+    # count. The binning sort and raster work lists scale with it: keep it tight.
+    config.optim.max_intersections = 1 << 17
     config.optim.keyframe_capacity = 64
     config.optim.refine_iters = 0  # offline refinement after the stream
 

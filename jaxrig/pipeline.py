@@ -63,8 +63,13 @@ __all__ = [
     "evaluate_views",
     "fill_uncovered",
     "keyframe_depth",
+    "ExactKeyframeRender",
+    "ExactTrain",
+    "ViewRenderer",
+    "initial_capacities",
     "make_steps",
     "render_views",
+    "view_intersections",
 ]
 
 _C0 = 0.28209479177387814
@@ -346,15 +351,60 @@ def render_views(
     width: int,
     height: int,
     background: Array | None = None,
+    max_intersections: int | None = None,
 ) -> Array:
     """Render ``V`` views: ``cam_from_world [V, 7]`` (wxyz_xyz), ``intrinsics [V, 4]`` →
-    ``rgb [V, H, W, 3]`` clipped to [0, 1]."""
+    ``rgb [V, H, W, 3]`` clipped to [0, 1]. ``max_intersections``: static (tile,
+    Gaussian) capacity per view (None: the renderer's default, ``16 N`` — slow for large
+    capacities; `ViewRenderer` picks a tight exact one)."""
     from jaxrig.render import render
 
     def one(p, i):
-        return render(gaussians, jaxlie.SE3(p), i, width, height, background).rgb
+        return render(gaussians, jaxlie.SE3(p), i, width, height, background,
+                      max_intersections=max_intersections).rgb
 
     return jnp.clip(jax.vmap(one)(cam_from_world, intrinsics), 0.0, 1.0)
+
+
+def view_intersections(gaussians: Gaussians, cam_from_world: Array, intrinsics: Array,
+                       width: int, height: int) -> Array:
+    """``[V]`` int32: (tile, Gaussian) pairs an exact render of each view needs."""
+    from jaxrig.render import count_intersections
+
+    return jax.vmap(lambda p, i: count_intersections(gaussians, jaxlie.SE3(p), i, width,
+                                                     height))(cam_from_world, intrinsics)
+
+
+class ViewRenderer:
+    """Exact `render_views` with a tight pair capacity (host callable, jitted inside).
+
+    Each call counts the pairs the views need (`view_intersections`, projection only)
+    and renders with the smallest power-of-two bucket ``>= headroom ×`` that count, never
+    below ``minimum`` and never shrinking, so nothing is ever truncated and the number
+    of compilations stays at a handful per Gaussian capacity.
+    ``__call__(gaussians, cam_from_world [V, 7], intrinsics [V, 4]) -> rgb [V, H, W, 3]``.
+    """
+
+    def __init__(self, width: int, height: int, background: Array | None = None,
+                 minimum: int = 4096, headroom: float = 1.5):
+        self.width, self.height = int(width), int(height)
+        self.capacity = int(minimum)
+        self.headroom = float(headroom)
+        self._count = jax.jit(functools.partial(view_intersections, width=self.width,
+                                                height=self.height))
+        self._render = jax.jit(functools.partial(render_views, width=self.width,
+                                                 height=self.height, background=background),
+                               static_argnames="max_intersections")
+
+    def __call__(self, gaussians: Gaussians, cam_from_world: Array, intrinsics: Array) -> Array:
+        need = int(jnp.max(self._count(gaussians, cam_from_world, intrinsics)))
+        if need > self.capacity:
+            self.capacity = opt.intersection_bucket(need, self.headroom)
+        return self._render(gaussians, cam_from_world, intrinsics,
+                            max_intersections=self.capacity)
+
+    def _cache_size(self) -> int:
+        return int(self._render._cache_size())
 
 
 def evaluate_views(
@@ -417,9 +467,89 @@ def keyframe_central_poses(state: ReconState) -> Array:
 # -------------------------------------------------------------------------- jitting
 
 
+class ExactTrain:
+    """The training step as a host callable: ``(optim, sched, slot, level) -> (optim,
+    sched, metrics)`` — one jitted `jaxrig.optimize.optimize_step` through
+    `jaxrig.optimize.capacity_step` (per-LOD-level (tile, Gaussian) capacity buckets in
+    ``capacities``; a step that would overflow is redone with a larger bucket, so every
+    step is exact), then the scheduler update of that keyframe.
+
+    The pair capacity sets the size of the binning sort and of the rasterizer's work
+    lists, so a tight one roughly halves a full-resolution step against a worst-case
+    static one; buckets only grow (each new bucket is one ~25 s compile on 2 cores).
+    """
+
+    def __init__(self, update_sched: Callable, capacities: dict[int, int],
+                 headroom: float = 2.0):
+        self.optimize = jax.jit(opt.optimize_step)
+        self.update_sched = update_sched
+        self.capacities = capacities
+        self.headroom = float(headroom)
+
+    def __call__(self, optim, sched, slot, level: int):
+        optim, m = opt.capacity_step(self.optimize, optim, slot, int(level),
+                                     self.capacities, self.headroom)
+        sched = self.update_sched(sched, jnp.asarray(slot, jnp.int32), jnp.int32(level),
+                                  m["render_x"])
+        return optim, sched, m
+
+    def _cache_size(self) -> int:
+        return int(self.optimize._cache_size())
+
+
+class ExactKeyframeRender:
+    """The current model's render of keyframe ``slot`` at full resolution, exact:
+    ``(optim, slot) -> (rgb [K, H, W, 3] in [0, 1], alpha [K, H, W])`` (for insertion and
+    the fill). Shares the full-resolution capacity bucket of `ExactTrain`."""
+
+    def __init__(self, capacities: dict[int, int], level: int, headroom: float = 2.0):
+        self.capacities = capacities
+        self.level = int(level)
+        self.headroom = float(headroom)
+
+        def render_kf(optim, slot, cap):
+            rgb, res = opt.render_keyframe(optim.params, optim.alive, optim.keyframes, slot,
+                                           self.level, optim.config, cap)
+            return (jnp.clip(rgb, 0.0, 1.0), res.alpha, jnp.sum(res.overflow),
+                    jnp.max(res.num_intersections))
+
+        self._render = jax.jit(render_kf, static_argnums=2)
+
+    def __call__(self, optim, slot):
+        caps = self.capacities
+        if self.level not in caps:
+            caps[self.level] = opt.intersection_bucket(
+                opt._count_jit(optim, jnp.asarray(slot, jnp.int32), self.level), self.headroom)
+        while True:
+            rgb, alpha, over, need = self._render(optim, slot, caps[self.level])
+            if int(over) == 0:
+                return rgb, alpha
+            caps[self.level] = opt.intersection_bucket(int(need), self.headroom)
+
+    def _cache_size(self) -> int:
+        return int(self._render._cache_size())
+
+
+def initial_capacities(optim_config: opt.OptimConfig) -> dict[int, int]:
+    """Per-LOD-level starting (tile, Gaussian) buckets from
+    ``OptimConfig.max_intersections`` (full resolution, per camera): level with factor n
+    starts at the power of two ``>= max_intersections / n`` — not ``/ n²``: Gaussians
+    larger than a tile cover as many tiles at every level, so coarse levels keep
+    relatively more pairs. Empty when ``max_intersections`` is None (then every level is
+    sized from a first count)."""
+    mi = optim_config.max_intersections
+    if mi is None:
+        return {}
+    return {lvl: opt.intersection_bucket(max(int(mi) // int(n), 1), 1.0)
+            for lvl, n in enumerate(optim_config.lod_factors)}
+
+
 @dataclasses.dataclass
 class Steps:
-    """The jitted step functions of one pipeline (one compilation per shape bucket)."""
+    """The step functions of one pipeline: jitted pure functions, and three host
+    callables that manage exact (tile, Gaussian) capacity buckets around jitted
+    renders (`ExactTrain`, `ExactKeyframeRender`, `ViewRenderer`). One compilation per
+    shape bucket and LOD level, never one per keyframe."""
 
     depth: Callable
     insert: Callable
@@ -443,38 +573,31 @@ class Steps:
 
 
 def make_steps(config: PipelineConfig, width: int, height: int) -> Steps:
-    """Jit the pipeline's step functions for images of ``width × height``."""
+    """The step functions for images of ``width × height`` (see `Steps`)."""
     s = sch.frequency_scheduler(config.scheduler)
     ocfg = config.optim
     factors = tuple(ocfg.lod_factors)
-
-    def render_kf(optim, slot):
-        rgb, res = opt.render_keyframe(optim.params, optim.alive, optim.keyframes, slot,
-                                       len(factors) - 1, optim.config)
-        return jnp.clip(rgb, 0.0, 1.0), res.alpha
 
     def sample(sched, key):
         key, sub = jax.random.split(key)
         slot = s.sample(sched, sub)
         return key, slot, sched.level[slot]
 
-    def train(optim, sched, slot, level):
-        optim, m = opt.optimize_step(optim, opt.Batch(slot, level))
-        sched = s.update(sched, slot, level, m["render_x"])
-        return optim, sched, m
-
+    caps = initial_capacities(ocfg)
+    sched_update = jax.jit(s.update)
+    full = len(factors) - 1
     return Steps(
         depth=jax.jit(functools.partial(keyframe_depth, settings=config.depth)),
         insert=jax.jit(functools.partial(sampling.insert_timestep, config=config.insert)),
         fill=jax.jit(functools.partial(fill_uncovered, settings=config.depth)),
-        render_kf=jax.jit(render_kf),
-        train=jax.jit(train, static_argnums=(3,)),
+        render_kf=ExactKeyframeRender(caps, full),
+        train=ExactTrain(sched_update, caps),
         sample=jax.jit(sample),
-        sched_update=jax.jit(s.update),
+        sched_update=sched_update,
         sched_add=jax.jit(s.add),
         gt_x=jax.jit(lambda imgs: sch.gt_spectral_pyramid(imgs, factors)),
-        views=jax.jit(functools.partial(render_views, width=width, height=height,
-                                        background=jnp.asarray(ocfg.background))),
+        views=ViewRenderer(width, height, background=jnp.asarray(ocfg.background),
+                           minimum=caps.get(full, 4096)),
     )
 
 
