@@ -17,7 +17,7 @@ Algorithm (all vectorised over pixels x depth hypotheses, no Python loop over pi
    where ``prior_valid``. Each pixel is warped at its own hypothesis, so a patch
    follows the prior surface rather than a fronto-parallel plane.
 3. **Cost**: zero-mean normalised cross-correlation (ZNCC) of grey ``(2r+1)^2``
-   patches, averaged over the sources in which the patch projects inside the image in
+   patches (clipped by the image border, so border pixels are matched too), averaged over the sources in which the patch projects inside the image in
    front of the camera, each weighted by its parallax (so a tiny rig baseline cannot
    outvote a wide temporal one). Sub-hypothesis precision by a parabola through the
    best score and its two neighbours (in inverse depth).
@@ -215,17 +215,28 @@ def _project_hyp(a: Array, b: Array, depth: Array) -> tuple[Array, Array]:
     return uv, z
 
 
+def _taps(h: int, w: int, radius: int) -> np.ndarray:
+    """``[H, W]`` number of taps of each ``(2r+1)^2`` patch inside the image (host constant)."""
+    def one(n):
+        i = np.arange(n)
+        return (np.minimum(i, radius) + np.minimum(n - 1 - i, radius) + 1).astype(np.float32)
+    return np.outer(one(h), one(w))
+
+
 def _ref_stats(ref: Array, radius: int):
     """Box statistics of the reference, computed once per level: ``(inv_taps, mean, var,
-    usable)`` (``[H, W]`` or scalars); ``usable`` is False where the patch leaves the image."""
+    usable)``, each ``[H, W]``.
+
+    A patch that the image border clips is used with the taps it has (``inv_taps`` is
+    one over their number): border pixels are matched, not dropped. ``usable`` (all
+    True) is kept for callers that mask more.
+    """
     hh, ww = ref.shape
-    n = float((2 * radius + 1) ** 2)
-    iy = jnp.arange(hh)[:, None]
-    ix = jnp.arange(ww)[None, :]
-    usable = (iy >= radius) & (iy < hh - radius) & (ix >= radius) & (ix < ww - radius)
-    mr = _box_sum(ref, radius) / n
-    vr = jnp.maximum(_box_sum(ref * ref, radius) / n - mr * mr, 0.0)
-    return 1.0 / n, mr, vr, usable
+    inv_taps = jnp.asarray(1.0 / _taps(hh, ww, radius))
+    usable = jnp.ones((hh, ww), bool)
+    mr = _box_sum(ref, radius) * inv_taps
+    vr = jnp.maximum(_box_sum(ref * ref, radius) * inv_taps - mr * mr, 0.0)
+    return inv_taps, mr, vr, usable
 
 
 def _zncc(ref: Array, stats, warped: Array, radius: int, eps: float = 1e-6):
@@ -233,9 +244,10 @@ def _zncc(ref: Array, stats, warped: Array, radius: int, eps: float = 1e-6):
     [D, H, W]``, and the mask ``(vw > eps) & (vr > eps) & usable``. Three separate box
     sums: stacking them into one array was measured 2x slower on XLA CPU."""
     inv_taps, mr, vr, usable = stats
-    mw = _box_sum(warped, radius) * inv_taps
-    vw = jnp.maximum(_box_sum(warped * warped, radius) * inv_taps - mw * mw, 0.0)
-    cov = _box_sum(warped * ref[None], radius) * inv_taps - mw * mr[None]
+    it = inv_taps[None]
+    mw = _box_sum(warped, radius) * it
+    vw = jnp.maximum(_box_sum(warped * warped, radius) * it - mw * mw, 0.0)
+    cov = _box_sum(warped * ref[None], radius) * it - mw * mr[None]
     z = cov * jax.lax.rsqrt(jnp.maximum(vr[None] * vw, eps * eps))
     return jnp.clip(z, -1.0, 1.0), (vw > eps) & ((vr > eps) & usable)[None]
 
@@ -246,17 +258,19 @@ def zncc_volume(
 ):
     """ZNCC of ``(2r+1)^2`` patches of ``ref [H, W]`` against each ``warped [D, H, W]``.
 
-    Returns ``(zncc [D, H, W], ok [D, H, W], ref_std [H, W])``; ``ok`` is True where every
-    tap of the warped patch was ``inside`` and both patches have non-zero variance. With
-    ``patch_inside=True`` the caller's ``inside`` already says that per patch (no box sum).
+    Patches are clipped by the image border: a border pixel is compared over the taps
+    of its patch that lie inside the image. Returns ``(zncc [D, H, W], ok [D, H, W],
+    ref_std [H, W])``; ``ok`` is True where every in-image tap of the warped patch was
+    ``inside`` and both patches have non-zero variance. With ``patch_inside=True`` the
+    caller's ``inside`` already says that per patch (no box sum).
     """
     stats = _ref_stats(ref, radius)
     z, nonflat = _zncc(ref, stats, warped, radius, eps)
     if patch_inside:
         full = inside
     else:
-        n = float((2 * radius + 1) ** 2)
-        full = _box_sum(inside.astype(jnp.float32), radius) > n - 0.5
+        taps = jnp.asarray(_taps(*ref.shape, radius))
+        full = _box_sum(inside.astype(jnp.float32), radius) > taps[None] - 0.5
     ok = full & nonflat
     return jnp.where(ok, z, -1.0), ok, jnp.sqrt(stats[2])
 

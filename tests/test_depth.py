@@ -76,7 +76,14 @@ def test_fronto_parallel_textured_plane_gives_its_exact_depth():
     assert valid[interior].mean() > 0.4  # the rest falls outside the sources
     err = np.abs(depth[valid] - PLANE_Z) / PLANE_Z
     assert np.median(err) < 0.005
-    assert np.percentile(err, 80) < 0.02  # a weakly textured clump (the helmet) is worse
+    inner = np.abs(depth[valid & interior] - PLANE_Z) / PLANE_Z
+    assert np.percentile(inner, 80) < 0.02  # a weakly textured clump (the helmet) is worse
+    # border pixels are matched with the part of their patch inside the image; here the
+    # sources' texture ends at the reference border (black beyond, mixed in by bilinear
+    # taps), so they are a little worse
+    ring = valid & ~interior
+    assert ring.sum() > 0.2 * (~interior).sum()
+    assert np.median(np.abs(depth[ring] - PLANE_Z) / PLANE_Z) < 0.03
     assert (np.asarray(res.confidence)[valid] > 0).all()
     assert (depth[~valid] == 0).all() and (np.asarray(res.confidence)[~valid] == 0).all()
 
@@ -148,15 +155,19 @@ def test_zncc_volume_matches_brute_force():
     r = 2
     zn, ok, _ = D.zncc_volume(jnp.asarray(ref), jnp.asarray(warped), jnp.asarray(inside), r)
     zn, ok = np.asarray(zn), np.asarray(ok)
-    for d, y, x in [(0, 5, 5), (2, 10, 12), (1, 7, 7), (1, 5, 6), (0, 2, 2), (2, 17, 21)]:
-        a = ref[y - r : y + r + 1, x - r : x + r + 1].ravel().astype(np.float64)
-        b = warped[d, y - r : y + r + 1, x - r : x + r + 1].ravel().astype(np.float64)
+    # interior pixels, and border pixels whose patch the image clips (compared over the
+    # taps inside the image)
+    for d, y, x in [(0, 5, 5), (2, 10, 12), (1, 7, 7), (1, 5, 6), (0, 2, 2), (2, 17, 21),
+                    (0, 1, 0), (2, 0, 23), (1, 19, 12), (0, 0, 0), (1, 1, 10)]:
+        ys = slice(max(y - r, 0), y + r + 1)
+        xs = slice(max(x - r, 0), x + r + 1)
+        a = ref[ys, xs].ravel().astype(np.float64)
+        b = warped[d, ys, xs].ravel().astype(np.float64)
         want = np.corrcoef(a, b)[0, 1]
-        patch_inside = inside[d, y - r : y + r + 1, x - r : x + r + 1].all()
+        patch_inside = inside[d, ys, xs].all()
         assert bool(ok[d, y, x]) == bool(patch_inside)
         if patch_inside:
             np.testing.assert_allclose(zn[d, y, x], want, atol=1e-4)
-    assert not ok[:, 1, :].any()  # patch leaves the image
 
 
 def test_relative_poses_and_sparse_range():
