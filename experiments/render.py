@@ -26,16 +26,14 @@ def main(argv):
     from experiments import common
 
     common.setup_jax()
-    import functools
 
     import imageio.v2 as imageio
-    import jax
     import jax.numpy as jnp
     import jaxlie
 
     from jaxrig.io.ply import read_ply
     from jaxrig.io.tum import read_tum
-    from jaxrig.pipeline import render_views
+    from jaxrig.pipeline import ViewRenderer
     from jaxrig.sampling import next_capacity
 
     wd = os.path.abspath(_WORKDIR.value)
@@ -54,7 +52,7 @@ def main(argv):
     intr = jnp.asarray([[rig["intrinsics"][n][k] for k in ("fx", "fy", "cx", "cy")]
                         for n in names], jnp.float32)
     row = {t: i for i, t in enumerate(rig["trajectory_timesteps"])}
-    fn = jax.jit(functools.partial(render_views, width=w, height=h))
+    fn = ViewRenderer(w, h)  # exact, with a tight (tile, Gaussian) capacity
 
     def views(t):
         poses = [jaxlie.SE3.from_matrix(jnp.asarray(np.linalg.inv(trajs[n].matrices()[row[t]]),

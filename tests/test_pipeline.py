@@ -99,6 +99,19 @@ def test_tiny_exports_load_in_independent_readers(tiny_run):
     assert len(frames) == 4 and frames[0].shape[1] >= 3 * 64 - 2
 
 
+def test_render_from_exports_matches_the_job_renders(tiny_run, tmp_path):
+    """`experiments.render` re-renders the held-out views from the PLY, TUM and rig.json
+    alone (no checkpoint) and gets the job's own renders back (8-bit rounding only)."""
+    wd, _ = tiny_run
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-m", "experiments.render", f"--workdir={wd}",
+                           f"--out={tmp_path / 'rr'}"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["views"] == 3 and out["max_abs_diff_vs_job_renders"] <= 1
+
+
 def test_rerun_resumes_and_other_config_refuses(tiny_run, cache):
     wd, first = tiny_run
     before = json.loads((wd / "metrics.json").read_text())
