@@ -52,6 +52,7 @@ __all__ = [
     "central_ba",
     "central_cols",
     "central_jacobians",
+    "camera_std",
     "central_residuals",
     "dense_lm_step",
     "huber_cost",
@@ -69,6 +70,7 @@ __all__ = [
     "rig_ba",
     "rig_cols",
     "rig_jacobians",
+    "rig_focal_std",
     "rig_residuals",
     "schur_lm",
     "schur_lm_step",
@@ -466,6 +468,44 @@ def schur_lm_step(residual_fn, cams, points, pt_idx, obs, mask, free, lam, huber
     return dc, dp, cost
 
 
+def camera_std(residual_fn, cams, points, pt_idx, obs, mask, free, huber, jacobian_fn=None):
+    """Standard deviations of the free camera-side parameters at a solution (Gauss–Newton).
+
+    The marginal covariance of the camera block is the inverse of the Schur complement
+    ``S = Hcc - W V⁻¹ Wᵀ`` (points eliminated, so their uncertainty is accounted for),
+    scaled by the residual variance per coordinate (``cost``-free: the IRLS-weighted sum of
+    squares over ``2 · inliers - n_free - 3 P``). Fixed (gauge) entries get 0.
+
+    Returns:
+      ``[n]`` standard deviations, in the units of the tangent (log-focal: relative focal).
+    """
+    n = free.shape[0]
+    P = points.shape[0]
+    r, depth = residual_fn(cams, _zeros_local(obs, points.dtype), points[pt_idx], obs)
+    # Points seen by fewer than two kept observations have no depth: leave them out.
+    valid0 = mask & (depth > 1e-6) & jnp.all(jnp.isfinite(r), -1)
+    cnt = jnp.zeros((P,), jnp.int32).at[pt_idx].add(valid0.astype(jnp.int32))
+    mask = valid0 & (cnt[pt_idx] >= 2)
+    Hcc, _, V, _, W, _ = _normal_equations(residual_fn, cams, points, pt_idx, obs, mask, n,
+                                           huber, jacobian_fn)
+    _, _, w, _ = _robust(r, depth, mask, huber)
+    r = jnp.where(mask[:, None], r, 0.0)
+    fm = free.astype(Hcc.dtype)
+    A = Hcc * (fm[:, None] * fm[None, :]) + jnp.diag(1.0 - fm)
+    W = W * fm[None, :, None]
+    Vs = V + 1e-9 * jnp.eye(3, dtype=V.dtype)[None]
+    Vinv = jnp.linalg.inv(Vs)
+    Y = jnp.einsum("pna,pab->pnb", W, Vinv)
+    Yf = jnp.transpose(Y, (1, 0, 2)).reshape(n, 3 * P)
+    Wf = jnp.transpose(W, (1, 0, 2)).reshape(n, 3 * P)
+    S = A - Yf @ Wf.T
+    seen = jnp.zeros((P,), jnp.int32).at[pt_idx].add((w > 0).astype(jnp.int32)) > 0
+    dof = jnp.maximum(2.0 * jnp.sum(w > 0) - jnp.sum(fm) - 3.0 * jnp.sum(seen), 1.0)
+    sigma2 = jnp.sum(w[:, None] * r**2) / dof
+    cov = jnp.linalg.inv(S)
+    return jnp.sqrt(jnp.maximum(jnp.diagonal(cov), 0.0) * sigma2) * fm
+
+
 def dense_lm_step(residual_fn, cams, points, pt_idx, obs, mask, free, lam, huber):
     """Reference for `schur_lm_step`: the same step from the full dense normal equations.
 
@@ -639,6 +679,13 @@ def rig_ba(
     Returns:
       ``(RigCams, points [P, 3], LMInfo)``.
     """
+    free, obs = _rig_problem(cams, cam_idx, frame_idx, uv, principal, central)
+    return schur_lm(rig_residuals, cams, points, pt_idx, obs, mask, free, config,
+                    rig_jacobians)
+
+
+def _rig_problem(cams: RigCams, cam_idx, frame_idx, uv, principal, central: int):
+    """Gauge mask ``free`` and observation dict of the joint rig BA."""
     K = cams.log_focal.shape[0]
     T = cams.central_from_world.wxyz_xyz.shape[0]
     free = jnp.ones((7 * K + 6 * T,), bool)
@@ -649,8 +696,17 @@ def rig_ba(
     free = free.at[7 * K + 6 * (T - 1) + i_s].set(T < 2)
     obs = {"cam": cam_idx, "frame": frame_idx, "uv": uv, "principal": principal,
            "cols": rig_cols(cam_idx, frame_idx, K)}
-    return schur_lm(rig_residuals, cams, points, pt_idx, obs, mask, free, config,
-                    rig_jacobians)
+    return free, obs
+
+
+def rig_focal_std(cams: RigCams, points, pt_idx, cam_idx, frame_idx, uv, mask, principal,
+                  central: int, huber: float = 1.0) -> Array:
+    """``[K]`` standard deviation of each camera's log-focal (≈ relative focal error) at a
+    joint rig BA solution (`camera_std`; ``mask`` = the BA's final inliers)."""
+    free, obs = _rig_problem(cams, cam_idx, frame_idx, uv, principal, central)
+    K = cams.log_focal.shape[0]
+    return camera_std(rig_residuals, cams, points, pt_idx, obs, mask, free, huber,
+                      rig_jacobians)[:K]
 
 
 def normalize_scale(

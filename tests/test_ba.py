@@ -223,3 +223,34 @@ def test_normalize_scale_sets_mean_step():
         p0 = ba.se3_apply_one(jaxlie.SE3(cfw.wxyz_xyz[t]), pts)
         p1 = ba.se3_apply_one(jaxlie.SE3(out.wxyz_xyz[t]), pts2)
         np.testing.assert_allclose(p0[:, :2] / p0[:, 2:], p1[:, :2] / p1[:, 2:], atol=1e-5)
+
+
+def test_camera_std_equals_dense_covariance():
+    # The Schur-complement marginal covariance equals the camera block of the inverse of
+    # the full (cameras + points) Gauss-Newton matrix, with the gauge columns removed.
+    cfw, pts, pi, fi, uv = make_problem(T=4, P=30, noise=0.5)
+    cams = ba.CentralCams(jnp.log(jnp.float32(F)), cfw)
+    mask = jnp.ones(uv.shape[0], bool)
+    T = 4
+    free = jnp.ones((1 + 6 * T,), bool).at[1:7].set(False)
+    i_s = int(jnp.argmax(jnp.abs(cfw.wxyz_xyz[T - 1, 4:])))
+    free = free.at[1 + 6 * (T - 1) + i_s].set(False)
+    obs = {"frame": fi, "uv": uv, "principal": PP, "cols": ba.central_cols(fi)}
+    std = jax.jit(ba.camera_std, static_argnums=(0, 7, 8))(
+        ba.central_residuals, cams, pts, pi, obs, mask, free, 1e6, ba.central_jacobians)
+    n, P = free.shape[0], pts.shape[0]
+
+    def res_all(x):
+        return ba.central_residuals(cams, x[:n][obs["cols"]],
+                                    (pts + x[n:].reshape(P, 3))[pi], obs)[0]
+
+    x0 = jnp.zeros((n + 3 * P,), jnp.float32)
+    J = np.asarray(jax.jacfwd(res_all)(x0), np.float64).reshape(-1, n + 3 * P)
+    r = np.asarray(res_all(x0), np.float64).ravel()
+    keep = np.concatenate([np.asarray(free), np.ones(3 * P, bool)])
+    Jf = J[:, keep]
+    cov = np.linalg.inv(Jf.T @ Jf)
+    sigma2 = r @ r / (len(r) - Jf.shape[1])
+    ref = np.zeros(n)
+    ref[np.asarray(free)] = np.sqrt(np.diag(cov)[: int(np.sum(free))] * sigma2)
+    np.testing.assert_allclose(np.asarray(std), ref, rtol=0.05, atol=1e-7)
