@@ -31,11 +31,17 @@ buckets so a second run with similar sizes does not recompile):
    parent's frames (all timesteps, so a side camera can reuse what the front camera saw
    earlier) and those of every other registered camera at neighbouring timesteps;
    correspondences with already registered 3D points are kept, and the batched
-   JAX PnP RANSAC with unknown focal (`jaxrig.ransac`) runs for all (camera, timestep)
-   problems of the layer at once. The timestep with the lowest reprojection error (among
-   those with enough inliers) gives the initial ``cam_from_central``, refined with the
-   optimistix mini BA (`jaxrig.ba.mini_ba`) over all timesteps with the rigid rig
-   constraint. Registering against the shared points aligns the scale.
+   JAX PnP RANSAC with unknown focal (`jaxrig.ransac`, the planar-safe P3P + focal-grid
+   solver) runs for all cameras of the layer at once. Each camera's problem pools its
+   N_init timesteps: a point observed at timestep t is moved into the central camera's
+   frame at t (``central_from_world[t] X``, the central poses being known), so the PnP
+   unknown is ``cam_from_central`` itself — the rigid rig constraint — and the thin
+   overlap strips of a ring rig's side cameras (12-40 correspondences per frame) add up.
+   (``pnp_per_timestep`` adds the paper's per-timestep estimates as candidates; the
+   candidate with the lowest truncated reprojection cost over all timesteps wins.) The
+   estimate is refined with the optimistix mini BA (`jaxrig.ba.mini_ba`) over all
+   timesteps with the rig constraint. Registering against the shared points aligns the
+   scale.
 6. A final joint rig BA (`jaxrig.ba.rig_ba`) over all focals, ``cam_from_central``,
    central poses and points (``joint_ba=True``), then the scale gauge again.
 
@@ -109,12 +115,20 @@ class BootstrapConfig:
       rig_ba: LM settings of the joint rig BA (the focal valley of a nearly straight
         trajectory is long and flat: it gets more iterations).
       pnp_hypotheses, pnp_threshold_px, min_pnp_inliers: batched PnP RANSAC settings.
+      pnp_focal_range, pnp_focal_steps: the PnP's focal grid (`jaxrig.ransac.p4p_focal_grid`),
+        log-spaced, as fractions of the image width (0.15-3.0: fields of view from about
+        150 to 19 degrees).
+      pnp_per_timestep: besides the pooled problem per camera (all timesteps in the
+        central frame), also solve one PnP per (camera, timestep) as extra candidates.
       cross_time_window: camera k's frame t is matched to its parent's frames
         ``|t - t'| <= window``.
       match_all_registered: also match against every registered camera (not only the
         parent) at neighbouring timesteps.
       joint_ba: run the final joint rig BA.
       drop_unconnected: drop cameras that overlap nothing (with a warning) instead of raising.
+      close_loops: before the joint BA, match camera pairs that overlap (by the registered
+        rig's viewing directions and fields of view) but are not parent and child in the
+        tree, and link their points (closes a ring rig's loop).
       target_step: scale gauge, mean step between consecutive central camera centres.
       seed: PRNG seed of the RANSAC.
     """
@@ -132,10 +146,14 @@ class BootstrapConfig:
     pnp_hypotheses: int = 512
     pnp_threshold_px: float = 3.0
     min_pnp_inliers: int = 20
+    pnp_focal_range: tuple[float, float] = (0.15, 3.0)
+    pnp_focal_steps: int = 40
+    pnp_per_timestep: bool = False
     cross_time_window: int = 8
     match_all_registered: bool = False
     joint_ba: bool = True
     drop_unconnected: bool = False
+    close_loops: bool = False
     target_step: float = 0.1
     seed: int = 0
 
@@ -419,6 +437,103 @@ def _camera_points(fk, pid_k, cfw_k, f, w, h, points_np, config, next_pid):
                  np.asarray(o_uv, np.float32).reshape(-1, 2))
 
 
+def _loop_pairs(tree, focal, cam_from_central, image_sizes, margin_deg=5.0):
+    """Registered camera pairs that are not parent and child but whose fields of view
+    overlap (angle between optical axes below the mean field of view minus a margin)."""
+    K = len(focal)
+    reg = [k for k in range(K) if tree.layer[k] >= 0]
+    axis = {}
+    for k in reg:
+        R = np.asarray(jaxlie.SE3(jnp.asarray(cam_from_central[k])).rotation().as_matrix())
+        axis[k] = R[2]  # camera k's optical axis in the central frame (row 3 of cam_from_central)
+    out = []
+    for a in reg:
+        for b in reg:
+            if b <= a or tree.parent[a] == b or tree.parent[b] == a:
+                continue
+            fov = [2 * np.degrees(np.arctan(image_sizes[c][0] / (2 * focal[c]))) for c in (a, b)]
+            ang = np.degrees(np.arccos(np.clip(axis[a] @ axis[b], -1, 1)))
+            if ang < 0.5 * (fov[0] + fov[1]) - margin_deg:
+                out.append((a, b))
+    return out
+
+
+def _close_loops(feats, pid_of, rig_obs, tree, focal, cam_from_central, image_sizes, config,
+                 diag):
+    """Associate the keypoints of overlapping non-tree camera pairs with each other's points.
+
+    For each pair from `_loop_pairs`, all frame pairs within ``cross_time_window`` are
+    matched (verified); a keypoint without a point takes the other camera's point by
+    majority vote (a new observation), and two different points matched to each other are
+    merged (union-find). The joint BA's robust rejection handles the few wrong ones.
+
+    Returns ``(rig_obs with point ids remapped and new observations, number of new links)``.
+    """
+    T = len(feats[0])
+    pairs = _loop_pairs(tree, focal, cam_from_central, image_sizes)
+    diag["loop_pairs"] = [list(p) for p in pairs]
+    if not pairs:
+        return rig_obs, 0
+    parent: dict[int, int] = {}
+
+    def find(x):
+        root = x
+        while parent.get(root, root) != root:
+            root = parent[root]
+        while parent.get(x, x) != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    new_obs = []
+    n_merge = 0
+    for a, b in pairs:
+        votes = {a: {}, b: {}}  # cam -> (t, keypoint) -> {pid: count}
+        for t in range(T):
+            for t2 in range(T):
+                if abs(t - t2) > config.cross_time_window:
+                    continue
+                pm = ft.match_pair(feats[a][t], feats[b][t2], config.features)
+                if pm.num_verified == 0:
+                    continue
+                pa = pid_of[a][t][pm.idx[:, 0]]
+                pb = pid_of[b][t2][pm.idx[:, 1]]
+                for ia, ib, qa, qb in zip(pm.idx[:, 0], pm.idx[:, 1], pa, pb, strict=True):
+                    if qb >= 0:
+                        d = votes[a].setdefault((t, int(ia)), {})
+                        d[int(qb)] = d.get(int(qb), 0) + 1
+                    if qa >= 0:
+                        d = votes[b].setdefault((t2, int(ib)), {})
+                        d[int(qa)] = d.get(int(qa), 0) + 1
+        for cam, other in ((a, b), (b, a)):
+            for (t, i), d in votes[cam].items():
+                q = max(d, key=d.get)
+                own = pid_of[cam][t][i]
+                if own < 0:
+                    pid_of[cam][t][i] = q
+                    new_obs.append((q, cam, t, feats[cam][t].uv[i]))
+                elif find(own) != find(q):
+                    parent[find(own)] = find(q)
+                    n_merge += 1
+    if new_obs:
+        rig_obs = rig_obs + [(np.asarray([o[0] for o in new_obs], np.int64),
+                              np.asarray([o[1] for o in new_obs], np.int64),
+                              np.asarray([o[2] for o in new_obs], np.int64),
+                              np.asarray([o[3] for o in new_obs], np.float32).reshape(-1, 2))]
+    # Remap merged point ids; keep one observation per (point, camera, timestep).
+    op = np.concatenate([o[0] for o in rig_obs]).astype(np.int64)
+    oc = np.concatenate([o[1] for o in rig_obs]).astype(np.int64)
+    ot = np.concatenate([o[2] for o in rig_obs]).astype(np.int64)
+    ou = np.concatenate([o[3] for o in rig_obs]).astype(np.float32)
+    if parent:
+        op = np.asarray([find(int(p)) for p in op], np.int64)
+    key = (op * (len(feats) + 1) + oc) * (T + 1) + ot
+    _, first = np.unique(key, return_index=True)
+    first = np.sort(first)
+    diag["loop_new_observations"] = len(new_obs)
+    diag["loop_merged_points"] = n_merge
+    return [(op[first], oc[first], ot[first], ou[first])], len(new_obs) + n_merge
+
+
 def _cam_from_world_mats(cam_from_central: jaxlie.SE3, central_from_world: jaxlie.SE3):
     """``[T, 3, 4]`` float64 cam_from_world of one camera from its rig transform."""
     A = np.asarray(cam_from_central.as_matrix(), np.float64)
@@ -461,10 +576,11 @@ def _central_ba(cams, points, pt_idx, frame_idx, uv, mask, principal, config):
 
 
 @functools.partial(jax.jit, static_argnames=("num_hypotheses", "threshold_px", "min_inliers"))
-def _pnp(key, points, uv, valid, principal, num_hypotheses, threshold_px, min_inliers):
+def _pnp(key, points, uv, valid, principal, focal_grid, num_hypotheses, threshold_px,
+         min_inliers):
     return ransac.pnp_ransac_batched(key, points, uv, valid, principal,
                                      num_hypotheses=num_hypotheses, threshold_px=threshold_px,
-                                     min_inliers=min_inliers)
+                                     min_inliers=min_inliers, focal_grid=focal_grid)
 
 
 _mini_ba = jax.jit(ba.mini_ba)
@@ -754,18 +870,44 @@ def bootstrap_from_features(
                         ks.append(ik)
                         ps.append(pid)
                 corr[(k, t)] = (np.asarray(ks, np.int64), np.asarray(ps, np.int64))
-        # 5b. Batched PnP over (camera, timestep) of this layer.
-        probs = [(k, t) for k in cams_layer for t in range(T)]
-        N = _bucket(max(len(corr[q][0]) for q in probs))
+        # 5b. Batched PnP. One pooled problem per camera: every timestep's 2D-3D pairs
+        # with the points moved into the central camera's frame at that timestep
+        # (``central_from_world[t] X``), so the unknown is ``cam_from_central`` itself (the
+        # rig constraint) and a side camera's thin overlap strips add up over the N_init
+        # frames. Optionally (``pnp_per_timestep``) also one problem per (camera, timestep)
+        # in world coordinates, as the paper does. Among a camera's estimates the one with
+        # the lowest truncated reprojection cost over all its timesteps (rig-constrained)
+        # initialises the mini BA.
+        cfw_mats = np.stack([np.asarray(jaxlie.SE3(r).as_matrix(), np.float64)
+                             for r in np.asarray(central_from_world.wxyz_xyz)])
+        pooled = {}
+        for k in cams_layer:
+            Xs, Us, Ts = [], [], []
+            for t in range(T):
+                ks, ps = corr[(k, t)]
+                Xs.append(points_np[ps] @ cfw_mats[t, :3, :3].T + cfw_mats[t, :3, 3])
+                Us.append(feats[k][t].uv[ks] if len(ks) else np.zeros((0, 2), np.float32))
+                Ts.append(np.full(len(ks), t))
+            pooled[k] = (np.concatenate(Xs).reshape(-1, 3), np.concatenate(Us).reshape(-1, 2),
+                         np.concatenate(Ts))
+        probs = [(k, None) for k in cams_layer]
+        if config.pnp_per_timestep:
+            probs += [(k, t) for k in cams_layer for t in range(T)]
+        N = _bucket(max(len(pooled[k][0]) for k in cams_layer))
         B = len(probs)
         Xb = np.zeros((B, N, 3), np.float32)
         Ub = np.zeros((B, N, 2), np.float32)
         Vb = np.zeros((B, N), bool)
         for b, (k, t) in enumerate(probs):
-            ks, ps = corr[(k, t)]
-            n = len(ks)
-            Xb[b, :n] = points_np[ps]
-            Ub[b, :n] = feats[k][t].uv[ks] if n else np.zeros((0, 2))
+            if t is None:
+                X_, U_ = pooled[k][0], pooled[k][1]
+            else:
+                ks, ps = corr[(k, t)]
+                X_ = points_np[ps]
+                U_ = feats[k][t].uv[ks] if len(ks) else np.zeros((0, 2))
+            n = len(X_)
+            Xb[b, :n] = X_
+            Ub[b, :n] = U_
             Vb[b, :n] = True
         principal_k = jnp.asarray(
             np.array([image_sizes[cams_layer[0]][0] / 2, image_sizes[cams_layer[0]][1] / 2],
@@ -774,34 +916,47 @@ def bootstrap_from_features(
         if len(sizes_layer) > 1:
             raise BootstrapError(f"cameras {[nm[k] for k in cams_layer]} of one tree layer "
                                  "have different image sizes; not supported yet")
+        wk = image_sizes[cams_layer[0]][0]
+        grid = jnp.asarray(wk * np.geomspace(config.pnp_focal_range[0],
+                                             config.pnp_focal_range[1],
+                                             config.pnp_focal_steps), jnp.float32)
         key, sub = jax.random.split(key)
         tb = time.perf_counter()
-        pnp = _pnp(sub, jnp.asarray(Xb), jnp.asarray(Ub), jnp.asarray(Vb), principal_k,
+        pnp = _pnp(sub, jnp.asarray(Xb), jnp.asarray(Ub), jnp.asarray(Vb), principal_k, grid,
                    num_hypotheses=config.pnp_hypotheses, threshold_px=config.pnp_threshold_px,
                    min_inliers=config.min_pnp_inliers)
         ninl = np.asarray(pnp.num_inliers)
         timing[f"pnp_layer{layer}"] = time.perf_counter() - tb
         timing[f"corr_layer{layer}"] = tb - tc
-        rmse = np.asarray(pnp.rmse_px)
         okb = np.asarray(pnp.ok)
+        pose_b = np.asarray(pnp.cam_from_world.wxyz_xyz)
+        focal_b = np.asarray(pnp.focal)
         for k in cams_layer:
-            bs = [b for b, q in enumerate(probs) if q[0] == k]
-            good = [b for b in bs if okb[b]]
+            bs_k = [b for b, q in enumerate(probs) if q[0] == k]
+            good = [b for b in bs_k if okb[b]]
             if not good:
                 raise BootstrapError(
-                    f"camera {nm[k]}: no timestep 0..{T - 1} could be registered against "
-                    f"{nm[tree.parent[k]]}'s 3D points (2D-3D correspondences per frame: "
-                    f"{[len(corr[probs[b]][0]) for b in bs]}, PnP inliers "
-                    f"{[int(ninl[b]) for b in bs]}); try more frames or a lower "
-                    "min_pnp_inliers."
+                    f"camera {nm[k]}: could not be registered against "
+                    f"{nm[tree.parent[k]]}'s 3D points over timesteps 0..{T - 1} (2D-3D "
+                    f"correspondences per frame: {[len(corr[(k, t)][0]) for t in range(T)]}, "
+                    f"PnP inliers {int(ninl[bs_k[0]])} of the pooled problem, need "
+                    f"{config.min_pnp_inliers}); try more frames or a lower min_pnp_inliers."
                 )
-            top = max(ninl[b] for b in good)
-            strong = [b for b in good if ninl[b] >= 0.5 * top]
-            bstar = min(strong, key=lambda b: rmse[b])
+            Xp, Up, _ = pooled[k]
+            cands = []
+            for b in good:
+                Tb = jaxlie.SE3(jnp.asarray(pose_b[b]))
+                if probs[b][1] is not None:
+                    Tb = Tb @ jaxlie.SE3(central_from_world.wxyz_xyz[probs[b][1]]).inverse()
+                A = np.asarray(Tb.as_matrix(), np.float64)
+                pc = Xp @ A[:3, :3].T + A[:3, 3]
+                z = pc[:, 2]
+                e2 = np.sum((focal_b[b] * pc[:, :2] / np.where(np.abs(z) > 1e-9, z, 1e-9)[:, None]
+                             + (np.asarray(principal_k) - Up)) ** 2, 1)
+                th2 = config.pnp_threshold_px ** 2
+                cands.append((float(np.sum(np.where(z > 0, np.minimum(e2, th2), th2))), b, Tb))
+            _, bstar, c_from_c = min(cands, key=lambda c: c[0])
             tstar = probs[bstar][1]
-            Tk = jaxlie.SE3(pnp.cam_from_world.wxyz_xyz[bstar])
-            Tc = jaxlie.SE3(central_from_world.wxyz_xyz[tstar])
-            c_from_c = Tk @ Tc.inverse()
             # 5c. Mini BA over all timesteps.
             pts_o, fr_o, uv_o = [], [], []
             kp_o = []
@@ -824,7 +979,7 @@ def bootstrap_from_features(
             pk = jnp.asarray(np.array([image_sizes[k][0] / 2, image_sizes[k][1] / 2],
                                       np.float32))
             tb = time.perf_counter()
-            T_est, lf, rm, inl = _mini_ba(c_from_c, jnp.log(pnp.focal[bstar]),
+            T_est, lf, rm, inl = _mini_ba(c_from_c, jnp.log(jnp.float32(focal_b[bstar])),
                                           central_from_world, jnp.asarray(Xo), jnp.asarray(Fo),
                                           jnp.asarray(Uo), jnp.asarray(Mo), pk)
             inl = np.asarray(inl)[:n]
@@ -832,9 +987,10 @@ def bootstrap_from_features(
             focal[k] = float(jnp.exp(lf))
             cam_from_central[k] = T_est.wxyz_xyz
             per_cam[nm[k]] = {
-                "t_star": int(tstar),
-                "pnp_inliers": [int(ninl[b]) for b in bs],
-                "pnp_focal": [float(pnp.focal[b]) for b in bs],
+                "t_star": "pooled" if tstar is None else int(tstar),
+                "pnp_inliers": [int(ninl[b]) for b in bs_k],
+                "pnp_focal": [float(focal_b[b]) for b in bs_k],
+                "pnp_correspondences": [len(corr[(k, t)][0]) for t in range(T)],
                 "mini_ba_rmse_px": float(rm),
                 "mini_ba_inliers": int(inl.sum()),
             }
@@ -853,6 +1009,13 @@ def bootstrap_from_features(
             per_cam[nm[k]]["extended_observations"] = int(len(op_k))
             timing[f"points_{nm[k]}"] = time.perf_counter() - tb
     diag["cameras"] = per_cam
+    # 5d. Close the loops the tree leaves open (a ring rig: the two cameras at the ends of
+    # the two branches overlap each other but neither is the other's parent).
+    if config.close_loops and K > 2:
+        tb = time.perf_counter()
+        rig_obs, n_loop = _close_loops(feats, pid_of, rig_obs, tree, focal, cam_from_central,
+                                       image_sizes, config, diag)
+        timing["close_loops"] = time.perf_counter() - tb
     P = len(points_np)
     Pb = _bucket(P)
     points = jnp.asarray(np.concatenate([points_np, np.zeros((Pb - P, 3))]), jnp.float32)

@@ -172,3 +172,17 @@ def test_rear_camera_registers_through_cross_time_matches():
     assert res.tree.parent in ((-1, 0), (1, -1))
     f_err, r_err, c_err = evaluate(res, gt)
     assert np.all(f_err < 0.01) and np.all(r_err < 0.5) and np.all(c_err < 0.01)
+
+
+def test_second_run_does_not_recompile():
+    # The driver pads every jitted solve to power-of-two buckets: a second bootstrap of the
+    # same sizes (the experiment's warm run, a pipeline re-bootstrap) compiles nothing.
+    feats, _ = make_rig_tracks(yaws=(0.0, 50.0), focals=(240.0, 260.0), n_points=3000)
+    cfg = bs.BootstrapConfig()
+    res = bs.bootstrap_from_features(feats, [(W, H)] * 2, cfg)
+    assert res.status == bs.Status.OK
+    fns = [bs._central_ba_candidates, bs._pnp, bs._mini_ba, bs._rig_ba]
+    sizes = [f._cache_size() for f in fns]
+    assert all(s >= 1 for s in sizes)
+    bs.bootstrap_from_features(feats, [(W, H)] * 2, cfg)
+    assert [f._cache_size() for f in fns] == sizes
