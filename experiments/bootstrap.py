@@ -6,7 +6,8 @@ Prints one JSON line ``{"central", "tree", "focal", "cam_from_central" ([qw,qx,q
 per camera), "reproj_rmse_px", "num_points", "seconds", "seconds_warm", "status", "tum"}``
 (plus ``"eval"`` against ``SCENE/gt`` when it exists) and writes the N_init central poses
 (``world_from_cam``) as a TUM file. ``seconds`` is the first run (with compilation),
-``seconds_warm`` a second run in the same process.
+``seconds_warm`` a second run in the same process (``cpu_seconds_warm`` its process CPU time,
+``loadavg`` the 1/5/15-minute load average at the end: the machine may be shared).
 """
 
 import json
@@ -74,13 +75,16 @@ def main(argv):
     t0 = time.perf_counter()
     res = bs.bootstrap(images, cfg, names)
     seconds = time.perf_counter() - t0
-    warm = None
+    warm = cpu_warm = None
     if _WARM.value and res.status == bs.Status.OK:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = bs.bootstrap(images, cfg, names)
-        warm = time.perf_counter() - t0
+        warm, cpu_warm = time.perf_counter() - t0, time.process_time() - c0
     out = {"status": res.status.value, "seconds": round(seconds, 3),
-           "seconds_warm": None if warm is None else round(warm, 3)}
+           "seconds_warm": None if warm is None else round(warm, 3),
+           # the box is shared: wall time moves with other load; CPU time and load say how much
+           "cpu_seconds_warm": None if cpu_warm is None else round(cpu_warm, 3),
+           "loadavg": [round(x, 2) for x in os.getloadavg()]}
     if res.status != bs.Status.OK:
         out["message"] = res.message
         print(json.dumps(out))
