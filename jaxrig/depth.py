@@ -275,7 +275,7 @@ def zncc_volume(
     return jnp.where(ok, z, -1.0), ok, jnp.sqrt(stats[2])
 
 
-def _sweep(ref, stats, srcs, a_s, b_s, depth_hyp, radius, par_ref):
+def _sweep(ref, stats, srcs, a_s, b_s, depth_hyp, radius, par_ref, per_source=False):
     """Parallax-weighted mean ZNCC over sources ``[D, H, W]`` and valid-source count.
 
     ``srcs`` are the flattened source images (``(flat, h, w)`` per source). Each
@@ -309,7 +309,8 @@ def _sweep(ref, stats, srcs, a_s, b_s, depth_hyp, radius, par_ref):
         total = total + wgt * zn
         informative = ok & (par >= par_ref)
         worst = jnp.where(informative, jnp.minimum(worst, zn), worst)
-        per_src.append(jnp.where(informative, zn, -2.0))
+        if per_source:
+            per_src.append(jnp.where(informative, zn, -2.0))
         wsum = wsum + wgt
         count = count + ok.astype(jnp.float32)
     mean = jnp.where(count > 0, total / jnp.maximum(wsum, 1e-6), -1.0)
@@ -515,9 +516,19 @@ def plane_sweep_depth(
     flat_f = [(src_g[s].ravel(), h, w) for s in range(num_src)]
 
     def refine(inv_hyp, step):
-        score_f, count_f, ref_std, worst_f, per_src = _sweep(
-            ref_g, stats_f, flat_f, a_f, b_f, 1.0 / inv_hyp, radius, min_parallax
-        )
+        def fine_chunk(inv):
+            sc, cn, _, wo, ps = _sweep(ref_g, stats_f, flat_f, a_f, b_f, 1.0 / inv, radius,
+                                       min_parallax, per_source=check_agreement)
+            return (sc, cn, wo) + ((jnp.stack(ps),) if check_agreement else ())
+
+        # hypotheses in chunks (lax.map), as the coarse planes: ~12 % less CPU
+        fc = 3 if num_fine % 3 == 0 else num_fine
+        outs = jax.lax.map(fine_chunk, inv_hyp.reshape(num_fine // fc, fc, h, w))
+        score_f, count_f, worst_f = (x.reshape(num_fine, h, w) for x in outs[:3])
+        per_src = []
+        if check_agreement:
+            per_src = list(jnp.swapaxes(outs[3], 0, 1).reshape(num_src, num_fine, h, w))
+        ref_std = jnp.sqrt(stats_f[2])
         j = jnp.argmax(score_f, axis=0)
         s0 = jnp.max(score_f, axis=0)
         sm = jnp.take_along_axis(score_f, jnp.clip(j - 1, 0, num_fine - 1)[None], axis=0)[0]
