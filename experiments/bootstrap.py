@@ -2,6 +2,9 @@
 
     python -m experiments.bootstrap SCENE --n_init 8 --json
 
+Waits for more frames (`jaxrig.bootstrap.bootstrap_growing`, up to ``--max_frames``) when
+the first ``n_init`` do not determine the rig.
+
 Prints one JSON line ``{"central", "tree", "focal", "cam_from_central" ([qw,qx,qy,qz,tx,ty,tz]
 per camera), "reproj_rmse_px", "num_points", "seconds", "seconds_warm", "status", "tum"}``
 (plus ``"eval"`` against ``SCENE/gt`` when it exists) and writes the N_init central poses
@@ -28,6 +31,13 @@ _TUM = flags.DEFINE_string("tum", "", "output TUM file (default: TMPDIR/<scene>_
 _WARM = flags.DEFINE_bool("warm", True, "run twice and report the second run as seconds_warm")
 _DROP = flags.DEFINE_bool("drop_unconnected", False, "drop cameras that overlap nothing")
 _SEED = flags.DEFINE_integer("seed", 0, "RANSAC seed")
+_MAX_FRAMES = flags.DEFINE_integer(
+    "max_frames", 0, "wait for up to this many frames when the first n_init do not determine "
+    "the rig (no parallax, or a focal length's standard deviation above max_focal_std): "
+    "n_init, then n_init/2 more per attempt (0: 2 x n_init)")
+_MAX_FOCAL_STD = flags.DEFINE_float("max_focal_std", 0.003,
+                                    "relative focal standard deviation that makes it wait "
+                                    "(<= 0: never)")
 
 
 def read_frames(scene: str, n: int, stride: int):
@@ -68,23 +78,28 @@ def main(argv):
     from jaxrig.io.tum import TumTrajectory, write_tum
 
     scene = os.path.abspath(argv[1])
-    images, names, stamps = read_frames(scene, _N_INIT.value, _STRIDE.value)
+    max_frames = _MAX_FRAMES.value or 2 * _N_INIT.value
+    images, names, stamps = read_frames(scene, max(max_frames, _N_INIT.value), _STRIDE.value)
     cfg = bs.BootstrapConfig(n_init=_N_INIT.value, features=ft.FeatureConfig(
                                  _FEATURES.value, max_features=_MAX_FEATURES.value),
-                             drop_unconnected=_DROP.value, seed=_SEED.value)
+                             drop_unconnected=_DROP.value, seed=_SEED.value,
+                             max_focal_std=_MAX_FOCAL_STD.value if _MAX_FOCAL_STD.value > 0
+                             else None)
     t0 = time.perf_counter()
-    res = bs.bootstrap(images, cfg, names)
+    res = bs.bootstrap_growing(images, cfg, names)
     seconds = time.perf_counter() - t0
     warm = cpu_warm = None
     if _WARM.value and res.status == bs.Status.OK:
         t0, c0 = time.perf_counter(), time.process_time()
-        res = bs.bootstrap(images, cfg, names)
+        res = bs.bootstrap_growing(images, cfg, names)
         warm, cpu_warm = time.perf_counter() - t0, time.process_time() - c0
     out = {"status": res.status.value, "seconds": round(seconds, 3),
            "seconds_warm": None if warm is None else round(warm, 3),
            # the box is shared: wall time moves with other load; CPU time and load say how much
            "cpu_seconds_warm": None if cpu_warm is None else round(cpu_warm, 3),
-           "loadavg": [round(x, 2) for x in os.getloadavg()]}
+           "loadavg": [round(x, 2) for x in os.getloadavg()],
+           "frames_tried": res.diagnostics.get("frames_tried"),
+           "focal_std_rel": [round(x, 5) for x in res.diagnostics.get("focal_std_rel", [])]}
     if res.status != bs.Status.OK:
         out["message"] = res.message
         print(json.dumps(out))

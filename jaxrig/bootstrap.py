@@ -80,6 +80,7 @@ __all__ = [
     "Status",
     "bootstrap",
     "bootstrap_from_features",
+    "bootstrap_growing",
     "extract_all",
     "rig_errors",
     "world_from_central_matrices",
@@ -129,6 +130,9 @@ class BootstrapConfig:
       close_loops: before the joint BA, match camera pairs that overlap (by the registered
         rig's viewing directions and fields of view) but are not parent and child in the
         tree, and link their points (closes a ring rig's loop).
+      max_focal_std: the joint BA's standard deviation of a focal length (relative,
+        `jaxrig.ba.rig_focal_std`) above this → `Status.NEED_MORE_FRAMES` (``None``: off).
+        See the module docstring, "Waiting for more frames".
       target_step: scale gauge, mean step between consecutive central camera centres.
       seed: PRNG seed of the RANSAC.
     """
@@ -154,6 +158,7 @@ class BootstrapConfig:
     joint_ba: bool = True
     drop_unconnected: bool = False
     close_loops: bool = False
+    max_focal_std: float | None = 0.003
     target_step: float = 0.1
     seed: int = 0
 
@@ -584,6 +589,7 @@ def _pnp(key, points, uv, valid, principal, focal_grid, num_hypotheses, threshol
 
 
 _mini_ba = jax.jit(ba.mini_ba)
+_focal_std = jax.jit(ba.rig_focal_std, static_argnames=("central", "huber"))
 
 
 @functools.partial(jax.jit, static_argnames=("central", "config"))
@@ -1050,8 +1056,15 @@ def bootstrap_from_features(
                                          central=m, config=config.rig_ba)
         inl_all = np.asarray(info.inlier)[:n]
         timing["rig_ba"] = time.perf_counter() - tb
+        tb = time.perf_counter()
+        fstd = np.asarray(_focal_std(rig_cams, points, jnp.asarray(pad(op)), jnp.asarray(pad(oc)),
+                                     jnp.asarray(pad(ot)), jnp.asarray(pad(ou)), info.inlier,
+                                     principal_all, central=m))
+        timing["focal_std"] = time.perf_counter() - tb
+        diag["focal_std_rel"] = [float(x) for x in fstd]
     else:
         inl_all = np.ones(n, bool)
+        fstd = None
     # Scale gauge again (the joint BA may drift in scale within its damping).
     cfw, points, s = ba.normalize_scale(rig_cams.central_from_world, points, config.target_step)
     cfc = rig_cams.cam_from_central.wxyz_xyz
@@ -1082,7 +1095,43 @@ def bootstrap_from_features(
     diag["num_points"] = int(point_cams[:, :Pn].any(0).sum())
     diag["num_observations"] = int(keep.sum())
     diag["seconds_solve"] = time.perf_counter() - t_start
+    weak = [] if fstd is None or config.max_focal_std is None else [
+        k for k in range(K) if k not in tree.dropped and fstd[k] > config.max_focal_std]
+    if weak:
+        return BootstrapResult(
+            Status.NEED_MORE_FRAMES, None, tree,
+            f"focal length of {', '.join(nm[k] for k in weak)} not determined by frames "
+            f"0..{T - 1} (standard deviation {', '.join(f'{100 * fstd[k]:.2f} %' for k in weak)}"
+            f" > {100 * config.max_focal_std:.2f} %): too little rotation / overlap; wait for "
+            "more frames", diag)
     return BootstrapResult(Status.OK, state, tree, "", diag)
+
+
+def bootstrap_growing(
+    images: Sequence[Sequence[np.ndarray]],
+    config: BootstrapConfig = BootstrapConfig(),
+    names: Sequence[str] | None = None,
+    step: int | None = None,
+) -> BootstrapResult:
+    """`bootstrap` that waits for more frames: ``config.n_init`` frames first, then
+    ``step`` (default ``n_init // 2``) more each time the result is `Status.NEED_MORE_FRAMES`
+    (no parallax, or a focal length the frames do not determine), until ``images`` runs out.
+
+    The result's state covers the frames of the successful attempt (``diagnostics
+    ["num_frames"]``); with the frames exhausted the last NEED_MORE_FRAMES result is returned.
+    """
+    total = min(len(cam) for cam in images)
+    step = max(1, step or config.n_init // 2)
+    n = config.n_init
+    tried = []
+    while True:
+        res = bootstrap(images, dataclasses.replace(config, n_init=min(n, total)), names)
+        tried.append(min(n, total))
+        res.diagnostics["num_frames"] = min(n, total)
+        res.diagnostics["frames_tried"] = list(tried)
+        if res.status == Status.OK or n >= total:
+            return res
+        n += step
 
 
 # ----------------------------------------------------------------------------- evaluation
