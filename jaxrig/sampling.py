@@ -44,6 +44,7 @@ Pure functions; nothing jitted here.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 
@@ -137,25 +138,57 @@ def _gauss_kernels(sigma: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _conv1d(x: Array, k: np.ndarray, axis: int) -> Array:
-    """Correlate ``x [H, W, C]`` with the symmetric kernel ``k`` along ``axis`` (0 or 1).
+    """Correlate ``x`` with the symmetric kernel ``k`` along ``axis``.
 
     Borders repeat the edge sample (``np.pad(mode="symmetric")``, scipy's ``reflect``).
+    Pairs of taps share a weight (``k[i] = k[-1-i]``): half the multiplies.
     """
     r = (len(k) - 1) // 2
     pad = [(0, 0)] * x.ndim
     pad[axis] = (r, r)
-    xp = jnp.pad(x, pad, mode="symmetric")
+    # a barrier: fused into its consumer, a producer pass would be recomputed per tap
+    xp = jnp.pad(jax.lax.optimization_barrier(x), pad, mode="symmetric")
     n = x.shape[axis]
-    out = jnp.zeros(x.shape, jnp.float32)
-    for i, w in enumerate(k):
-        out = out + float(w) * jax.lax.slice_in_dim(xp, i, i + n, axis=axis)
+
+    def tap(i):
+        return jax.lax.slice_in_dim(xp, i, i + n, axis=axis)
+
+    out = float(k[r]) * tap(r)
+    for i in range(r):
+        out = out + float(k[i]) * (tap(i) + tap(2 * r - i))
     return out
+
+
+def _log_blur(images: Array, sigma: float, norm: str, with_blur: bool):
+    """``(P [..., H, W], blur [..., H, W, C] or None)`` of ``images [..., H, W, C]``.
+
+    Channels are moved first so every 1-D pass runs along contiguous rows (the
+    ``[H, W, 3]`` layout was ~5x slower on XLA CPU); the horizontal Gaussian pass is
+    shared by the Laplacian and the blur.
+    """
+    if norm not in ("l1", "l2"):
+        raise ValueError(f"log_probability: norm must be 'l1' or 'l2', got {norm!r}")
+    img = jnp.where(jnp.isfinite(images), images, 0.0).astype(jnp.float32)
+    x = jnp.moveaxis(img, -1, -3)  # [..., C, H, W]
+    g, g2 = _gauss_kernels(sigma)
+    gx = _conv1d(x, g, x.ndim - 1)
+    lap = _conv1d(gx, g2, x.ndim - 2) + _conv1d(_conv1d(x, g2, x.ndim - 1), g, x.ndim - 2)
+    chans = [jax.lax.index_in_dim(lap, c, axis=-3, keepdims=False) for c in range(x.shape[-3])]
+    if norm == "l1":
+        mag = functools.reduce(jnp.add, [jnp.abs(c) for c in chans])
+    else:
+        mag = jnp.sqrt(functools.reduce(jnp.add, [c * c for c in chans]))
+    blurred = jnp.moveaxis(_conv1d(gx, g, x.ndim - 2), -3, -1) if with_blur else None
+    # materialised once: several consumers (candidates, counts, top-k) would each
+    # recompute the fused last filter pass
+    return jax.lax.optimization_barrier((jnp.minimum(mag, 1.0), blurred))
 
 
 def blur(image: Array, sigma: float = 1.0) -> Array:
     """Gaussian blur of ``image [H, W, C]`` (separable, truncated at 4σ, symmetric borders)."""
     g, _ = _gauss_kernels(sigma)
-    return _conv1d(_conv1d(image.astype(jnp.float32), g, 0), g, 1)
+    x = jnp.moveaxis(image.astype(jnp.float32), -1, 0)
+    return jnp.moveaxis(_conv1d(_conv1d(x, g, 2), g, 1), 0, -1)
 
 
 def log_probability(image: Array, sigma: float = 1.0, norm: str = "l1") -> Array:
@@ -163,25 +196,15 @@ def log_probability(image: Array, sigma: float = 1.0, norm: str = "l1") -> Array
 
     Non-finite pixels are treated as 0 (so they never create candidates by themselves).
     """
-    if norm not in ("l1", "l2"):
-        raise ValueError(f"log_probability: norm must be 'l1' or 'l2', got {norm!r}")
-    img = jnp.where(jnp.isfinite(image), image, 0.0).astype(jnp.float32)
-    g, g2 = _gauss_kernels(sigma)
-    lap = _conv1d(_conv1d(img, g2, 0), g, 1) + _conv1d(_conv1d(img, g, 0), g2, 1)
-    if norm == "l1":
-        mag = jnp.sum(jnp.abs(lap), axis=-1)
-    else:
-        mag = jnp.sqrt(jnp.sum(lap * lap, axis=-1))
-    return jnp.minimum(mag, 1.0)
+    return _log_blur(image, sigma, norm, False)[0]
 
 
 def insertion_probability(
     image: Array, render: Array, sigma: float = 1.0, norm: str = "l1"
 ) -> tuple[Array, Array]:
     """Eq. 4: ``(P_a [H, W], P(I) [H, W])`` for an image and the render of the model."""
-    p_img = log_probability(image, sigma, norm)
-    p_ren = log_probability(render, sigma, norm)
-    return jnp.maximum(p_img - p_ren, 0.0), p_img
+    p = _log_blur(jnp.stack([image, render]), sigma, norm, False)[0]
+    return jnp.maximum(p[0] - p[1], 0.0), p[0]
 
 
 # --------------------------------------------------------------------------- buffer
@@ -207,7 +230,10 @@ def grow(gaussians: Gaussians, capacity: int) -> Gaussians:
 def _camera_samples(image, render, depth, conf, valid, intr, world_from_cam, cfg, key):
     """Top-``max_samples`` samples of one camera (all arrays ``[M, ...]``) and counts."""
     h, w = image.shape[:2]
-    p_a, p_img = insertion_probability(image, render, cfg.sigma, cfg.norm)
+    # both LoGs and the colour blur in one pass over [2, 3, H, W]
+    p, blurred = _log_blur(jnp.stack([image, render]), cfg.sigma, cfg.norm, True)
+    p_img = p[0]
+    p_a = jnp.maximum(p[0] - p[1], 0.0)
     if cfg.stochastic:
         u = jax.random.uniform(key, (h, w))
         cand = u < jnp.minimum(2.0 * p_a, 1.0)
@@ -234,8 +260,7 @@ def _camera_samples(image, render, depth, conf, valid, intr, world_from_cam, cfg
     f = 0.5 * (fx + fy)
     scale = dist / (2.0 * jnp.sqrt(p) * f)
     p_world = jnp.einsum("ij,mj->mi", world_from_cam[:3, :3], p_cam) + world_from_cam[None, :3, 3]
-    clean = jnp.where(jnp.isfinite(image), image, 0.0)
-    rgb = jnp.clip(blur(clean, cfg.sigma).reshape(h * w, 3)[idx], 0.0, 1.0)
+    rgb = jnp.clip(blurred[0].reshape(h * w, 3)[idx], 0.0, 1.0)
     opac = cfg.min_opacity + (cfg.max_opacity - cfg.min_opacity) * jnp.clip(c, 0.0, 1.0)
     sel = sel & jnp.all(jnp.isfinite(p_world), -1) & jnp.isfinite(scale) & (scale > 0)
     counts = dict(
