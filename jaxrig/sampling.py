@@ -276,22 +276,35 @@ def _camera_samples(image, render, depth, conf, valid, intr, world_from_cam, cfg
 
 
 def _merge(g: Gaussians, born: Array, smp: dict, cam_from_world: Array, intr: Array, h, w, cfg):
-    """Merge camera-i samples with Gaussians ``born`` in this call (Eq. 7–8).
+    """Merge camera-i samples with the Gaussians born in this call (Eq. 7–8).
+
+    ``born [B]`` int32 holds their slots (``capacity`` for padding): only those ``B``
+    Gaussians are projected, compared and rewritten (a handful of rows scattered back),
+    so the cost does not grow with the capacity.
 
     Returns ``(gaussians, keep_sample [M], counts)``.
     """
     n = g.capacity
     m = smp["sel"].shape[0]
+    nb = born.shape[0]
+    is_b = born < n
+    slot = jnp.where(is_b, born, n)
+    bi = jnp.minimum(born, n - 1)
+    b_means = g.means[bi]
+    b_logs = g.log_scales[bi]
+    b_sh = g.sh[bi]
+    b_quats = g.quats[bi]
+    b_op = g.opacity_logits[bi]
     rot = cam_from_world[:3, :3]
     t = cam_from_world[:3, 3]
-    means = jnp.where(born[:, None], g.means, 0.0)
+    means = jnp.where(is_b[:, None], b_means, 0.0)
     pc = jnp.einsum("ij,nj->ni", rot, means) + t[None]
-    z = pc[:, 2]
+    x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
     zs = jnp.where(z > 1e-6, z, 1.0)
-    u = intr[0] * pc[:, 0] / zs + intr[2] - 0.5
-    v = intr[1] * pc[:, 1] / zs + intr[3] - 0.5
-    dist_e = jnp.linalg.norm(pc, axis=-1)
-    cand = born & (z > 1e-6) & (u > -1) & (v > -1) & (u < w) & (v < h)
+    u = intr[0] * x / zs + intr[2] - 0.5
+    v = intr[1] * y / zs + intr[3] - 0.5
+    dist_e = jnp.sqrt(x * x + y * y + z * z)
+    cand = is_b & (z > 1e-6) & (u > -1) & (v > -1) & (u < w) & (v < h)
     # per-pixel map of sample ids
     pixmap = jnp.full((h * w,), -1, jnp.int32)
     pixmap = pixmap.at[jnp.where(smp["sel"], smp["pix"], h * w)].set(
@@ -301,9 +314,9 @@ def _merge(g: Gaussians, born: Array, smp: dict, cam_from_world: Array, intr: Ar
     v0 = jnp.floor(v)
     fu = u - u0
     fv = v - v0
-    best_w = jnp.full((n,), -1.0)
-    best_j = jnp.full((n,), -1, jnp.int32)
-    met = jnp.zeros((n,), bool)
+    best_w = jnp.full((nb,), -1.0)
+    best_j = jnp.full((nb,), -1, jnp.int32)
+    met = jnp.zeros((nb,), bool)
     for du, dv in ((0, 0), (1, 0), (0, 1), (1, 1)):
         px = u0 + du
         py = v0 + dv
@@ -321,37 +334,43 @@ def _merge(g: Gaussians, born: Array, smp: dict, cam_from_world: Array, intr: Ar
     paired = best_j >= 0
     rejected = jnp.sum(met & ~paired)
     # one existing Gaussian per sample: the lowest slot index wins
-    slot = jnp.arange(n, dtype=jnp.int32)
     winner = jnp.full((m,), n, jnp.int32).at[jnp.where(paired, best_j, m)].min(slot, mode="drop")
     won = paired & (winner[jnp.maximum(best_j, 0)] == slot)
     jj = jnp.maximum(best_j, 0)
     # image-space scales in camera i (pixels)
     f = 0.5 * (intr[0] + intr[1])
-    s_exist = jnp.exp(jnp.max(g.log_scales, axis=-1)) * f / jnp.maximum(dist_e, 1e-6)
+    b_max_log = jnp.maximum(jnp.maximum(b_logs[:, 0], b_logs[:, 1]), b_logs[:, 2])
+    s_exist = jnp.exp(b_max_log) * f / jnp.maximum(dist_e, 1e-6)
     s_new = smp["scale"][jj] * f / smp["dist"][jj]
     take_new = won & (s_new < s_exist * (1.0 - 1e-3))  # ties keep the existing one
     # depth re-alignment: survivor's mean to the mean distance along its ray from camera i
     centre = -jnp.einsum("ji,j->i", rot, t)  # camera i centre, world frame
     d_mid = 0.5 * (dist_e + smp["dist"][jj])
-    surv_mean = jnp.where(take_new[:, None], smp["means"][jj], g.means)
+    surv_mean = jnp.where(take_new[:, None], smp["means"][jj], b_means)
     surv_dist = jnp.where(take_new, smp["dist"][jj], dist_e)
     ray = surv_mean - centre[None]
     new_mean = centre[None] + ray * (d_mid / jnp.maximum(surv_dist, 1e-6))[:, None]
     dc_new = (smp["rgb"][jj] - 0.5) / _C0
-    dc = 0.5 * (g.sh[:, 0, :] + dc_new)
+    dc = 0.5 * (b_sh[:, 0, :] + dc_new)
     op_new = jnp.log(smp["opacity"][jj]) - jnp.log1p(-smp["opacity"][jj])
-    logs_new = jnp.broadcast_to(jnp.log(smp["scale"][jj])[:, None], (n, 3))
-    quat_id = jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0, 0.0], g.quats.dtype), (n, 4))
+    logs_new = jnp.broadcast_to(jnp.log(smp["scale"][jj])[:, None], (nb, 3))
+    quat_id = jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0, 0.0], g.quats.dtype), (nb, 4))
     tn = take_new[:, None]
-    sh = g.sh.at[:, 0, :].set(jnp.where(won[:, None], dc, g.sh[:, 0, :]))
+    sh = b_sh.at[:, 0, :].set(dc)
     sh = jnp.where(take_new[:, None, None] & (jnp.arange(sh.shape[1]) > 0)[None, :, None],
                    0.0, sh)
+    # only the merged rows go back
+    dst = jnp.where(won, slot, n)
+
+    def put(a, rows):
+        return a.at[dst].set(rows.astype(a.dtype), mode="drop")
+
     g = Gaussians(
-        means=jnp.where(won[:, None], new_mean, g.means),
-        log_scales=jnp.where(tn, logs_new, g.log_scales),
-        quats=jnp.where(tn, quat_id, g.quats),
-        opacity_logits=jnp.where(take_new, op_new, g.opacity_logits),
-        sh=sh,
+        means=put(g.means, new_mean),
+        log_scales=put(g.log_scales, jnp.where(tn, logs_new, b_logs)),
+        quats=put(g.quats, jnp.where(tn, quat_id, b_quats)),
+        opacity_logits=put(g.opacity_logits, jnp.where(take_new, op_new, b_op)),
+        sh=put(g.sh, sh),
         alive=g.alive,
     )
     merged_sample = jnp.zeros((m,), bool).at[jnp.where(won, best_j, m)].set(True, mode="drop")
@@ -362,8 +381,11 @@ def _merge(g: Gaussians, born: Array, smp: dict, cam_from_world: Array, intr: Ar
     return g, keep, counts
 
 
-def _write(g: Gaussians, born: Array, smp: dict, keep: Array):
-    """Write the kept samples into the first dead slots; returns (g, born, inserted, dropped)."""
+def _write(g: Gaussians, smp: dict, keep: Array):
+    """Write the kept samples into the first dead slots.
+
+    Returns ``(g, slots [M] int32 (capacity where nothing was written), inserted, dropped)``.
+    """
     n = g.capacity
     m = keep.shape[0]
     free = jnp.nonzero(~g.alive, size=m, fill_value=n)[0]
@@ -385,8 +407,7 @@ def _write(g: Gaussians, born: Array, smp: dict, keep: Array):
         alive=jnp.ones((m,), bool),
     )
     g = jax.tree.map(lambda a, b: a.at[dst].set(b, mode="drop"), g, new)
-    born = born.at[dst].set(True, mode="drop")
-    return g, born, jnp.sum(fits), jnp.sum(keep & ~fits)
+    return g, dst.astype(jnp.int32), jnp.sum(fits), jnp.sum(keep & ~fits)
 
 
 def insert_timestep(
@@ -426,7 +447,7 @@ def insert_timestep(
     keys = (jax.random.split(key, num_cams) if key is not None else [None] * num_cams)
     if depth_valid is None:
         depth_valid = confidences > 0
-    born = jnp.zeros((gaussians.capacity,), bool)
+    born = []  # slots written by the cameras before i (capacity: none)
     g = gaussians
     rows = []
     for i in range(num_cams):
@@ -437,10 +458,12 @@ def insert_timestep(
         )
         zero = jnp.zeros((), jnp.int32)
         if config.merge and i > 0:
-            g, keep, mc = _merge(g, born, smp, cam_from_world[i], intrinsics[i], h, w, config)
+            g, keep, mc = _merge(g, jnp.concatenate(born), smp, cam_from_world[i],
+                                 intrinsics[i], h, w, config)
         else:
             keep, mc = smp["sel"], dict(merged=zero, replaced=zero, rejected_tau_d=zero)
-        g, born, ins, drop = _write(g, born, smp, keep)
+        g, slots, ins, drop = _write(g, smp, keep)
+        born.append(slots)
         rows.append({**cnt, **mc, "inserted": ins, "dropped_capacity": drop})
 
     def col(name, dtype=jnp.int32):
