@@ -44,10 +44,16 @@ camera from feature matches alone:
    is *lost*: the output is the prediction (never NaN) and tracking continues.
 6. **Keyframes**: a timestep becomes a keyframe for the whole rig when the median
    displacement of its matched keypoints against their positions in the last keyframe
-   exceeds ``max(keyframe_disp_frac · W, keyframe_disp_px)`` (the on-the-fly NVS peer's
-   rule, NOTES.md) and at least ``keyframe_min_matches`` inliers remain — or when the
-   tracked inliers fall below ``keyframe_min_tracked_frac`` of those at the last keyframe
-   (so the map is refreshed before tracking starves).
+   exceeds ``max(keyframe_disp_frac · W, keyframe_disp_px)`` and at least
+   ``keyframe_min_matches`` inliers remain (the form of the on-the-fly NVS peer's rule,
+   NOTES.md; its 30 px floor is 9 % of a 320 px frame, and at that spacing the map
+   points go stale before the next keyframe: street/front3 and helmet5 lost track, so
+   the floor here is ``keyframe_disp_px``). Two guards refresh the map early: the tracked
+   inliers fall below ``keyframe_min_tracked_frac`` of those at the last keyframe
+   (*starving*), or one camera's median inlier error exceeds ``keyframe_max_error_px``
+   (*error*: the map no longer explains that camera's view, e.g. while the rig
+   calibration is still converging). `TrackOutput.info["keyframe_reason"]` says which
+   rule fired; `may_be_keyframe` is a cheap look-ahead (no image) for the next timestep.
 7. **Triangulation** at keyframes (`jaxrig.triangulate`): new points for each camera from
    its previous keyframes (across time) and from overlapping cameras of the same
    timestep (rig stereo, the baseline known from ``cam_from_central``); matches are
@@ -55,9 +61,13 @@ camera from feature matches alone:
    parallax, positive-depth and reprojection checks.
 8. Optional **windowed refinement** (``window_ba``): after each keyframe, a rig BA
    (`jaxrig.ba.schur_lm`) over the last ``window_keyframes`` keyframes' central poses
-   and the points they observe (``cam_from_central`` fixed, or slowly refined with
-   ``refine_rig``); the oldest two keyframes of the window are held fixed (gauge and
-   scale).
+   and the points they observe, and (``refine_rig``, on by default) ``cam_from_central``,
+   blended into the state at ``rig_refine_rate`` per keyframe; the oldest two keyframes
+   of the window are held fixed (gauge and scale). The rig refinement matters: the
+   bootstrap's lever arms can be off by a rig's size (street/helmet5 s2: up to 0.2 m on
+   a 0.15 m rig, 0.6 deg), and a wrong rig held fixed makes the cameras' rig-implied
+   poses disagree more as the rig turns, which the tracker absorbs as scale drift
+   (helmet5 s2: 35 % over 120 timesteps, ATE 1.37 %; refined: 0.04 %).
 
 Ablation ``single_ba=True``: each camera is tracked on its own (same matching and solver
 with K = 1 per camera, vmapped), with no rig constraint: the paper's "Single BA" row. The
@@ -107,6 +117,7 @@ __all__ = [
     "finish_tracking",
     "guided_match",
     "init_tracking",
+    "may_be_keyframe",
     "rig_pose_lm",
     "rig_pose_random_camera",
     "single_pose_lm",
@@ -146,17 +157,25 @@ class TrackConfig:
       pnp_hypotheses, pnp_threshold_px: fallback batched PnP RANSAC.
       reloc_keyframes: recent keyframes whose points the fallback matches against.
       keyframe_disp_frac, keyframe_disp_px, keyframe_min_matches,
-      keyframe_min_tracked_frac: the keyframe rule (module docstring).
+      keyframe_min_tracked_frac, keyframe_max_error_px: the keyframe rule (module
+      docstring; ``keyframe_max_error_px = 0`` disables the error guard).
       keep_keyframes: keyframe views (features + associations) kept in the state.
       tri_keyframes: previous keyframes of the same camera triangulated against.
       tri_max_reproj_px, tri_min_parallax_deg, tri_max_sampson_px: triangulation checks.
       stereo: rig-stereo triangulation between overlapping cameras of one timestep.
+      stereo_min_overlap: a camera pair is triangulated (rig stereo) only when one of them
+        sees at least this many of the other's map points at the keyframe.
+      tri_max_keypoints: unassociated keypoints per view (strongest first) searched for new
+        points (the epipolar matching is quadratic in this count).
       window_ba: windowed refinement after each keyframe.
       window_keyframes: keyframes in the window.
       window_max_points: capacity of the window BA (the most observed points are kept;
         observations capacity is 4x).
+      window_iters: LM iterations per rejection round of the window BA (2 rounds).
       refine_rig: let the window BA refine ``cam_from_central`` (damped, slow).
       rig_refine_rate: fraction of the window BA's rig correction applied per keyframe.
+      refine_focal: let the window BA refine the focal lengths (blended at
+        ``focal_refine_rate`` per keyframe, in log focal).
       single_ba: ablation, each camera tracked independently (no rig constraint).
       feature_threads: threads extracting the K cameras' features.
       seed: PRNG seed (RANSAC, random-camera choice).
@@ -173,7 +192,7 @@ class TrackConfig:
     max_desc_dist: float = 0.7
     huber_px: float = 1.5
     rounds: int = 3
-    max_steps: int = 20
+    max_steps: int = 8
     mad_k: float = 4.0
     min_reject_px: float = 2.0
     balance: bool = True
@@ -187,20 +206,26 @@ class TrackConfig:
     pnp_threshold_px: float = 4.0
     reloc_keyframes: int = 4
     keyframe_disp_frac: float = 0.03
-    keyframe_disp_px: float = 12.0
+    keyframe_disp_px: float = 20.0
     keyframe_min_matches: int = 30
     keyframe_min_tracked_frac: float = 0.6
+    keyframe_max_error_px: float = 1.0
     keep_keyframes: int = 8
     tri_keyframes: int = 2
     tri_max_reproj_px: float = 2.0
     tri_min_parallax_deg: float = 1.0
     tri_max_sampson_px: float = 1.5
     stereo: bool = True
+    stereo_min_overlap: int = 10
+    tri_max_keypoints: int = 1024
     window_ba: bool = True
     window_keyframes: int = 6
-    window_max_points: int = 2048
-    refine_rig: bool = False
+    window_max_points: int = 1024
+    window_iters: int = 5
+    refine_rig: bool = True
     rig_refine_rate: float = 0.1
+    refine_focal: bool = False
+    focal_refine_rate: float = 0.1
     single_ba: bool = False
     feature_threads: int = 2
     seed: int = 0
@@ -317,6 +342,10 @@ def _threshold(e, valid, mad_k, min_reject_px):
     return jnp.where(jnp.isfinite(thr), thr, min_reject_px)
 
 
+def _lm_solver():
+    return optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
+
+
 def rig_pose_lm(
     central_from_world: jaxlie.SE3,
     cam_from_central: jaxlie.SE3,
@@ -359,7 +388,7 @@ def rig_pose_lm(
     # Padding may hold anything (NaN included): replace it before it reaches a residual.
     points = jnp.where(mask[..., None], points, 0.0)
     uv = jnp.where(mask[..., None], uv, 0.0)
-    solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
+    solver = _lm_solver()
     kw = dict(huber=huber, balance=balance, min_camera_obs=min_camera_obs,
               desync_ratio=desync_ratio, desync_min_px=desync_min_px)
 
@@ -618,6 +647,8 @@ class TrackState:
       cam_from_world: per timestep ``[K, 4, 4]`` (rig: derived; single_ba: own).
       lost: per timestep bool.
       last_kf_inliers: inliers per camera at the last keyframe ``[K]``.
+      last_inliers: inliers per camera at the last tracked timestep ``[K]`` (None before).
+      last_error_px: median inlier error per camera at the last tracked timestep ``[K]``.
       camera_status: per camera, the last reported condition ("ok", "missing", ...).
       consistency: ``[K]`` running consistency weight (0..1): an exponential average of
         the solve's consistency factor (down at rate 0.5, up at 0.25), used as the camera's
@@ -652,6 +683,8 @@ class TrackState:
     cam_velocity: np.ndarray | None = None
     pending_window: dict | None = None
     step: int = 0
+    last_inliers: np.ndarray | None = None
+    last_error_px: np.ndarray | None = None
 
     @property
     def num_cameras(self) -> int:
@@ -687,11 +720,14 @@ class TrackOutput:
       lost: the pose is the constant-velocity prediction (tracking failed); never NaN.
       camera_weight: ``[K]`` weight each camera had in the solve (0 missing / blocked,
         < 1 down-weighted as inconsistent, e.g. desynchronised).
-      ms: wall milliseconds per stage (features, matching, ransac, ba, triangulation,
-        window_ba, total) and ``cpu``: CPU milliseconds of the whole process (all threads)
-        during the call, less sensitive than wall time to other load on the machine.
+      ms: wall milliseconds per stage (features, matching, ransac, ba, keyframe,
+        triangulation, window_ba, total), ``cpu_<stage>`` the CPU milliseconds of the whole
+        process (all threads) while that stage ran, and ``cpu`` those of the whole call:
+        less sensitive than wall time to other load on the machine.
       info: per-camera ``num_keypoints``, ``num_matches``, ``num_inliers``,
         ``median_error_px``, ``balance_weight``; ``warnings`` (list of str); ``fallback``.
+      cam_from_central: ``[K, 4, 4]`` the rig used at this timestep (``refine_rig`` changes
+        it slowly over time).
     """
 
     central_from_world: np.ndarray
@@ -701,6 +737,7 @@ class TrackOutput:
     camera_weight: np.ndarray
     ms: dict
     info: dict
+    cam_from_central: np.ndarray | None = None
 
 
 # ----------------------------------------------------------------------------- matching
@@ -800,9 +837,31 @@ def _pair_dist2(desc_pts: np.ndarray, desc_kp: np.ndarray, nb: np.ndarray) -> np
     return np.maximum(2.0 - 2.0 * np.einsum("nd,nkd->nk", desc_pts, desc_kp[nb]), 0.0)
 
 
+def _best_two_fast(dd: np.ndarray):
+    """`_best_two` without a partition: argmin, then the minimum with that entry masked."""
+    n = dd.shape[0]
+    if dd.shape[1] == 0:
+        return np.zeros(n, np.int64), np.full(n, np.inf), np.full(n, np.inf)
+    rows = np.arange(n)
+    j = np.argmin(dd, axis=1)
+    b1 = dd[rows, j]
+    if dd.shape[1] == 1:
+        return j, b1, np.full(n, np.inf)
+    saved = b1.copy()
+    dd[rows, j] = np.inf
+    b2 = dd.min(axis=1)
+    dd[rows, j] = saved
+    return j, b1, b2
+
+
 def _epipolar_match(fa, fb, cam_a, cam_b, f_a, f_b, p_a, p_b, config: TrackConfig):
     """Mutual descriptor matches between keypoint sets constrained by the known epipolar
-    geometry. ``fa``/``fb``: ``(uv [Na, 2], desc [Na, D])``. Returns ``(ia [n], ib [n])``."""
+    geometry. ``fa``/``fb``: ``(uv [Na, 2], desc [Na, D])``. Returns ``(ia [n], ib [n])``.
+
+    Candidates of a keypoint are the other view's keypoints within ``tri_max_sampson_px``
+    (Sampson distance) of its epipolar line; the best must pass the ratio test against the
+    second best candidate, both ways, and be mutual. Float32 throughout (unit SIFT
+    descriptors and pixel coordinates need no more)."""
     (ua, da), (ub, db) = fa, fb
     if len(ua) < 2 or len(ub) < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -810,22 +869,29 @@ def _epipolar_match(fa, fb, cam_a, cam_b, f_a, f_b, p_a, p_b, config: TrackConfi
     s = np.linalg.norm(F)
     if not np.isfinite(s) or s < 1e-15:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    F = F / s
-    xa = np.c_[ua.astype(np.float64), np.ones(len(ua))]
-    xb = np.c_[ub.astype(np.float64), np.ones(len(ub))]
-    Fxa = xa @ F.T  # [Na, 3]
-    Ftxb = xb @ F  # [Nb, 3]
-    num = (xb @ F @ xa.T).T ** 2  # [Na, Nb]
+    # Conditioning: pixel coordinates centred and scaled to ~1 before the float32 products.
+    c = np.array([[1 / 100.0, 0, 0], [0, 1 / 100.0, 0], [0, 0, 1.0]])
+    Fn = np.linalg.inv(c).T @ F @ np.linalg.inv(c)  # x_b'^T Fn x_a' with x' = c x
+    Fn = (Fn / np.linalg.norm(Fn)).astype(np.float32)
+    xa = np.c_[ua.astype(np.float32) / 100.0, np.ones(len(ua), np.float32)]
+    xb = np.c_[ub.astype(np.float32) / 100.0, np.ones(len(ub), np.float32)]
+    Fxa = xa @ Fn.T  # [Na, 3]
+    Ftxb = xb @ Fn  # [Nb, 3]
+    alg = Fxa @ xb.T  # [Na, Nb]: x_b^T F x_a
     den = (Fxa[:, 0] ** 2 + Fxa[:, 1] ** 2)[:, None] + (Ftxb[:, 0] ** 2 + Ftxb[:, 1] ** 2)[None]
-    samp = np.sqrt(num / np.maximum(den, 1e-30))
-    dd = _desc_dist2(da, db)
-    dd = np.where(samp <= config.tri_max_sampson_px, dd, np.inf)
-    j, b1, b2 = _best_two(dd)
-    i2, b1t, b2t = _best_two(dd.T)
+    thr = np.float32(config.tri_max_sampson_px / 100.0)
+    band = alg * alg <= thr * thr * den
+    if not band.any():
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    dd = _desc_dist2(da, db).astype(np.float32, copy=False)
+    dd[~band] = np.inf
+    j, b1, b2 = _best_two_fast(dd)
+    i2, b1t, b2t = _best_two_fast(dd.T)
     ia = np.arange(len(ua))
-    ok = np.isfinite(b1) & (b1 <= config.max_desc_dist**2) & (b1 < config.ratio**2 * b2)
+    r2 = config.ratio**2
+    ok = np.isfinite(b1) & (b1 <= config.max_desc_dist**2) & (b1 < r2 * b2)
     mutual = i2[j] == ia
-    ok &= mutual & (b1t[j] < config.ratio**2 * b2t[j])
+    ok &= mutual & (b1t[j] < r2 * b2t[j])
     return ia[ok], j[ok]
 
 
@@ -926,6 +992,26 @@ def _refresh_subsets(state: TrackState, cam_from_world: np.ndarray, t: int,
         order = np.argsort(-score, kind="stable")[:cap]
         sub[k, : len(order)] = vis[order]
     state.subset = sub
+
+
+class _StageClock:
+    """Wall and CPU milliseconds per stage: ``ms[stage]`` (wall) and ``ms["cpu_" + stage]``
+    (CPU of the whole process, all threads, while the stage ran)."""
+
+    def __init__(self, ms: dict):
+        self.ms = ms
+
+    def start(self):
+        return time.perf_counter(), time.process_time()
+
+    def stop(self, stage: str, t0) -> None:
+        w, c = t0
+        self.ms[stage] = self.ms.get(stage, 0.0) + (time.perf_counter() - w) * 1e3
+        key = "cpu_" + stage
+        self.ms[key] = self.ms.get(key, 0.0) + (time.process_time() - c) * 1e3
+
+
+_STAGES = ("features", "matching", "ransac", "ba", "keyframe", "triangulation", "window_ba")
 
 
 def _warn(msgs: list, msg: str) -> None:
@@ -1058,10 +1144,24 @@ def _triangulate_keyframe(state: TrackState, view: KeyframeView, previous: list,
     pm = state.points
     added = 0
 
+    cap = config.tri_max_keypoints
+
+    def overlap(ka, kb, v):
+        """Camera ka's map points at this keyframe that camera kb sees (rig stereo only
+        triangulates pairs that share a view)."""
+        ids = v.pid[ka][v.pid[ka] >= 0]
+        if len(ids) == 0:
+            return 0
+        uv, z = _project(v.cam_from_world[kb], pm.xyz[ids], state.focal[kb],
+                         state.principal[kb])
+        return int(_in_view(uv, z, state.image_sizes[kb]).sum())
+
     def add_pairs(ka, va, kb, vb):
         nonlocal added
-        ua = np.nonzero(va.pid[ka] < 0)[0]
-        ub = np.nonzero(vb.pid[kb] < 0)[0]
+        # Unassociated keypoints, strongest first (features are ordered by response),
+        # capped: the epipolar search is quadratic in the counts.
+        ua = np.nonzero(va.pid[ka] < 0)[0][:cap]
+        ub = np.nonzero(vb.pid[kb] < 0)[0][:cap]
         if len(ua) < 2 or len(ub) < 2:
             return
         ia, ib = _epipolar_match((va.uv[ka][ua], va.desc[ka][ua]),
@@ -1091,7 +1191,8 @@ def _triangulate_keyframe(state: TrackState, view: KeyframeView, previous: list,
     if config.stereo and K > 1:
         for ka in range(K):
             for kb in range(ka + 1, K):
-                add_pairs(ka, view, kb, view)
+                if max(overlap(ka, kb, view), overlap(kb, ka, view)) >= config.stereo_min_overlap:
+                    add_pairs(ka, view, kb, view)
     return added
 
 
@@ -1268,6 +1369,109 @@ def _relocalise(state, feats, weight, config, key):
     return _inv(state.cam_from_central[k]) @ poses[k]
 
 
+def _displacement(state: TrackState, feats, inl_pid, inl_kp) -> np.ndarray:
+    """Pixel displacement ``[n]`` of this timestep's inlier keypoints against the same
+    points' keypoints in the last keyframe (all cameras pooled)."""
+    last = state.keyframes[-1]
+    ds = []
+    for k in range(state.num_cameras):
+        if len(inl_pid[k]) == 0 or len(last.pid[k]) == 0:
+            continue
+        kp_pid = last.pid[k]
+        sel = np.nonzero(kp_pid >= 0)[0]
+        if len(sel) == 0:
+            continue
+        order = np.argsort(kp_pid[sel])
+        sp = kp_pid[sel][order]
+        pos = np.clip(np.searchsorted(sp, inl_pid[k]), 0, len(sp) - 1)
+        hit = sp[pos] == inl_pid[k]
+        if np.any(hit):
+            uv_kf = last.uv[k][sel[order][pos[hit]]]
+            ds.append(np.linalg.norm(feats[k].uv[inl_kp[k][hit]] - uv_kf, axis=1))
+    return np.concatenate(ds) if ds else np.zeros(0)
+
+
+def _keyframe_threshold(state: TrackState, config: TrackConfig) -> float:
+    w_img = max(s[0] for s in state.image_sizes)
+    return max(config.keyframe_disp_frac * w_img, config.keyframe_disp_px)
+
+
+def _keyframe_rule(state, feats, inl_pid, inl_kp, n_inl, config, median_error_px=None):
+    """``(is_keyframe, median displacement px, reason)``: see the module docstring."""
+    if not state.keyframes:
+        return False, np.nan, "no_keyframe"
+    d = _displacement(state, feats, inl_pid, inl_kp)
+    disp = float(np.median(d)) if len(d) else np.nan
+    thr = _keyframe_threshold(state, config)
+    enough = n_inl.sum() >= config.keyframe_min_matches
+    starving = n_inl.sum() < config.keyframe_min_tracked_frac * max(
+        state.last_kf_inliers.sum(), 1)
+    if enough and np.isfinite(disp) and disp > thr:
+        return True, disp, "displacement"
+    if starving:
+        return True, disp, "starving"
+    if enough and median_error_px is not None and config.keyframe_max_error_px > 0:
+        e = np.where(n_inl >= config.min_camera_obs, np.asarray(median_error_px, float), np.nan)
+        if np.isfinite(e).any() and np.nanmax(e) > config.keyframe_max_error_px:
+            return True, disp, "error"
+    return False, disp, "none"
+
+
+def may_be_keyframe(state: TrackState, config: TrackConfig = TrackConfig(),
+                    margin: float = 0.6) -> bool:
+    """Cheap look-ahead: may the *next* timestep become a keyframe? (No image needed.)
+
+    Projects the last keyframe's tracked points with the constant-velocity prediction of
+    the next timestep and compares their median displacement against their keyframe
+    keypoints with ``margin`` times the keyframe threshold (`track_timestep`'s rule). Also
+    ``True`` when tracking is fragile (the last timestep was lost, or its inliers were
+    near the level at which a keyframe is forced). Costs a projection of a few hundred
+    points on the host (well under a millisecond).
+
+    ``False`` means: not a keyframe unless the rig moves differently from the prediction
+    by more than ``(1 - margin)`` of the threshold in one timestep, or loses most of its
+    matches at once. Use it to skip or defer work reserved for keyframes; the timestep's
+    `TrackOutput.is_keyframe` is the decision.
+
+    Args:
+      state: the `TrackState` after the last `track_timestep` (or `init_tracking`).
+      config: the tracker's `TrackConfig`.
+      margin: fraction of the displacement threshold that already answers ``True``.
+
+    Returns:
+      bool.
+    """
+    if not state.keyframes or not state.lost or state.lost[-1]:
+        return True
+    last_n = getattr(state, "last_inliers", None)
+    if last_n is not None:
+        lim = (config.keyframe_min_tracked_frac + 0.2) * max(int(np.sum(state.last_kf_inliers)), 1)
+        if np.sum(last_n) < lim:
+            return True
+        e = getattr(state, "last_error_px", None)
+        if e is not None and config.keyframe_max_error_px > 0:
+            e = np.where(np.asarray(last_n) >= config.min_camera_obs, e, np.nan)
+            if np.isfinite(e).any() and np.nanmax(e) > margin * config.keyframe_max_error_px:
+                return True
+    kf = state.keyframes[-1]
+    pred = _predict_cams(state) if config.single_ba else _cams_of(state, _predict(state), config)
+    ds = []
+    for k in range(state.num_cameras):
+        sel = np.nonzero(kf.pid[k] >= 0)[0]
+        if len(sel) == 0:
+            continue
+        ids = kf.pid[k][sel]
+        keep = state.points.alive[ids]
+        ids, sel = ids[keep], sel[keep]
+        uv, z = _project(pred[k], state.points.xyz[ids], state.focal[k], state.principal[k])
+        vis = _in_view(uv, z, state.image_sizes[k])
+        ds.append(np.linalg.norm(uv[vis] - kf.uv[k][sel[vis]], axis=1))
+    d = np.concatenate(ds) if ds else np.zeros(0)
+    if len(d) < 10:
+        return True
+    return bool(np.median(d) > margin * _keyframe_threshold(state, config))
+
+
 def track_timestep(
     state: TrackState,
     images_t: Sequence[np.ndarray | None],
@@ -1301,15 +1505,17 @@ def track_timestep(
         raise TrackingError(f"timestep {t} is not after the last tracked timestep "
                             f"{state.timesteps[-1]}")
     msgs: list = []
-    ms: dict = {"window_ba": 0.0}
+    ms: dict = {s_: 0.0 for s_ in _STAGES}
+    ms.update({"cpu_" + s_: 0.0 for s_ in _STAGES})
+    clock = _StageClock(ms)
     wb = {}
     key = jax.random.fold_in(jax.random.PRNGKey(config.seed), state.step)
     state.step += 1
     # 1. Features.
-    tf = time.perf_counter()
+    tf = clock.start()
     imgs = [_sanitize(images_t[k], k, t, names, state.image_sizes[k]) for k in range(K)]
     feats = _extract_many(imgs, config)
-    ms["features"] = (time.perf_counter() - tf) * 1e3
+    clock.stop("features", tf)
     weight = np.ones(K)
     status = []
     for k in range(K):
@@ -1343,27 +1549,25 @@ def track_timestep(
     if state.pending_window:
         # The previous keyframe's window BA ran during this timestep's feature extraction
         # (async dispatch); collect it before predicting.
-        tw = time.perf_counter()
+        tw = clock.start()
         wb = _window_ba_apply(state, state.pending_window, config)
         state.pending_window = None
-        ms["window_ba"] = (time.perf_counter() - tw) * 1e3
+        clock.stop("window_ba", tw)
     # 2. Prediction.
     pred_c = _predict(state)
     pred = _predict_cams(state) if config.single_ba else pred_c
     cam_pred = _cams_of(state, pred, config)
     # 3. Matching + 4. solve.
-    ms["matching"] = ms["ransac"] = ms["ba"] = 0.0
-
     def attempt(start_cams, start, radius):
-        tm = time.perf_counter()
+        tm = clock.start()
         matches = _match_cameras(state, [f if weight[k] > 0 else None
                                          for k, f in enumerate(feats)], start_cams, radius,
                                  config)
         pts, uv, mask = _pack(state, feats, matches, config.max_matches)
-        ms["matching"] += (time.perf_counter() - tm) * 1e3
-        tb = time.perf_counter()
+        clock.stop("matching", tm)
+        tb = clock.start()
         sol = _solve(state, start, pts, uv, mask, weight * cons, config, key)
-        ms["ba"] += (time.perf_counter() - tb) * 1e3
+        clock.stop("ba", tb)
         return matches, sol
 
     matches, sol = attempt(cam_pred, pred, config.search_radius_px)
@@ -1375,9 +1579,9 @@ def track_timestep(
         # camera for single_ba).
         cands = [("none", matches, sol), ("wide_window",) + attempt(cam_pred, pred,
                                                                      config.wide_radius_px)]
-        tr = time.perf_counter()
+        tr = clock.start()
         start = _relocalise(state, feats, weight, config, key)
-        ms["ransac"] = (time.perf_counter() - tr) * 1e3
+        clock.stop("ransac", tr)
         if start is not None:
             if config.single_ba:
                 start = np.where(np.isfinite(start), start, pred)
@@ -1450,36 +1654,15 @@ def track_timestep(
         if not lost and len(pid):
             pm.last_seen[pid[keep]] = t
     # 6. Keyframe?
-    is_kf = False
-    disp = np.nan
+    tk_ = clock.start()
     n_inl = np.array([len(p) for p in inl_pid])
-    if not lost and state.keyframes:
-        last = state.keyframes[-1]
-        ds = []
-        for k in range(K):
-            if len(inl_pid[k]) == 0 or len(last.pid[k]) == 0:
-                continue
-            kp_pid = last.pid[k]
-            sel = np.nonzero(kp_pid >= 0)[0]
-            order = np.argsort(kp_pid[sel])
-            sp = kp_pid[sel][order]
-            pos = np.searchsorted(sp, inl_pid[k])
-            pos = np.clip(pos, 0, max(len(sp) - 1, 0))
-            hit = (len(sp) > 0) & (sp[pos] == inl_pid[k]) if len(sp) else np.zeros(0, bool)
-            if np.any(hit):
-                uv_kf = last.uv[k][sel[order][pos[hit]]]
-                ds.append(np.linalg.norm(feats[k].uv[inl_kp[k][hit]] - uv_kf, axis=1))
-        if ds:
-            disp = float(np.median(np.concatenate(ds)))
-        w_img = max(s[0] for s in state.image_sizes)
-        thr = max(config.keyframe_disp_frac * w_img, config.keyframe_disp_px)
-        enough = n_inl.sum() >= config.keyframe_min_matches
-        starving = n_inl.sum() < config.keyframe_min_tracked_frac * max(
-            state.last_kf_inliers.sum(), 1)
-        is_kf = bool((enough and np.isfinite(disp) and disp > thr) or starving)
-    ms["triangulation"] = 0.0
+    state.last_inliers = n_inl
+    state.last_error_px = np.asarray(sol["median_error_px"], np.float64)
+    is_kf, disp, kf_reason = (False, np.nan, "lost") if lost else _keyframe_rule(
+        state, feats, inl_pid, inl_kp, n_inl, config, sol["median_error_px"])
+    clock.stop("keyframe", tk_)
     if is_kf:
-        ttri = time.perf_counter()
+        ttri = clock.start()
         uvs, dss, pids = [], [], []
         D = pm.desc.shape[1]
         for k in range(K):
@@ -1507,11 +1690,11 @@ def track_timestep(
         state.last_kf_inliers = n_inl
         _prune(state, t, config)
         _refresh_subsets(state, cams if not config.single_ba else cams, t, config)
-        ms["triangulation"] = (time.perf_counter() - ttri) * 1e3
+        clock.stop("triangulation", ttri)
         if config.window_ba:
-            tw = time.perf_counter()
+            tw = clock.start()
             state.pending_window = _window_ba(state, config)
-            ms["window_ba"] += (time.perf_counter() - tw) * 1e3
+            clock.stop("window_ba", tw)
     else:
         n_new = 0
     ms["total"] = (time.perf_counter() - t_start) * 1e3
@@ -1525,6 +1708,7 @@ def track_timestep(
         "fallback": fallback,
         "camera_tracked": (okk if config.single_ba else np.full(K, not lost)).tolist(),
         "keyframe_displacement_px": disp,
+        "keyframe_reason": kf_reason,
         "new_points": int(n_new),
         "num_points": int(pm.alive.sum()),
         "camera_status": list(status),
@@ -1532,7 +1716,8 @@ def track_timestep(
         "warnings": msgs,
     }
     out = TrackOutput(central.copy(), np.asarray(cams).copy(), is_kf, bool(lost),
-                      camera_weight.astype(np.float64), ms, info)
+                      camera_weight.astype(np.float64), ms, info,
+                      state.cam_from_central.copy())
     return state, out
 
 
@@ -1540,12 +1725,9 @@ def _prune(state: TrackState, t: int, config: TrackConfig) -> None:
     """Retire points unseen for long; compact the arrays when half are dead."""
     pm = state.points
     old = pm.last_seen < t - 3 * config.subset_max_age
-    keep_ids = set()
-    for v in state.keyframes:
-        for p in v.pid:
-            keep_ids.update(p[p >= 0].tolist())
-    if keep_ids:
-        old[np.fromiter(keep_ids, np.int64)] = False
+    kept = [p[p >= 0] for v in state.keyframes for p in v.pid]
+    if kept:
+        old[np.concatenate(kept)] = False
     pm.alive &= ~old
     if pm.alive.sum() * 2 >= len(pm) or len(pm) < 4096:
         return
@@ -1559,7 +1741,8 @@ def _prune(state: TrackState, t: int, config: TrackConfig) -> None:
     state.subset = np.where(state.subset >= 0, remap[np.maximum(state.subset, 0)], -1)
 
 
-_WINDOW_LM = ba.LMConfig(max_iters=8, rounds=2, huber=1.0, rtol=1e-5)
+def _window_lm_config(config: TrackConfig) -> ba.LMConfig:
+    return ba.LMConfig(max_iters=config.window_iters, rounds=2, huber=1.0, rtol=1e-5)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -1650,16 +1833,22 @@ def _window_ba(state: TrackState, config: TrackConfig) -> dict:
     mask = np.arange(Ob) < n
     free = np.ones(7 * K + 6 * nf, bool)
     free[: 7 * K] = False
-    if config.refine_rig and not single:
+    if config.refine_focal:
+        free[:K] = np.isfinite(state.focal)
+    # The rig is refined only from windows with at least three free keyframes: with fewer,
+    # rig translations and the free central poses are nearly interchangeable and the
+    # estimate wanders (measured: street/helmet5 s2 lost track with a 4-keyframe window).
+    rig_free = config.refine_rig and not single and W >= 5
+    if rig_free:
         free[K: 7 * K] = True
         free[K + 6 * state.central: K + 6 * state.central + 6] = False
     free[7 * K: 7 * K + 12 * (nf // W)] = False  # the two oldest keyframes
     out = _window_lm(rig_cams, jnp.asarray(X), jnp.asarray(pad(loc, Ob, np.int32)), obs,
-                     jnp.asarray(mask), jnp.asarray(free), _WINDOW_LM)
+                     jnp.asarray(mask), jnp.asarray(free), _window_lm_config(config))
     # JAX dispatches asynchronously: the solve runs while the host goes on (the next
     # timestep's feature extraction); `_window_ba_apply` collects it.
     return {"out": out, "views": views, "pts_ids": pts_ids, "loc": loc, "P": P, "n": n,
-            "single": single, "W": W, "t": state.timesteps[-1]}
+            "single": single, "W": W, "t": state.timesteps[-1], "rig_free": rig_free}
 
 
 def _window_ba_apply(state: TrackState, pending: dict, config: TrackConfig) -> dict:
@@ -1676,7 +1865,14 @@ def _window_ba_apply(state: TrackState, pending: dict, config: TrackConfig) -> d
     cen = _from_wxyz_xyz(np.asarray(cams_o.central_from_world.wxyz_xyz))
     if not (np.isfinite(Xn).all() and np.isfinite(cen).all()):
         return {"skipped": "non-finite"}
-    if config.refine_rig and not single:
+    if config.refine_focal:
+        f_est = np.exp(np.asarray(cams_o.log_focal, np.float64))
+        ok_f = np.isfinite(f_est) & np.isfinite(state.focal)
+        lf_old = np.log(np.where(ok_f, state.focal, 1.0))
+        lf_new = np.log(np.where(ok_f, f_est, 1.0))
+        state.focal = np.where(ok_f, np.exp(lf_old + config.focal_refine_rate * (lf_new - lf_old)),
+                               state.focal)
+    if pending.get("rig_free") and float(info.rmse_px) < config.max_error_px:
         cfc_est = _from_wxyz_xyz(np.asarray(cams_o.cam_from_central.wxyz_xyz))
         state.cam_from_central = _blend(state.cam_from_central, cfc_est, config.rig_refine_rate)
     # Points whose observations were all rejected keep their old position.

@@ -236,6 +236,42 @@ def test_guided_match_picks_the_right_keypoint_inside_the_window():
     np.testing.assert_array_equal(kj, pi)
 
 
+def test_epipolar_match_finds_true_pairs_and_rejects_off_line_decoys():
+    # Two views of random points (known poses): keypoint i of view a and i of view b see
+    # the same point with a slightly perturbed descriptor. Decoys in view b carry the
+    # *exact* descriptor of a view-a keypoint but lie 20 px off its epipolar line: a
+    # descriptor-only matcher takes them, the epipolar constraint must not.
+    rng = np.random.default_rng(3)
+    n, f, p = 120, 150.0, np.array([W / 2, H / 2])
+    cam_a = np.eye(4)
+    cam_b = _se3(_rot("y", -4.0), [-0.5, 0.0, 0.1])
+    X = np.c_[rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(5, 15, n)]
+
+    def proj(M):
+        pc = X @ M[:3, :3].T + M[:3, 3]
+        return f * pc[:, :2] / pc[:, 2:] + p
+
+    ua, ub = proj(cam_a), proj(cam_b)
+    da = rng.normal(size=(n, 128)).astype(np.float32)
+    da /= np.linalg.norm(da, axis=1, keepdims=True)
+    db = da + 0.02 * rng.normal(size=da.shape).astype(np.float32)  # distance ~0.2
+    db /= np.linalg.norm(db, axis=1, keepdims=True)
+    # Decoy: along the normal of the epipolar line of keypoint i, 20 px away.
+    F = tk.tri._fundamental(cam_a, cam_b, f, f, p, p)
+    line = np.c_[ua, np.ones(n)] @ F.T
+    normal = line[:, :2] / np.linalg.norm(line[:, :2], axis=1, keepdims=True)
+    ub_all = np.concatenate([ub, ub + 20.0 * normal]).astype(np.float32)
+    db_all = np.concatenate([db, da])
+    cfg = tk.TrackConfig()
+    ia, ib = tk._epipolar_match((ua.astype(np.float32), da), (ub_all, db_all), cam_a, cam_b,
+                                f, f, p, p, cfg)
+    assert len(ia) >= 0.8 * n, len(ia)
+    np.testing.assert_array_equal(ib, ia)  # only true pairs, no decoy (index >= n)
+    # Sanity of the construction: without the epipolar band the decoys win.
+    dd = tk._desc_dist2(da, db_all)
+    assert np.mean(np.argmin(dd, 1) >= n) > 0.9
+
+
 # ----------------------------------------------------------------------------- sequences
 
 N_FRAMES = 20
@@ -299,12 +335,14 @@ def _finite(outs):
 
 
 def test_clean_sequence_rig_constraint_exact(sequence):
-    state, outs = _track(sequence)
+    hint = {}
+    state, outs = _track(sequence, hook=lambda t, st: hint.__setitem__(
+        t, tk.may_be_keyframe(st, tk.TrackConfig())))
     assert not any(o.lost for o in outs.values())
     assert _finite(outs)
     for o in outs.values():
         np.testing.assert_array_equal(
-            o.cam_from_world, np.einsum("kij,jl->kil", state.cam_from_central,
+            o.cam_from_world, np.einsum("kij,jl->kil", o.cam_from_central,
                                         o.central_from_world))
         np.testing.assert_array_equal(o.camera_weight, np.ones(3))
         assert set(o.ms) >= {"features", "matching", "ransac", "ba", "triangulation"}
@@ -314,6 +352,13 @@ def test_clean_sequence_rig_constraint_exact(sequence):
     xyz, seen = state.points_world()
     assert xyz.shape[0] == seen.shape[1] and seen.shape[0] == 3 and np.isfinite(xyz).all()
     assert set(range(8)) <= set(state.keyframe_timesteps)
+    # The cheap look-ahead never says "no" before a keyframe, and does say it sometimes.
+    log = [(t, hint[t], o.is_keyframe, o.info["keyframe_reason"],
+            round(o.info["keyframe_displacement_px"], 1)) for t, o in outs.items()]
+    assert all(hint[t] for t, o in outs.items() if o.is_keyframe), log
+    assert not all(hint.values())
+    # Keyframes are spaced by the displacement rule, not declared at every timestep.
+    assert sum(o.is_keyframe for o in outs.values()) <= 0.6 * len(outs)
 
 
 def test_missing_frame_and_blocked_camera(sequence):
@@ -377,6 +422,7 @@ def test_lost_in_all_cameras_then_relocalised(sequence):
 
     def hook(t, state):
         if t == 16:  # a bad prediction: the last pose rotated by 12 deg
+            tk.finish_tracking(state)  # (a pending window BA would overwrite it)
             state.central_from_world[-1] = _se3(_rot("y", 12.0), [0, 0, 0]) @ \
                 state.central_from_world[-1]
 
@@ -407,7 +453,7 @@ def test_random_camera_linearisation_recovers_known_pose():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", [{"single_ba": True}, {"refine_rig": True},
+@pytest.mark.parametrize("variant", [{"single_ba": True}, {"refine_rig": False},
                                      {"random_camera_grad": True}])
 def test_variants_track_the_clean_sequence(sequence, variant):
     state, outs = _track(sequence, config=tk.TrackConfig(**variant))
