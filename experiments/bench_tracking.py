@@ -100,8 +100,9 @@ def main(argv):
     names, T = list(sc.names), len(sc)
     if not _SKIP_JAXRIG.value:
         t0 = time.perf_counter()
-        res = track.run(scene, max_frames=T, seed=flags.FLAGS.seed,
-                        single_ba=flags.FLAGS.single_ba)
+        over = json.loads(flags.FLAGS.config) if flags.FLAGS.config else {}
+        res = track.run(scene, max_frames=T, n_init=flags.FLAGS.n_init, seed=flags.FLAGS.seed,
+                        single_ba=flags.FLAGS.single_ba, **over)
         wall = time.perf_counter() - t0
         ev = res.pop("eval", {})
         print(json.dumps({"method": "jaxrig", "images": T * len(names), "registered":

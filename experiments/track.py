@@ -29,6 +29,8 @@ _WINDOW = flags.DEFINE_bool("window_ba", True, "windowed refinement after each k
 _RANDOM = flags.DEFINE_bool("random_camera_grad", False, "paper's random-camera LM speed-up")
 _WARMUP = flags.DEFINE_integer("warmup", 5, "tracked timesteps excluded from the timing")
 _SEED = flags.DEFINE_integer("seed", 0, "RANSAC seed")
+_CONFIG = flags.DEFINE_string("config", "", "further TrackConfig fields as JSON, e.g. "
+                              "'{\"keyframe_disp_px\": 20}'")
 
 
 def run(scene, out_dir="", max_frames=0, n_init=8, warmup=5, seed=0, **overrides):
@@ -59,14 +61,21 @@ def run(scene, out_dir="", max_frames=0, n_init=8, warmup=5, seed=0, **overrides
                       TumTrajectory.from_matrices(np.asarray(stamps)[ts], wfc[:, k]),
                       header=f"jaxrig tracking ({'single' if cfg.single_ba else 'rig'} BA)")
     timed = outs[warmup:] or outs
-    keys = ("features", "matching", "ransac", "ba", "triangulation", "window_ba")
+    keys = ("features", "matching", "ransac", "ba", "keyframe", "triangulation", "window_ba")
     summary = {
         "timesteps": len(ts), "keyframes": len(state.keyframe_timesteps),
         "lost": int(sum(o.lost for o in outs)),
         "ms_per_timestep": round(float(np.mean([o.ms["total"] for o in timed])), 2),
         "ms_median": round(float(np.median([o.ms["total"] for o in timed])), 2),
         "cpu_ms_per_timestep": round(float(np.mean([o.ms["cpu"] for o in timed])), 2),
-        "ms_breakdown": {k: round(float(np.mean([o.ms[k] for o in timed])), 2) for k in keys},
+        "ms_breakdown": {k: round(float(np.mean([o.ms.get(k, 0.0) for o in timed])), 2)
+                         for k in keys},
+        # CPU time of the process while each stage ran (all threads; an asynchronously
+        # dispatched window BA is counted in the stages it overlaps).
+        "cpu_ms_breakdown": {k: round(float(np.mean([o.ms.get("cpu_" + k, 0.0) for o in timed])),
+                                      2) for k in keys},
+        "keyframe_reasons": {r: sum(o.info.get("keyframe_reason") == r for o in outs)
+                             for r in sorted({o.info.get("keyframe_reason") for o in outs})},
         "load": [round(x, 2) for x in os.getloadavg()],
         "single_ba": cfg.single_ba,
     }
@@ -107,7 +116,8 @@ def main(argv):
     try:
         summary = run(os.path.abspath(argv[1]), _OUT.value, _MAX.value, _N_INIT.value,
                       _WARMUP.value, _SEED.value, single_ba=_SINGLE.value,
-                      window_ba=_WINDOW.value, random_camera_grad=_RANDOM.value)
+                      window_ba=_WINDOW.value, random_camera_grad=_RANDOM.value,
+                      **(json.loads(_CONFIG.value) if _CONFIG.value else {}))
     except (BootstrapError, TrackingError) as e:
         # E.g. a camera the bootstrap cannot register in the first n_init frames: say so
         # (try a larger --n_init) instead of a traceback.
