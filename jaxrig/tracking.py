@@ -1935,8 +1935,14 @@ def track_sequence(
     config: TrackConfig = TrackConfig(),
     names: Sequence[str] | None = None,
     callback=None,
+    max_boot_frames: int | None = None,
 ):
     """Bootstrap on the first ``boot_config.n_init`` timesteps, then track the rest.
+
+    When the bootstrap asks for more frames (`jaxrig.bootstrap.Status.NEED_MORE_FRAMES`:
+    no parallax yet, or a focal length the frames do not determine), ``n_init // 2`` more
+    timesteps are read and it is tried again, up to ``max_boot_frames`` (default
+    ``3 · n_init``).
 
     Args:
       frames: iterable of per-timestep image lists ``[K]`` (``None`` for a missing frame
@@ -1945,6 +1951,7 @@ def track_sequence(
       config: `TrackConfig`.
       names: camera names.
       callback: optional ``callback(t, output)`` after every tracked timestep.
+      max_boot_frames: most timesteps the bootstrap may wait for.
 
     Returns:
       ``(state, boot_result, outputs)`` with ``outputs`` the `TrackOutput` of every tracked
@@ -1956,18 +1963,32 @@ def track_sequence(
     from jaxrig import bootstrap as bs
 
     boot_config = boot_config or bs.BootstrapConfig()
+    n_init = boot_config.n_init
+    max_boot = max_boot_frames or 3 * n_init
+    more = getattr(bs.Status, "NEED_MORE_FRAMES", None)
     it = iter(frames)
-    first = []
-    for _ in range(boot_config.n_init):
-        try:
-            first.append(list(next(it)))
-        except StopIteration:
-            break
+    first: list = []
+
+    def read(n):
+        for _ in range(n):
+            try:
+                first.append(list(next(it)))
+            except StopIteration:
+                return False
+        return True
+
+    read(n_init)
     if not first:
         raise TrackingError("no frames")
     K = len(first[0])
-    images = [[fr[k] for fr in first] for k in range(K)]
-    boot = bs.bootstrap(images, boot_config, names)
+    while True:
+        images = [[fr[k] for fr in first] for k in range(K)]
+        boot = bs.bootstrap(images, dataclasses.replace(boot_config, n_init=len(first)), names)
+        if boot.status == bs.Status.OK or boot.status != more or len(first) >= max_boot:
+            break
+        if not read(min(max(1, n_init // 2), max_boot - len(first))):
+            if len(first) == len(images[0]):
+                break
     if boot.status != bs.Status.OK:
         raise TrackingError(f"bootstrap failed on timesteps 0..{len(first) - 1}: "
                             f"{boot.status.value}: {boot.message}")

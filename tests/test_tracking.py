@@ -280,6 +280,7 @@ N_FRAMES = 20
 @pytest.fixture(scope="module")
 def sequence():
     """A rendered street/front3 sequence (160x120, 20 timesteps), its GT and a bootstrap."""
+    import dataclasses
     import os
 
     from jaxrig import bootstrap as bs
@@ -294,7 +295,11 @@ def sequence():
     gt = read_ground_truth(path, cameras=names)
     gt_wfc = np.stack([gt.trajectories[n].matrices() for n in names], 1)  # [T, K, 4, 4]
     images = [[fr[k] for fr in frames[:8]] for k in range(len(names))]
-    boot = bs.bootstrap(images, bs.BootstrapConfig(), names)
+    # The tests track from timestep 8 on: no waiting for a better-determined focal length
+    # (the bootstrap's own tests cover that gate).
+    fields = {f.name for f in dataclasses.fields(bs.BootstrapConfig)}
+    cfg = bs.BootstrapConfig(**({"max_focal_std": None} if "max_focal_std" in fields else {}))
+    boot = bs.bootstrap(images, cfg, names)
     assert boot.status == bs.Status.OK, boot.message
     return {"frames": frames, "names": names, "gt": gt_wfc, "boot": boot, "images": images}
 
