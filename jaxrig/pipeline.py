@@ -812,16 +812,22 @@ class Pipeline:
             if self.config.pose_source == "gt":
                 self._setup_gt(self._pending)
             else:
-                if len(self._pending) < need:
+                # A growing window, as `jaxrig.bootstrap.bootstrap_growing`: try at
+                # n_init frames, then every n_init/2 more while the bootstrap asks for
+                # more (no parallax yet, focal length undetermined), at most 3 n_init
+                # frames (older ones slide out).
+                n, more = len(self._pending), max(need // 2, 1)
+                if n < need or (n - need) % more != 0:
                     return [StepOutput(t, "bootstrap")]
+                window = self._pending[-3 * need:]
                 t0 = time.perf_counter()
-                ok = self._setup_track(self._pending[-need:])
+                ok = self._setup_track(window)
+                self.bootstrap_ms += 1e3 * (time.perf_counter() - t0)
                 if not ok:
-                    # slide the window: keep the newest half
-                    self._pending = self._pending[-(need // 2):]
+                    if n >= 3 * need:
+                        self._pending = self._pending[-(3 * need - more):]
                     return [StepOutput(t, "bootstrap")]
-                self.bootstrap_ms = 1e3 * (time.perf_counter() - t0)
-                self._pending = self._pending[-need:]
+                self._pending = window
             pending, self._pending = self._pending, []
             outs = []
             for f in pending:
