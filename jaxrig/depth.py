@@ -206,6 +206,15 @@ def _warp_terms(src_from_ref: Array, k_ref: Array, k_src: Array, uv: Array):
     return a, b
 
 
+def _planes(a: Array, b: Array):
+    """`_warp_terms`' ``a [H, W, 3]`` as contiguous planes ``(ax, ay, az)`` plus
+    ``|a_xy b_z − b_xy a_z| [H, W]`` (the parallax numerator), computed once per level."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    cx = ax * b[2] - b[0] * az
+    cy = ay * b[2] - b[1] * az
+    return ax, ay, az, jnp.sqrt(cx * cx + cy * cy)
+
+
 def _project_hyp(a: Array, b: Array, depth: Array) -> tuple[Array, Array]:
     """Source pixel ``uv [D, H, W, 2]`` and source z ``[D, H, W]`` for hypotheses ``depth``."""
     h = depth[..., None] * a[None] + b[None, None, None]
@@ -290,11 +299,12 @@ def _sweep(ref, stats, srcs, a_s, b_s, depth_hyp, radius, par_ref, per_source=Fa
     wsum = jnp.zeros(depth_hyp.shape, jnp.float32)
     count = jnp.zeros(depth_hyp.shape, jnp.float32)
     for s, (flat, hs, ws) in enumerate(srcs):
-        a, b = a_s[s], b_s[s]
-        hz = depth_hyp * a[None, ..., 2] + b[2]
+        ax, ay, az, cn = a_s[s]
+        b = b_s[s]
+        hz = depth_hyp * az[None] + b[2]
         iz = 1.0 / jnp.where(hz > 1e-3, hz, 1e-3)
-        u = (depth_hyp * a[None, ..., 0] + b[0]) * iz
-        v = (depth_hyp * a[None, ..., 1] + b[1]) * iz
+        u = (depth_hyp * ax[None] + b[0]) * iz
+        v = (depth_hyp * ay[None] + b[1]) * iz
         val, _ = _bilinear_flat(flat, hs, ws, u, v)
         # the patch is inside when its centre is, with a margin of radius + 1 pixels
         # (neighbouring pixels land about one pixel apart): saves a box sum
@@ -302,8 +312,7 @@ def _sweep(ref, stats, srcs, a_s, b_s, depth_hyp, radius, par_ref, per_source=Fa
         inside = (hz > 1e-3) & (u >= m) & (v >= m) & (u <= ws - m) & (v <= hs - m)
         zn, nonflat = _zncc(ref, stats, val, radius)
         ok = inside & nonflat
-        cross = a[..., :2] * b[2] - b[None, None, :2] * a[..., 2:3]  # [H, W, 2]
-        par = depth_hyp * jnp.linalg.norm(cross, axis=-1)[None] * (iz * iz)
+        par = depth_hyp * cn[None] * (iz * iz)
         wgt = jnp.where(ok, jnp.clip(par / par_ref, 0.05, 1.0), 0.0)
         zn = jnp.where(ok, zn, -1.0)
         total = total + wgt * zn
@@ -451,10 +460,11 @@ def plane_sweep_depth(
     ref_c, src_c = _downsample(ref_g, cf), _downsample(src_g[order], cf)
 
     stats_c = _ref_stats(ref_c, coarse_radius)
+    planes_c = [_planes(a, b) for a, b in zip(a_c, b_c)]
     flat_c = [(src_c[s].ravel(), h // cf, w // cf) for s in range(nc)]
 
     def coarse_chunk(hyp):
-        return _sweep(ref_c, stats_c, flat_c, a_c, b_c, hyp, coarse_radius,
+        return _sweep(ref_c, stats_c, flat_c, planes_c, b_c, hyp, coarse_radius,
                       min_parallax / cf)[0]
 
     # planes in chunks (lax.map): the working set stays in cache, ~1.5x faster on CPU
@@ -513,11 +523,12 @@ def plane_sweep_depth(
         b_f.append(b)
 
     stats_f = _ref_stats(ref_g, radius)
+    planes_f = [_planes(a, b) for a, b in zip(a_f, b_f)]
     flat_f = [(src_g[s].ravel(), h, w) for s in range(num_src)]
 
     def refine(inv_hyp, step):
         def fine_chunk(inv):
-            sc, cn, _, wo, ps = _sweep(ref_g, stats_f, flat_f, a_f, b_f, 1.0 / inv, radius,
+            sc, cn, _, wo, ps = _sweep(ref_g, stats_f, flat_f, planes_f, b_f, 1.0 / inv, radius,
                                        min_parallax, per_source=check_agreement)
             return (sc, cn, wo) + ((jnp.stack(ps),) if check_agreement else ())
 
