@@ -357,8 +357,8 @@ def plane_sweep_depth(
     prior_depth: Array | None = None,
     prior_valid: Array | None = None,
     src_valid: Array | None = None,
-    num_depths: int = 64,
-    num_fine: int = 9,
+    num_depths: int = 48,
+    num_fine: int = 12,
     radius: int = 3,
     coarse_radius: int = 3,
     coarse_factor: int = 2,
@@ -395,7 +395,13 @@ def plane_sweep_depth(
         centre of a ``+-prior_span`` guided window (the prior may lie outside the range).
       src_valid: optional ``[S]`` bool; a False source is ignored (padding, so a fixed
         S compiles once).
-      num_depths, num_fine: coarse planes and guided hypotheses per pixel (static).
+      num_depths, num_fine: coarse planes and guided hypotheses per pixel (static). The
+        cost is ~60 % the sweep over num_depths x sources at 1/4 the pixels, ~40 % the
+        guided pass; 48 x 12 costs what 64 x 9 did and, with its guided window of
+        +-1.5 coarse steps of 1/47 of the range, confirms more pixels (a peak at the
+        window's end is rejected): street/front3 coverage 0.77 -> 0.80 (9 of 24
+        frames), front3 / helmet5 seed 1 0.79 -> 0.83 / 0.67 -> 0.72 (8 of 12 frames,
+        fine_span 3.08), median error +0.2 points.
       radius, coarse_radius: ZNCC patch half-sizes at full and coarse resolution.
       coarse_factor: downsampling of the coarse sweep (static, divides H and W).
       coarse_chunk_size: planes per `jax.lax.map` step of the coarse sweep (static).
