@@ -493,8 +493,12 @@ def camera_std(residual_fn, cams, points, pt_idx, obs, mask, free, huber, jacobi
     fm = free.astype(Hcc.dtype)
     A = Hcc * (fm[:, None] * fm[None, :]) + jnp.diag(1.0 - fm)
     W = W * fm[None, :, None]
-    Vs = V + 1e-9 * jnp.eye(3, dtype=V.dtype)[None]
-    Vinv = jnp.linalg.inv(Vs)
+    # Pseudo-inverse of each point block: a point whose rays coincide (depth unobserved)
+    # contributes nothing along that direction instead of an infinite inverse.
+    ev, evec = jnp.linalg.eigh(V)
+    keep = ev > 1e-6 * jnp.max(ev, axis=-1, keepdims=True) + 1e-20
+    inv_ev = jnp.where(keep, 1.0 / jnp.where(keep, ev, 1.0), 0.0)
+    Vinv = jnp.einsum("pij,pj,pkj->pik", evec, inv_ev, evec)
     Y = jnp.einsum("pna,pab->pnb", W, Vinv)
     Yf = jnp.transpose(Y, (1, 0, 2)).reshape(n, 3 * P)
     Wf = jnp.transpose(W, (1, 0, 2)).reshape(n, 3 * P)
