@@ -35,6 +35,8 @@ _MAX_FRAMES = flags.DEFINE_integer(
     "max_frames", 0, "wait for up to this many frames when the first n_init do not determine "
     "the rig (no parallax, or a focal length's standard deviation above max_focal_std): "
     "n_init, then n_init/2 more per attempt (0: 2 x n_init)")
+_CLOSE_LOOPS = flags.DEFINE_bool("close_loops", False,
+                                  "link overlapping non-tree camera pairs before the joint BA")
 _MAX_FOCAL_STD = flags.DEFINE_float("max_focal_std", 0.003,
                                     "relative focal standard deviation that makes it wait "
                                     "(<= 0: never)")
@@ -83,6 +85,7 @@ def main(argv):
     cfg = bs.BootstrapConfig(n_init=_N_INIT.value, features=ft.FeatureConfig(
                                  _FEATURES.value, max_features=_MAX_FEATURES.value),
                              drop_unconnected=_DROP.value, seed=_SEED.value,
+                             close_loops=_CLOSE_LOOPS.value,
                              max_focal_std=_MAX_FOCAL_STD.value if _MAX_FOCAL_STD.value > 0
                              else None)
     t0 = time.perf_counter()

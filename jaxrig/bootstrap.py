@@ -45,6 +45,31 @@ buckets so a second run with similar sizes does not recompile):
 6. A final joint rig BA (`jaxrig.ba.rig_ba`) over all focals, ``cam_from_central``,
    central poses and points (``joint_ba=True``), then the scale gauge again.
 
+Central camera on a rig without a middle. The rule is the paper's: m minimises the
+summed (shortest-path) match distance of the first frames (`jaxrig.rig.central_camera`).
+On a line of cameras (front3) that is the geometric middle. A ring (helmet5: five cameras
+72 degrees apart, each overlapping only its two neighbours) has no middle: every camera is
+the middle of the chain formed with its neighbours, the sums differ by a few percent from
+texture alone, and the tree has depth floor(K/2) = 2 whichever is chosen. We keep the rule
+there as well (it picks the camera whose two overlaps match best: the best-connected root)
+rather than a fixed "forward" camera, which the bootstrap cannot know. Everything is
+expressed relative to m (``cam_from_central``), so the choice moves the gauge, not the
+reconstruction; the evaluation (`rig_errors`) compares against the ground truth relative
+to the chosen camera.
+
+Waiting for more frames. Two tests make `bootstrap_from_features` return
+`Status.NEED_MORE_FRAMES` instead of a poor answer: no parallax in the central camera
+(step 4), and, after the joint BA, a focal length the frames leave undetermined — its
+Gauss-Newton standard deviation (`jaxrig.ba.rig_focal_std`, points eliminated) above
+``max_focal_std`` = 0.3 %. Measured on the synthetic street: with a flat focal valley
+(front3 seed 1, std 0.42 %; little rotation over 8 frames) the joint BA moves 3-6 % away
+from the ground truth even when started *at* the ground truth, pulled by ~0.1 px systematic
+offsets of cross-camera keypoint matches at the image borders (50-72 degrees of viewpoint
+change between the cameras), while with std <= 0.26 % it stays within 0.3 %. The rotation
+span alone does not separate the cases (front3 seed 2 is fine with 2.5 degrees, seed 1 is
+not with 3.6). `bootstrap_growing` is the waiting loop: n_init frames, then n_init / 2 more
+per attempt while frames last.
+
 Conventions: OpenCV axes, ``a_from_b``, pixel centres at +0.5 (`jaxrig.camera`),
 principal point at the image centre, no distortion, square pixels.
 """

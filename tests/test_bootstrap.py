@@ -186,3 +186,17 @@ def test_second_run_does_not_recompile():
     assert all(s >= 1 for s in sizes)
     bs.bootstrap_from_features(feats, [(W, H)] * 2, cfg)
     assert [f._cache_size() for f in fns] == sizes
+
+
+def test_undetermined_focal_waits_for_more_frames():
+    # The joint BA's focal standard deviation gates the result: an impossible bound makes
+    # the bootstrap ask for more frames and name the cameras; the default bound passes.
+    feats, _ = make_rig_tracks(yaws=(0.0, 50.0), focals=(240.0, 260.0), n_points=3000)
+    ok = bs.bootstrap_from_features(feats, [(W, H)] * 2, bs.BootstrapConfig(), ["a", "b"])
+    assert ok.status == bs.Status.OK
+    std = np.asarray(ok.diagnostics["focal_std_rel"])
+    assert std.shape == (2,) and np.all(np.isfinite(std)) and np.all(std > 0)
+    res = bs.bootstrap_from_features(feats, [(W, H)] * 2, bs.BootstrapConfig(max_focal_std=1e-7),
+                                     ["a", "b"])
+    assert res.status == bs.Status.NEED_MORE_FRAMES and res.state is None
+    assert "a, b" in res.message and "more frames" in res.message
