@@ -20,7 +20,8 @@ JSON lines (one per figure):
   gaussians    alive Gaussians after the sequence with and without merging; reduction.
   timing       warm per camera-keyframe: depth_ms, insert_ms (sampling + merging, one
                timestep / K) and their sum: min and median over keyframes (wall), the
-               process CPU time (both cores summed: steadier on a shared machine), `uptime`.
+               process CPU time (both cores summed: steadier on a shared machine; min and
+               median), `uptime`.
 """
 
 from __future__ import annotations
@@ -214,7 +215,12 @@ def main(argv):
         if len(im) else None,
         "total_ms_median": round(float(np.median(tot)), 1),
         "depth_cpu_ms_min": round(float(min(depth_cpu_ms)), 1),
+        "depth_cpu_ms_median": round(float(np.median(depth_cpu_ms)), 1),
         "insert_cpu_ms_per_camera_min": round(float(min(ins_cpu_ms)), 1) if ins_cpu_ms else None,
+        "insert_cpu_ms_per_camera_median": round(float(np.median(ins_cpu_ms)), 1)
+        if ins_cpu_ms else None,
+        "total_cpu_ms_median": round(float(np.median(depth_cpu_ms) + np.median(ins_cpu_ms)), 1)
+        if ins_cpu_ms else None,
         "uptime": _load(),
     }), flush=True)
 
