@@ -153,7 +153,8 @@ class TrackConfig:
       desync_ratio, desync_min_px: per-camera consistency down-weighting (0 disables).
       random_camera_grad: the paper's per-iteration random-camera linearisation.
       min_inliers: fewer inliers in total → the prediction failed (fallback / lost).
-      max_error_px: a median inlier error above this also means failure.
+      max_error_px: a median inlier error above this also means failure (up to twice it is
+        tolerated with ``well_matched_inliers`` or more inliers: see `_ok`).
       pnp_hypotheses, pnp_threshold_px: fallback batched PnP RANSAC.
       reloc_keyframes: recent keyframes whose points the fallback matches against.
       keyframe_disp_frac, keyframe_disp_px, keyframe_min_matches,
@@ -201,6 +202,7 @@ class TrackConfig:
     desync_min_px: float = 1.0
     random_camera_grad: bool = False
     min_inliers: int = 20
+    well_matched_inliers: int = 200
     max_error_px: float = 2.0
     pnp_hypotheses: int = 256
     pnp_threshold_px: float = 4.0
@@ -1282,15 +1284,24 @@ def _cams_of(state, pose, config):
 
 def _ok(sol, config, state):
     """The solve is trusted: enough inliers, finite pose, and a small median error (a wrong
-    start can leave a few consistent-looking matches at several pixels)."""
+    start can leave a few consistent-looking matches at several pixels). A median error up
+    to twice ``max_error_px`` is still trusted with ``well_matched_inliers`` or more: that
+    many matches inside the guided windows are not a wrong start but a map gone stale (the
+    error guard then makes the timestep a keyframe); declaring it lost would replace a
+    good pose with the prediction (measured: street/helmet5 s0 t = 54, 544 inliers)."""
     n = sol["num_inliers"]
     e = np.where(n > 0, sol["median_error_px"], np.nan)
+    many = config.well_matched_inliers
+
+    def small(err, count):
+        return (err <= config.max_error_px) | ((err <= 2 * config.max_error_px) & (count >= many))
+
     if config.single_ba:
-        good = np.nan_to_num(e, nan=np.inf) <= config.max_error_px
+        good = small(np.nan_to_num(e, nan=np.inf), n)
         return (n >= config.min_inliers) & good  # [K]
     e_all = np.nanmedian(e) if np.isfinite(e).any() else np.inf
     return bool(np.sum(n) >= config.min_inliers and np.all(np.isfinite(sol["pose"]))
-                and e_all <= config.max_error_px)
+                and small(e_all, np.sum(n)))
 
 
 def _pick(cands, config, state):
