@@ -45,7 +45,10 @@ from jax import Array
 from jaxrig import tiles
 from jaxrig.gaussians import Gaussians, sh_basis, sh_degree_of
 
-__all__ = ["RenderResult", "count_intersections", "project_gaussians", "render", "render_rig"]
+__all__ = [
+    "RenderResult", "count_intersections", "project_gaussians", "render", "render_rig",
+    "visible_bucket",
+]
 
 NEAR_PLANE = 0.01
 FAR_PLANE = 1e10
@@ -78,6 +81,12 @@ class RenderResult(eqx.Module):
     """``[]`` int32 pixels of tiles that lost Gaussians to the overflow (0 = exact)."""
     num_invalid: Array
     """``[]`` int32 live Gaussians dropped because a field was NaN/inf (or a zero quat)."""
+    num_visible: Array
+    """``[]`` int32 Gaussians that passed every cull (``sum(visible)``): the
+    ``max_visible`` capacity an exact render needs."""
+    visible_overflow: Array
+    """``[]`` int32 visible Gaussians dropped because ``max_visible`` was too small (then
+    ``truncated_pixels`` counts the whole view)."""
 
 
 def _is_concrete(x) -> bool:
@@ -129,10 +138,13 @@ class _GaussianTerms(eqx.Module):
     sh: Array  # [N, S, 3] (0 where not valid)
 
 
-def _gaussian_terms(g: Gaussians) -> _GaussianTerms:
+def _gaussian_terms(g: Gaussians, valid: Array | None = None) -> _GaussianTerms:
+    """Terms of ``g`` (fields with any leading dims, e.g. ``[N]`` or ``[K, M]``);
+    ``valid`` defaults to alive and finite."""
     f = g.means.dtype
-    valid = g.alive & g.finite_mask()
-    v1 = valid[:, None]
+    if valid is None:
+        valid = g.alive & g.finite_mask()
+    v1 = valid[..., None]
     means = jnp.where(v1, g.means, 0.0)
     log_scales = jnp.where(v1, g.log_scales, 0.0)
     quats = jnp.where(v1, g.quats, jnp.array([1.0, 0.0, 0.0, 0.0], f))
@@ -152,15 +164,15 @@ def _gaussian_terms(g: Gaussians) -> _GaussianTerms:
         mean=_cols(means),
         rs=rs,
         opac=jax.nn.sigmoid(logits),
-        sh=jnp.where(valid[:, None, None], g.sh, 0.0),
+        sh=jnp.where(valid[..., None, None], g.sh, 0.0),
     )
 
 
 def _eval_sh_cols(sh: Array, dirs: list[Array] | None) -> list[Array]:
     """Colours ``3 × [N]`` (before +0.5 and the clamp) from ``sh [N, S, 3]`` at unit
     directions ``dirs`` (3 × [N]; None for degree 0), coefficient by coefficient."""
-    k = sh.shape[1]
-    coef = [_cols(c[:, 0, :]) for c in jnp.split(sh, k, axis=1)]  # k × 3 × [N]
+    k = sh.shape[-2]
+    coef = [_cols(c[..., 0, :]) for c in jnp.split(sh, k, axis=-2)]  # k × 3 × [N]
     if k == 1:
         basis = [jnp.full(coef[0][0].shape, sh_basis(0, jnp.zeros((3,), sh.dtype))[0])]
     else:
@@ -185,9 +197,24 @@ def _project_terms(
 ):
     """`project_gaussians` from precomputed `_GaussianTerms` (``sh [N, S, 3]``)."""
     f = t.opac.dtype
-    valid = t.valid
     rot = cam_from_world.rotation().as_matrix().astype(f)
     trans = cam_from_world.translation().astype(f)
+    return _project_core(t, sh, rot, trans, jnp.asarray(intrinsics), width, height,
+                         antialiased)
+
+
+def _project_core(t: _GaussianTerms, sh: Array, rot: Array, trans: Array, intrinsics: Array,
+                  width: int, height: int, antialiased: bool, cull=None):
+    """`_project_terms` for a camera ``rot [3, 3, *b]``, ``trans [3, *b]``, ``intrinsics
+    [4, *b]`` whose trailing dims ``b`` broadcast against the terms' columns (``()`` for
+    one camera and ``[N]`` columns; ``(K, 1)`` for K cameras and ``[K, M]`` columns).
+
+    ``cull``: optional ``(radii [*, 2] int32, visible [*] bool)`` computed before (by
+    `_cull`, stop-gradient values): used as they are instead of recomputed, so the set
+    of rendered Gaussians is exactly that of the full pass.
+    """
+    f = t.opac.dtype
+    valid = t.valid
     mx, my, mz = t.mean
     x, y, z = (rot[i, 0] * mx + rot[i, 1] * my + rot[i, 2] * mz + trans[i] for i in range(3))
     in_front = valid & (z > NEAR_PLANE) & (z < FAR_PLANE)
@@ -232,12 +259,18 @@ def _project_terms(
     rx = jnp.ceil(extend * jnp.sqrt(jnp.where(ok_det, a_sg, 0.0)))
     ry = jnp.ceil(extend * jnp.sqrt(jnp.where(ok_det, c_sg, 0.0)))
     u_sg, v_sg = jax.lax.stop_gradient(u), jax.lax.stop_gradient(v)
-    on_screen = (u_sg + rx > 0) & (u_sg - rx < width) & (v_sg + ry > 0) & (v_sg - ry < height)
-    visible = in_front & ok_det & o_ok & ((rx > 0) | (ry > 0)) & on_screen
-    visible &= jnp.isfinite(u_sg) & jnp.isfinite(v_sg) & jnp.isfinite(rx) & jnp.isfinite(ry)
+    if cull is None:
+        on_screen = (u_sg + rx > 0) & (u_sg - rx < width) & (v_sg + ry > 0) & (v_sg - ry < height)
+        visible = in_front & ok_det & o_ok & ((rx > 0) | (ry > 0)) & on_screen
+        visible &= jnp.isfinite(u_sg) & jnp.isfinite(v_sg) & jnp.isfinite(rx) & jnp.isfinite(ry)
+        radii = jnp.where(visible[..., None], jnp.stack([rx, ry], -1), 0.0).astype(jnp.int32)
+    else:
+        radii, visible = cull
+    if sh is None:  # visibility only (`_cull`)
+        return None, radii, visible, valid
 
-    if sh.shape[1] > 1:
-        campos = -(rot.T @ trans)
+    if sh.shape[-2] > 1:
+        campos = [-sum(rot[k, i] * trans[k] for k in range(3)) for i in range(3)]  # -Rᵀ t
         d = [mx - campos[0], my - campos[1], mz - campos[2]]
         n2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
         inv = 1.0 / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0))
@@ -247,8 +280,7 @@ def _project_terms(
     rgb = [jnp.maximum(ch + 0.5, 0.0) for ch in rgb]
 
     cols = [u, v, c / det_s, -b / det_s, a / det_s, opac] + rgb + [zs]
-    params = jnp.where(visible[:, None], jnp.stack(cols, -1), 0.0)
-    radii = jnp.where(visible[:, None], jnp.stack([rx, ry], -1), 0.0).astype(jnp.int32)
+    params = jnp.where(visible[..., None], jnp.stack(cols, -1), 0.0)
     return params, radii, visible, valid
 
 
@@ -336,6 +368,7 @@ def render(
     chunk: int = 32,
     batch: int = 32,
     max_intersections: int | None = None,
+    max_visible: int | None = None,
 ) -> RenderResult:
     """Render one camera exactly (gsplat semantics, see the module docstring).
 
@@ -355,6 +388,9 @@ def render(
       max_intersections: static capacity of the (tile, Gaussian) list; default
         ``max(16 N, 65536)`` capped at ``N × tiles`` (the exact worst case). Overflow
         is reported; size it with `count_intersections` (e.g. a power-of-two bucket).
+      max_visible: optional static capacity of visible Gaussians (see `render_rig`):
+        only they are sorted, binned and differentiated; overflow is reported in
+        ``visible_overflow``. ``None``: all N slots.
 
     Returns:
       A `RenderResult`. Bad input (non-positive size or focal, non-finite pose)
@@ -365,6 +401,12 @@ def render(
     if pose_delta is not None:
         cam_from_world = jaxlie.SE3.exp(jnp.asarray(pose_delta)) @ cam_from_world
     bg = jnp.zeros((3,), f) if background is None else jnp.asarray(background, f)
+    if max_visible is not None:
+        res = _render_rig_compact(
+            gaussians, cam_from_world.wxyz_xyz[None], jnp.zeros((1, 6), f), intrinsics[None],
+            bg[None], None, width, height, antialiased, tile_size, chunk, batch,
+            max_intersections, int(max_visible))
+        return jax.tree.map(lambda x: x[0], res)
     cfg = _raster_config(gaussians.capacity, width, height, tile_size, chunk, batch,
                          max_intersections)
     return _render_cfg(gaussians, cam_from_world, intrinsics, bg, cfg, antialiased)
@@ -379,7 +421,8 @@ def _render_cfg(gaussians, cam_from_world, intrinsics, bg, cfg, antialiased) -> 
         cfg, p_sg[:, :2], radii, p_sg[:, 9], visible, conics=p_sg[:, 2:5], opacities=p_sg[:, 5]
     )
     rgbd, trans = tiles.composite(cfg, binning, params)
-    return _result(gaussians, bg, rgbd, trans, params, radii, visible, valid, binning)
+    return _result(gaussians, bg, rgbd, trans, params[..., :2], radii, visible, valid,
+                   binning)
 
 
 def _check_rig_inputs(cam_from_world: jaxlie.SE3, intrinsics: Array, width, height):
@@ -420,6 +463,7 @@ def render_rig(
     chunk: int = 32,
     batch: int = 32,
     max_intersections: int | None = None,
+    max_visible: int | None = None,
 ) -> RenderResult:
     """`render` of the K cameras of one rig timestep, composited as one pool of work.
 
@@ -441,6 +485,17 @@ def render_rig(
         the Gaussians' own coefficient count).
       tile_size, chunk, batch, max_intersections: as in `render`;
         ``max_intersections`` is per camera.
+      max_visible: optional static capacity M of visible Gaussians per camera. Given,
+        a cheap forward-only cull pass over all N slots finds each camera's visible
+        Gaussians (the ``visible`` of the result), their first M (by index) are
+        gathered and only they are projected with gradients, depth-sorted, binned and
+        composited: the per-slot cost (sorts, expansion, the projection's forward and
+        backward) follows M instead of N, and the backward pass scatters to the N
+        slots once per field (not per camera). Same image and gradients as without
+        it unless a camera sees more than M Gaussians: then the excess is dropped,
+        counted in ``visible_overflow`` and the whole view is reported in
+        ``truncated_pixels``; size it from ``num_visible`` (a power-of-two bucket,
+        see `visible_bucket`). ``None``: no compaction (all N slots, as before).
 
     Returns:
       A `RenderResult` whose every field has a leading ``[K]``. Equal to K separate
@@ -452,6 +507,10 @@ def render_rig(
     bg = jnp.zeros((3,), f) if background is None else jnp.asarray(background, f)
     bg = jnp.broadcast_to(bg, (k, 3))
     delta = jnp.zeros((k, 6), f) if pose_delta is None else jnp.asarray(pose_delta)
+    if max_visible is not None:
+        return _render_rig_compact(gaussians, pose, delta, intrinsics, bg, sh, width, height,
+                                   antialiased, tile_size, chunk, batch, max_intersections,
+                                   int(max_visible))
     cfg = _raster_config(gaussians.capacity, width, height, tile_size, chunk, batch,
                          max_intersections, num_views=k)
 
@@ -476,25 +535,129 @@ def render_rig(
 
     binning = jax.vmap(bin_one)(p_sg, radii, visible)
     rgbd, trans = tiles.composite(cfg, tiles.pool_views(cfg, binning), params)
-    return _result(gaussians, bg, rgbd, trans, params, radii, visible, valid, binning)
+    return _result(gaussians, bg, rgbd, trans, params[..., :2], radii, visible, valid,
+                   binning)
 
 
-def _result(gaussians, bg, rgbd, trans, params, radii, visible, valid, binning):
+def _rig_cameras(pose: Array, delta: Array, intrinsics: Array, f):
+    """``rot [3, 3, K, 1]``, ``trans [3, K, 1]``, ``intrinsics [4, K, 1]`` of the K cameras
+    ``SE3.exp(delta) @ pose`` (trailing dims broadcast against ``[K, M]`` columns)."""
+
+    def one(p, d):
+        cam = jaxlie.SE3.exp(d) @ jaxlie.SE3(p)
+        return cam.rotation().as_matrix().astype(f), cam.translation().astype(f)
+
+    rot, trans = jax.vmap(one)(pose, delta)
+    return (jnp.moveaxis(rot, 0, -1)[..., None], jnp.moveaxis(trans, 0, -1)[..., None],
+            jnp.moveaxis(intrinsics.astype(f), 0, -1)[..., None])
+
+
+def _compact(mask: Array, m: int) -> tuple[Array, Array]:
+    """``(idx [m] int32, count [])``: the first ``m`` True positions of ``mask [N]`` in
+    increasing order (``N`` past the count) and the number of True entries."""
+    n = mask.shape[0]
+    csum = jnp.cumsum(mask.astype(jnp.int32))
+    idx = jnp.searchsorted(csum, jnp.arange(1, m + 1, dtype=jnp.int32), side="left")
+    return jnp.minimum(idx, n).astype(jnp.int32), csum[-1]
+
+
+def visible_bucket(num_visible, headroom: float = 1.25, minimum: int = 1024) -> int:
+    """Power-of-two ``max_visible`` ``>= headroom × num_visible`` (host int or array, e.g.
+    the ``num_visible`` of a `RenderResult`; the maximum over cameras is used)."""
+    need = max(int(np.ceil(float(np.max(np.asarray(num_visible))) * headroom)), minimum)
+    return 1 << (need - 1).bit_length()
+
+
+def _render_rig_compact(gaussians, pose, delta, intrinsics, bg, sh, width, height, antialiased,
+                        tile_size, chunk, batch, max_intersections, m) -> RenderResult:
+    """`render_rig` with each camera's visible Gaussians compacted into ``m`` slots."""
+    n = gaussians.capacity
+    k = pose.shape[0]
+    m = max(1, min(m, n))
+    f = gaussians.means.dtype
+    sg = jax.lax.stop_gradient
+    rot, trans, intr = _rig_cameras(pose, delta, intrinsics, f)
+
+    # Cull pass: forward only, all N slots, all K cameras at once ([K, N] columns).
+    g_sg = jax.tree.map(sg, gaussians)
+    valid = g_sg.alive & g_sg.finite_mask()
+    t_sg = _gaussian_terms(jax.tree.map(lambda x: x[None], g_sg), valid=valid[None])  # [1, N]
+    _, radii_n, vis_n, _ = _project_core(t_sg, None, sg(rot), sg(trans), sg(intr), width,
+                                         height, antialiased)
+    vis_n = jnp.broadcast_to(vis_n, (k, n))
+    radii_n = jnp.broadcast_to(radii_n, (k, n, 2))
+    idx, count = jax.vmap(_compact, in_axes=(0, None))(vis_n, m)  # [K, M], [K]
+    used = idx < n
+    gi = jnp.minimum(idx, n - 1)
+    radii_c = jnp.where(used[..., None], jnp.take_along_axis(radii_n, gi[..., None], 1), 0)
+
+    # Differentiable pass over the K·M gathered slots only (one gather per field, so
+    # the backward pass scatters each field to the N slots once).
+    if sh is None:
+        sh_c = gaussians.sh[gi]
+    else:
+        sh_c = jnp.take_along_axis(jnp.asarray(sh), gi[:, :, None, None], axis=1)
+    sub = Gaussians(
+        means=gaussians.means[gi],
+        log_scales=gaussians.log_scales[gi],
+        quats=gaussians.quats[gi],
+        opacity_logits=gaussians.opacity_logits[gi],
+        sh=sh_c,
+        alive=used,
+    )
+    terms = _gaussian_terms(sub, valid=used)  # visible implies alive and finite
+    params, radii_c, vis_c, _ = _project_core(terms, terms.sh, rot, trans, intr, width, height,
+                                              antialiased, cull=(radii_c, used))
+
+    if max_intersections is None:  # render's default for the N-slot capacity
+        max_intersections = _raster_config(n, width, height, tile_size, chunk, batch,
+                                           None).max_intersections
+    cfg = _raster_config(m, width, height, tile_size, chunk, batch, max_intersections,
+                         num_views=k)
+    p_sg = sg(params)
+
+    def bin_one(p, r, v):
+        return tiles.bin_gaussians(
+            cfg, p[:, :2], r, p[:, 9], v, conics=p[:, 2:5], opacities=p[:, 5]
+        )
+
+    binning = jax.vmap(bin_one)(p_sg, radii_c, vis_c)
+    rgbd, tr = tiles.composite(cfg, tiles.pool_views(cfg, binning), params)
+
+    flat = jnp.where(used, jnp.arange(k, dtype=jnp.int32)[:, None] * n + idx, k * n)
+    means2d = jnp.zeros((k * n, 2), f).at[flat.reshape(-1)].set(
+        params[..., :2].reshape(-1, 2), mode="drop").reshape(k, n, 2)
+    v_over = jnp.maximum(count - m, 0).astype(jnp.int32)
+    res = _result(gaussians, bg, rgbd, tr, means2d, radii_n, vis_n,
+                  jnp.broadcast_to(valid, (k, n)), binning, count.astype(jnp.int32),
+                  v_over)
+    return res
+
+
+def _result(gaussians, bg, rgbd, trans, means2d, radii, visible, valid, binning,
+            num_visible=None, visible_overflow=None):
     """`RenderResult` from composited ``rgbd [..., H, W, 4]`` and ``trans [..., H, W]``."""
     alpha = 1.0 - trans
     a_ok = alpha > 0
     depth = jnp.where(a_ok, rgbd[..., 3] / jnp.where(a_ok, alpha, 1.0), 0.0)
     rgb = rgbd[..., :3] + trans[..., None] * bg[..., None, None, :]
+    if num_visible is None:
+        num_visible = jnp.sum(visible, axis=-1).astype(jnp.int32)
+        visible_overflow = jnp.zeros_like(num_visible)
+    hw = trans.shape[-2] * trans.shape[-1]
+    truncated = jnp.where(visible_overflow > 0, hw, binning.truncated_pixels)
     return RenderResult(
         rgb=rgb,
         depth=depth,
         alpha=alpha,
         visible=visible,
         radius=jnp.max(radii, axis=-1),
-        means2d=params[..., :2],
+        means2d=means2d,
         num_intersections=binning.num_intersections,
         overflow=binning.overflow,
-        truncated_pixels=binning.truncated_pixels,
+        truncated_pixels=truncated.astype(jnp.int32),
         num_invalid=jnp.sum(jnp.broadcast_to(gaussians.alive, valid.shape) & ~valid,
                             axis=-1).astype(jnp.int32),
+        num_visible=num_visible,
+        visible_overflow=visible_overflow,
     )

@@ -395,3 +395,144 @@ def test_gradients_match_reference_autodiff():
     for name in ("means", "log_scales", "quats", "opacity_logits", "sh"):
         a, b = np.asarray(getattr(ga, name)), np.asarray(getattr(gb, name))
         np.testing.assert_allclose(a, b, atol=2e-4 * max(1.0, np.abs(b).max()), rtol=0)
+
+
+# ------------------------------------------------------- visible compaction (max_visible)
+
+
+def _rig_poses():
+    d = jnp.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.2, -0.1, 0.1, 0.05, 0.4, -0.1]])
+    return jaxlie.SE3(jax.vmap(lambda x: (jaxlie.SE3.exp(x) @ POSE).wxyz_xyz)(d))
+
+
+_RIG_INTR = jnp.stack([jnp.asarray(INTR), jnp.asarray(INTR) * 0.9])
+
+
+@functools.partial(jax.jit, static_argnames="max_visible")
+def _rig_jit(g, max_visible=None):
+    return render_rig(g, _rig_poses(), _RIG_INTR, W, H, BG, max_visible=max_visible, **SIZES)
+
+
+def _pad_dead(g, pad=8):
+    """``g`` with ``pad`` dead slots of NaN/inf garbage appended (so M = N_before < N)."""
+    def one(x):
+        fill = False if x.dtype == bool else jnp.nan
+        return jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)])
+
+    g = jax.tree.map(one, g)
+    return eqx.tree_at(lambda t: t.quats, g, g.quats.at[-1].set(jnp.inf))
+
+
+def test_max_visible_matches_reference_and_full_rig():
+    """Compacted rig renders (M = 32 of N = 40 slots, 8 dead with garbage): the same
+    result as the uncompacted path, every field, on every scene case (one compile per
+    path: same N), and the reference image on one case."""
+    for name, g in CASES.items():
+        g = _pad_dead(g)
+        out = _rig_jit(g, max_visible=N)
+        full = _rig_jit(g)
+        if name == "saturating_stack":
+            for k in range(2):
+                ref = reference_render(g, jaxlie.SE3(_rig_poses().wxyz_xyz[k]), _RIG_INTR[k],
+                                       W, H, BG)
+                _assert_matches_reference(jax.tree.map(lambda x, k=k: x[k], out), ref)
+        for f in ("rgb", "depth", "alpha", "means2d"):
+            np.testing.assert_allclose(np.asarray(getattr(out, f)), np.asarray(getattr(full, f)),
+                                       atol=1e-6, rtol=1e-6, err_msg=f"{name} {f}")
+        for f in ("visible", "radius", "num_intersections", "overflow", "truncated_pixels",
+                  "num_invalid", "num_visible", "visible_overflow"):
+            np.testing.assert_array_equal(np.asarray(getattr(out, f)),
+                                          np.asarray(getattr(full, f)), err_msg=f"{name} {f}")
+        np.testing.assert_array_equal(np.asarray(out.num_visible), np.sum(out.visible, -1))
+        assert not np.any(np.asarray(out.visible_overflow)), name
+    assert _rig_jit._cache_size() == 2  # one per max_visible, not per scene
+
+
+def test_max_visible_overflow_is_reported_and_bucket_fixes_it():
+    g = _pad_dead(CASES["random"])  # the shapes of the test above: its compiles are reused
+    full = _rig_jit(g)
+    need = np.asarray(full.num_visible)
+    m = int(need.min()) - 3
+    out = _rig_jit(g, max_visible=m)
+    np.testing.assert_array_equal(np.asarray(out.visible_overflow), need - m)
+    np.testing.assert_array_equal(np.asarray(out.truncated_pixels), [W * H, W * H])
+    np.testing.assert_array_equal(np.asarray(out.num_visible), need)  # what an exact render needs
+    from jaxrig.render import visible_bucket
+
+    mb = visible_bucket(out.num_visible, minimum=1)
+    assert mb >= need.max() and mb & (mb - 1) == 0
+    ok = _rig_jit(g, max_visible=mb)
+    assert not np.any(np.asarray(ok.visible_overflow)) and not np.any(ok.truncated_pixels)
+    np.testing.assert_allclose(np.asarray(ok.rgb), np.asarray(full.rgb), atol=1e-6)
+
+
+def test_max_visible_gradients_equal_full_path_with_garbage_slots():
+    """Rig gradients (Gaussians, pose deltas, intrinsics, per-camera SH) through the
+    compacted path equal the uncompacted ones; dead NaN/inf slots get exactly zero."""
+    g = make_scene(11, n=N, n_alive=20)
+    dead = (jnp.arange(N) >= 20)
+    g = eqx.tree_at(lambda t: t.means, g, jnp.where(dead[:, None], jnp.nan, g.means))
+    g = eqx.tree_at(lambda t: t.quats, g, jnp.where(dead[:, None], jnp.inf, g.quats))
+    sh = jnp.stack([g.sh, g.sh[:, ::-1] * 0.7])  # [K, N, S, 3], per camera
+    w = jnp.asarray(_WEIGHTS, jnp.float32)[None]
+
+    def loss(x, mv):
+        gs, delta, intr, shk = x
+        r = render_rig(gs, _rig_poses(), intr, W, H, BG, pose_delta=delta, sh=shk,
+                       max_visible=mv, **SIZES)
+        return (jnp.sum(w[..., :3] * r.rgb) + jnp.sum(w[..., 3] * r.alpha)
+                + 0.1 * jnp.sum(w[..., 4] * r.depth))
+
+    x = (g, jnp.zeros((2, 6)), _RIG_INTR, sh)
+    fn = eqx.filter_jit(eqx.filter_grad(loss))
+    ga, gb = fn(x, None), fn(x, 24)  # M = 24 >= 20 alive, < N = 32
+    for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb), strict=True):
+        if not jnp.issubdtype(a.dtype, jnp.floating):
+            continue
+        assert np.all(np.isfinite(np.asarray(b)))
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5,
+                                   atol=1e-5 * max(1.0, float(jnp.max(jnp.abs(a)))))
+    for leaf in (gb[0].means, gb[0].log_scales, gb[0].quats, gb[0].opacity_logits, gb[3]):
+        assert np.all(np.asarray(leaf)[..., 20:, :] == 0) if leaf.ndim == 4 else np.all(
+            np.asarray(leaf)[20:] == 0)
+
+
+@functools.cache
+def _compact64_and_grad():
+    """`_loss64` through `render(..., max_visible=14)` with 8 dead slots appended (M < N)."""
+    _, params, _ = _loss64_and_grad()
+    with enable_x64():
+        base = _grad_scene()
+
+        def loss(p):
+            g = eqx.tree_at(
+                lambda t: (t.means, t.log_scales, t.quats, t.opacity_logits, t.sh),
+                base, tuple(p[k] for k in _GROUPS[:5]))
+            g = jax.tree.map(lambda a: jnp.concatenate([a, jnp.zeros((8,) + a.shape[1:],
+                                                                      a.dtype)]), g)
+            r = render(g, POSE, p["intrinsics"], W, H, jnp.asarray(BG, jnp.float64),
+                       pose_delta=p["pose_delta"], max_visible=14, **SIZES)
+            wt = jnp.asarray(_WEIGHTS)
+            return (jnp.sum(wt[..., :3] * r.rgb) + jnp.sum(wt[..., 3] * r.alpha)
+                    + 0.1 * jnp.sum(wt[..., 4] * r.depth * r.alpha))
+
+        grad = jax.jit(jax.grad(loss))(params)
+        return jax.jit(loss), params, jax.tree.map(np.asarray, grad)
+
+
+@pytest.mark.parametrize("group", ["means", "quats", "opacity_logits", "pose_delta",
+                                   "intrinsics"])
+def test_max_visible_gradients_match_finite_differences(group):
+    """`render(..., max_visible=)` (single camera, f64): the same gradient as the full
+    path, and central differences."""
+    lj, params, grad = _compact64_and_grad()
+    _, _, grad_full = _loss64_and_grad()
+    np.testing.assert_allclose(grad[group], grad_full[group], rtol=1e-9, atol=1e-9)
+    rng = np.random.default_rng(7)
+    with enable_x64():
+        d = rng.normal(size=np.shape(params[group]))
+        eps = 1e-6
+        fd = (float(lj(dict(params, **{group: params[group] + eps * d})))
+              - float(lj(dict(params, **{group: params[group] - eps * d})))) / (2 * eps)
+    an = float(np.sum(grad[group] * d))
+    assert abs(fd - an) <= 2e-4 * max(1.0, abs(fd)), (group, fd, an)
