@@ -78,7 +78,7 @@ from jax import Array
 
 from jaxrig.gaussians import Gaussians, eval_sh
 from jaxrig.metrics import gaussian_kernel_1d
-from jaxrig.render import count_intersections, render_rig
+from jaxrig.render import count_intersections, project_gaussians, render_rig, visible_bucket
 from jaxrig.scheduler import downsample, spectral_mass
 
 __all__ = [
@@ -93,6 +93,7 @@ __all__ = [
     "init_state",
     "intersection_bucket",
     "keyframe_intersections",
+    "keyframe_visible",
     "make_optimizer",
     "optimize_step",
     "photometric_loss",
@@ -220,6 +221,10 @@ class Batch(eqx.Module):
     keyframe: Array
     level: int = eqx.field(static=True)
     max_intersections: int | None = eqx.field(static=True, default=None)
+    max_visible: int | None = eqx.field(static=True, default=None)
+    """Static per-camera capacity of visible Gaussians (`jaxrig.render.render_rig`'s
+    ``max_visible``; None: all N slots). Pick it with `jaxrig.render.visible_bucket` from
+    the ``num_visible`` metric; overflow is the ``visible_overflow`` metric."""
 
 
 def intersection_bucket(num_intersections, headroom: float = 1.25, minimum: int = 4096) -> int:
@@ -491,6 +496,7 @@ def render_keyframe(
     level: int,
     config: OptimConfig,
     max_intersections: int | None = None,
+    max_visible: int | None = None,
 ):
     """Render keyframe ``slot``'s K cameras at LOD ``level`` (camera grads SH-detached).
 
@@ -512,6 +518,8 @@ def render_keyframe(
         sizes["max_intersections"] = int(max_intersections)
     elif config.max_intersections is not None:
         sizes["max_intersections"] = max(int(config.max_intersections) // (n * n), 1024)
+    if max_visible is not None:
+        sizes["max_visible"] = int(max_visible)
     sh = None
     if g.sh_degree > 0:
         # Per camera in a Python loop (K is static): see `render_rig` on vmap.
@@ -630,9 +638,11 @@ def _gt_at_level(keyframes: KeyframeBuffer, slot, n: int) -> Array:
     return downsample(img, n)
 
 
-def _loss(params, alive, keyframes, slot, level, config, max_intersections=None):
+def _loss(params, alive, keyframes, slot, level, config, max_intersections=None,
+          max_visible=None):
     n = int(config.lod_factors[level])
-    rgb, res = render_keyframe(params, alive, keyframes, slot, level, config, max_intersections)
+    rgb, res = render_keyframe(params, alive, keyframes, slot, level, config, max_intersections,
+                               max_visible)
     gt = _gt_at_level(keyframes, slot, n)
     per_cam = photometric_loss(rgb, gt, config.lambda_dssim)
     loss = jnp.mean(per_cam)
@@ -658,7 +668,8 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
     kf = state.keyframes
     slot = batch.keyframe
     (loss, (rgb, gt, res)), grads = jax.value_and_grad(_loss, has_aux=True)(
-        state.params, state.alive, kf, slot, batch.level, config, batch.max_intersections
+        state.params, state.alive, kf, slot, batch.level, config, batch.max_intersections,
+        batch.max_visible,
     )
     k = kf.num_cameras
     is_central = (jnp.arange(k) == kf.central)[:, None]
@@ -691,6 +702,8 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
         "overflow": jnp.sum(res.overflow),
         "truncated_pixels": jnp.sum(res.truncated_pixels),
         "num_intersections": jnp.max(res.num_intersections),
+        "num_visible": jnp.max(res.num_visible),
+        "visible_overflow": jnp.sum(res.visible_overflow),
     }
     new = dataclasses.replace(
         state, params=params, alive=alive, opt_state=opt_state, step=state.step + 1
@@ -719,8 +732,29 @@ def keyframe_intersections(state: OptimState, slot, level: int) -> Array:
 _count_jit = jax.jit(keyframe_intersections, static_argnums=2)
 
 
+def keyframe_visible(state: OptimState, slot, level: int) -> Array:
+    """``[]`` int32: the most visible Gaussians one camera of keyframe ``slot`` has at LOD
+    ``level`` (projection only: the ``Batch.max_visible`` an exact step needs)."""
+    config = state.config
+    kf = state.keyframes
+    n = int(config.lod_factors[level])
+    w_full, h_full = kf.image_size
+    g = state.gaussians()
+    poses = camera_poses(state.params, kf, slot)
+    counts = [
+        jnp.sum(project_gaussians(g, jaxlie.SE3(poses[k]), kf.intrinsics[k] / n, w_full // n,
+                                  h_full // n, config.antialiased)[2])
+        for k in range(kf.num_cameras)
+    ]
+    return jnp.max(jnp.stack(counts)).astype(jnp.int32)
+
+
+_visible_jit = jax.jit(keyframe_visible, static_argnums=2)
+
+
 def capacity_step(
-    step_fn, state: OptimState, keyframe, level: int, capacities: dict, headroom: float = 2.0
+    step_fn, state: OptimState, keyframe, level: int, capacities: dict, headroom: float = 2.0,
+    visible: dict | None = None, visible_headroom: float = 1.25,
 ):
     """One exact step with a per-level (tile, Gaussian) capacity chosen on the host.
 
@@ -731,15 +765,30 @@ def capacity_step(
     input state, so every returned step rendered exactly. A generous headroom means
     fewer buckets, hence fewer compiles of ``step_fn`` (the caller's jitted
     `optimize_step`), at the price of a larger sort. Returns ``(state, metrics)``.
+
+    ``visible`` (optional dict, level → ``Batch.max_visible``, updated in place) turns
+    on the visible-Gaussian compaction of `jaxrig.render.render_rig` the same way: a
+    level without an entry is sized by `keyframe_visible` (`jaxrig.render.visible_bucket`
+    with ``visible_headroom``), and a step whose ``visible_overflow`` is non-zero is
+    redone with a larger bucket. None: no compaction (every step sorts all N slots).
     """
     kf = jnp.asarray(keyframe, jnp.int32)
     if level not in capacities:
         capacities[level] = intersection_bucket(_count_jit(state, kf, level), headroom)
+    if visible is not None and level not in visible:
+        visible[level] = visible_bucket(_visible_jit(state, kf, level), visible_headroom)
     while True:
         cap = capacities[level]
-        new, metrics = step_fn(state, Batch(kf, level, cap))
+        mv = None if visible is None else visible[level]
+        new, metrics = step_fn(state, Batch(kf, level, cap, mv))
         need = int(metrics["num_intersections"])
         over = int(metrics["overflow"])
+        v_over = 0
+        if visible is not None:
+            v_over = int(metrics["visible_overflow"])
+            if v_over:  # the pair count is of the kept Gaussians only: size pairs again
+                visible[level] = visible_bucket(int(metrics["num_visible"]), visible_headroom)
+                continue
         if over or need * headroom > 2 * cap:  # overflowed or close to it: grow
             capacities[level] = intersection_bucket(need, headroom)
         if over == 0:

@@ -12,7 +12,7 @@ from skimage.metrics import structural_similarity
 from jaxrig import metrics
 from jaxrig import optimize as opt
 from jaxrig.gaussians import Gaussians
-from jaxrig.render import render, render_rig
+from jaxrig.render import render, render_rig, visible_bucket
 
 W, H, K, CENTRAL = 48, 32, 3, 1
 C0, C1 = 0.28209479177387814, 0.4886025119029199
@@ -299,3 +299,24 @@ def test_lod_level_renders_downsampled(level):
     # the coarse render of the true model is close to the box-downsampled ground truth
     gt = opt._gt_at_level(st.keyframes, 0, 2)
     assert float(jnp.mean(jnp.abs(jnp.clip(rgb, 0, 1) - gt))) < 0.1
+
+
+@pytest.mark.slow
+def test_capacity_step_visible_compaction_is_exact_and_grows():
+    """`capacity_step(visible=...)`: a too-small ``max_visible`` bucket is grown and the
+    step redone; the result equals the uncompacted step."""
+    g = _gaussians(n=250, capacity=CAP)
+    st = _state(g, g, config=STEP_CONFIG)
+    need = int(jax.jit(opt.keyframe_visible, static_argnums=2)(st, jnp.asarray(0), 1))
+    vis = {1: 64}  # deliberately too small
+    assert need > 64
+    caps = {}
+    st2, m = opt.capacity_step(STEP, st, 0, 1, caps, visible=vis)
+    assert int(m["visible_overflow"]) == 0 and int(m["num_visible"]) == need
+    assert int(m["overflow"]) == 0 and int(m["truncated_pixels"]) == 0
+    assert vis[1] == visible_bucket(need, 1.25)  # (render clamps it to the capacity N)
+    ref, m_ref = opt.capacity_step(STEP, st, 0, 1, caps)
+    np.testing.assert_allclose(float(m["loss"]), float(m_ref["loss"]), rtol=1e-6)
+    for k in ("means", "log_scales", "opacity_logits", "sh_dc", "central_delta", "rel_delta"):
+        np.testing.assert_allclose(np.asarray(st2.params[k]), np.asarray(ref.params[k]),
+                                   rtol=1e-5, atol=1e-7, err_msg=k)
