@@ -287,6 +287,9 @@ def run_job(config, workdir: str, log=print) -> dict:
                     log(f"warning: {' '.join(str(e).split())}")
                 kf_at_ckpt = pipe.num_keyframes
                 write_metrics(workdir, pipe, gt, time.perf_counter() - t_start, partial=True)
+        with open(log_path, "a") as f:  # a bootstrap still waiting: one last try
+            f.writelines(json.dumps(o.metrics) + "\n" for o in pipe.end_of_stream()
+                         if o.phase == "keyframe")
         bar.close()
         pipe.finish_bootstrap_or_raise()
         if pcfg.refine_iters > 0 and pipe.state is not None and (

@@ -33,6 +33,7 @@ import copy
 import dataclasses
 import functools
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
@@ -356,14 +357,17 @@ def render_views(
     """Render ``V`` views: ``cam_from_world [V, 7]`` (wxyz_xyz), ``intrinsics [V, 4]`` →
     ``rgb [V, H, W, 3]`` clipped to [0, 1]. ``max_intersections``: static (tile,
     Gaussian) capacity per view (None: the renderer's default, ``16 N`` — slow for large
-    capacities; `ViewRenderer` picks a tight exact one)."""
-    from jaxrig.render import render
+    capacities; `ViewRenderer` picks a tight exact one).
 
-    def one(p, i):
-        return render(gaussians, jaxlie.SE3(p), i, width, height, background,
-                      max_intersections=max_intersections).rgb
+    The views are composited as one pool of work (`jaxrig.render.render_rig`, as the
+    training renders), not a ``vmap`` of `jaxrig.render.render`, whose batched
+    compositing loops run every view for the longest view's trip count."""
+    from jaxrig.render import render_rig
 
-    return jnp.clip(jax.vmap(one)(cam_from_world, intrinsics), 0.0, 1.0)
+    bg = None if background is None else jnp.asarray(background, jnp.float32)
+    res = render_rig(gaussians, jaxlie.SE3(cam_from_world), intrinsics, width, height, bg,
+                     max_intersections=max_intersections)
+    return jnp.clip(res.rgb, 0.0, 1.0)
 
 
 def view_intersections(gaussians: Gaussians, cam_from_world: Array, intrinsics: Array,
@@ -754,12 +758,23 @@ class Pipeline:
         self.scene_scale = float(max(steps.mean(), 1e-6) / 0.1) if steps.size else 1.0
         self._init_state(Rig(names, central, intr, rel))
 
-    def _setup_track(self, frames: list) -> bool:
-        """Bootstrap on the buffered frames; False when it needs more frames."""
+    def _setup_track(self, frames: list, last_try: bool = False) -> bool:
+        """Bootstrap on the buffered frames; False when it needs more frames. With
+        ``last_try`` the focal-length determinacy gate (``max_focal_std``) is off and a
+        bootstrap that passes only without it is reported on stderr."""
         from jaxrig import bootstrap as bs
 
         images = [[f.images[k] for f in frames] for k in range(len(self.names))]
-        res = bs.bootstrap(images, self.config.bootstrap, self.names)
+        # the bootstrap reads its first n_init frames: here, the whole (grown) window
+        cfg = dataclasses.replace(self.config.bootstrap, n_init=len(frames))
+        res = bs.bootstrap(images, cfg, self.names)
+        if (res.status == bs.Status.NEED_MORE_FRAMES and last_try
+                and getattr(cfg, "max_focal_std", None) is not None):
+            res = bs.bootstrap(images, dataclasses.replace(cfg, max_focal_std=None), self.names)
+            if res.status != bs.Status.NEED_MORE_FRAMES:
+                warnings.warn(f"bootstrap after {len(frames)} timesteps with a focal length "
+                              f"less determined than max_focal_std = {cfg.max_focal_std:g} "
+                              "(too little rotation or overlap so far)", stacklevel=2)
         if res.status == bs.Status.NEED_MORE_FRAMES:
             return False
         st = res.state
@@ -821,7 +836,9 @@ class Pipeline:
                     return [StepOutput(t, "bootstrap")]
                 window = self._pending[-3 * need:]
                 t0 = time.perf_counter()
-                ok = self._setup_track(window)
+                # At the largest window, accept a loosely determined focal length rather
+                # than wait forever (a live rig may never move more than this).
+                ok = self._setup_track(window, last_try=n >= 3 * need)
                 self.bootstrap_ms += 1e3 * (time.perf_counter() - t0)
                 if not ok:
                     if n >= 3 * need:
@@ -1019,10 +1036,32 @@ class Pipeline:
                    "psnr_last_step": round(float(m["psnr"]), 3) if m else None,
                    "overflow": int(m["overflow"]) if m else 0,
                    "capacity": int(optim.alive.shape[0]),
-                   "level_last": levels[-1] if levels else None}
+                   "level_last": levels[-1] if levels else None,
+                   # (tile, Gaussian) buckets per LOD level after this keyframe: a change
+                   # is one more compile of the training step
+                   "pair_capacity": {str(k): v for k, v in sorted(st.train.capacities.items())}
+                   if hasattr(st.train, "capacities") else None}
         return state, ms, metrics
 
     # ------------------------------------------------------------------ results
+
+    def end_of_stream(self) -> list[StepOutput]:
+        """Tell the pipeline the stream has ended: a bootstrap still waiting for more
+        frames makes one last try on what it holds (focal gate off, see
+        `_setup_track`) and maps those timesteps. Returns their outputs (``[]`` when
+        there is nothing to do). Call before `finish_bootstrap_or_raise`."""
+        need = self.config.bootstrap.n_init
+        if (self.bootstrapped or self.config.pose_source != "track"
+                or len(self._pending) < need):
+            return []
+        window = self._pending[-3 * need:]
+        t0 = time.perf_counter()
+        ok = self._setup_track(window, last_try=True)
+        self.bootstrap_ms += 1e3 * (time.perf_counter() - t0)
+        if not ok:
+            return []
+        self._pending = []
+        return [self._map_timestep(f, bootstrap=True) for f in window]
 
     def finish_bootstrap_or_raise(self) -> None:
         """At the end of the stream: raise if no reconstruction could start."""
@@ -1188,4 +1227,7 @@ def run_stream(pipeline: Pipeline, frames: Iterable, on_step: Callable | None = 
         outs = pipeline.step(frame)
         if on_step is not None:
             on_step(outs)
+    outs = pipeline.end_of_stream()
+    if outs and on_step is not None:
+        on_step(outs)
     pipeline.finish_bootstrap_or_raise()
