@@ -248,6 +248,23 @@ def _inv(M: np.ndarray) -> np.ndarray:
     return out
 
 
+def _rigid(M: np.ndarray) -> np.ndarray:
+    """``[..., 4, 4]`` with each finite rotation block projected onto SO(3) (nearest, by
+    SVD) and the last row exact; non-finite transforms are returned unchanged. A solve in
+    float32 that diverges can return a non-unit quaternion, i.e. a scaled rotation, and a
+    velocity built from it grows the predicted pose geometrically until it overflows."""
+    M = np.array(M, np.float64, copy=True)
+    flat = M.reshape(-1, 4, 4)
+    fin = np.isfinite(flat).all((1, 2))
+    if fin.any():
+        U, _, Vt = np.linalg.svd(flat[fin, :3, :3])
+        d = np.sign(np.linalg.det(U @ Vt))
+        U[:, :, 2] *= d[:, None]
+        flat[fin, :3, :3] = U @ Vt
+        flat[fin, 3] = [0.0, 0.0, 0.0, 1.0]
+    return flat.reshape(M.shape)
+
+
 def _to_wxyz_xyz(M: np.ndarray) -> np.ndarray:
     """``[..., 4, 4]`` → ``[..., 7]`` float32 jaxlie ``wxyz_xyz``."""
     from jaxrig.io.tum import matrix_to_quat_xyzw
@@ -1266,7 +1283,7 @@ def _solve(state, start, pts, uv, mask, weight, config, key):
             res = _rig_pose_jit(*args, **kw)
         poses = _from_wxyz_xyz(np.asarray(res.central_from_world.wxyz_xyz))
     out = {
-        "pose": poses,
+        "pose": _rigid(poses),
         "inlier": np.asarray(res.inlier),
         "num_inliers": np.asarray(res.num_inliers),
         "median_error_px": np.asarray(res.median_error_px),
@@ -1605,6 +1622,7 @@ def track_timestep(
         okk = np.asarray(ok) & (weight > 0)
         pose_k = np.where(okk[:, None, None], sol["pose"], pred)
         pose_k = np.where(np.isfinite(pose_k), pose_k, pred)
+        pose_k = np.where(np.isfinite(pose_k), pose_k, state.cam_from_world[-1])
         lost = not okk.any()
         cams = pose_k
         central = pose_k[state.central]
@@ -1612,6 +1630,8 @@ def track_timestep(
     else:
         lost = not ok
         central = pred_c if lost or not np.all(np.isfinite(sol["pose"])) else sol["pose"]
+        if not np.isfinite(central).all():
+            central = state.central_from_world[-1]
         cams = _cams_of(state, central, config)
         sol_inl = sol["inlier"]
     if lost:
@@ -1647,8 +1667,13 @@ def track_timestep(
             state.velocity = np.eye(4)
             state.cam_velocity = np.tile(np.eye(4), (K, 1, 1))
         elif not state.lost[-1] and state.timesteps[-1] == t - 1:
-            state.velocity = central @ _inv(state.central_from_world[-1])
-            state.cam_velocity = np.einsum("kij,kjl->kil", cams, _inv(state.cam_from_world[-1]))
+            state.velocity = _rigid(central @ _inv(state.central_from_world[-1]))
+            state.cam_velocity = _rigid(np.einsum("kij,kjl->kil", cams,
+                                                  _inv(state.cam_from_world[-1])))
+            if not np.isfinite(state.velocity).all():
+                state.velocity = np.eye(4)
+            state.cam_velocity = np.where(np.isfinite(state.cam_velocity), state.cam_velocity,
+                                          np.eye(4))
     state.timesteps.append(t)
     state.central_from_world.append(central)
     state.cam_from_world.append(cams)

@@ -236,6 +236,17 @@ def test_guided_match_picks_the_right_keypoint_inside_the_window():
     np.testing.assert_array_equal(kj, pi)
 
 
+def test_rigid_projects_scaled_rotations_and_keeps_non_finite():
+    # A diverged float32 solve can hand back a scaled rotation; velocities built from it
+    # must not grow the prediction geometrically (single_ba front3 s1 overflowed to inf).
+    M = _se3(_rot("y", 20.0) @ _rot("x", 5.0), [1.0, 2.0, 3.0])
+    bad = M.copy()
+    bad[:3, :3] *= 1.3
+    out = tk._rigid(np.stack([bad, np.full((4, 4), np.nan)]))
+    np.testing.assert_allclose(out[0], M, atol=1e-12)
+    assert np.isnan(out[1]).all()
+
+
 def test_epipolar_match_finds_true_pairs_and_rejects_off_line_decoys():
     # Two views of random points (known poses): keypoint i of view a and i of view b see
     # the same point with a slightly perturbed descriptor. Decoys in view b carry the
