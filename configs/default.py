@@ -76,6 +76,10 @@ def get_config() -> ml_collections.ConfigDict:
     # the next power-of-two bucket (one compile each). 0: size every level from a first
     # count. The binning sort and raster work lists scale with it: keep it tight.
     config.optim.max_intersections = 1 << 17
+    # Starting bucket of visible Gaussians per camera compacted for each training step
+    # (sorting, binning and the projection's backward then follow what a keyframe sees,
+    # not the Gaussian capacity; grows exactly on overflow, one compile per level). 0: off.
+    config.optim.max_visible = 16384
     config.optim.keyframe_capacity = 64
     config.optim.refine_iters = 0  # offline refinement after the stream
 

@@ -153,6 +153,7 @@ def pipeline_config(config):
                                       tau_f=float(c.scheduler.tau_f),
                                       scheduling=not ab.no_scheduling),
         refine_iters=int(c.optim.refine_iters), sh_degree=int(c.optim.sh_degree),
+        max_visible=int(c.optim.get("max_visible", 0)),
     )
 
 

@@ -140,6 +140,9 @@ class PipelineConfig:
     gaussian_capacity: int = 32768
     """Initial Gaussian slots (grows in powers of two)."""
     max_gaussians: int = 1 << 20
+    max_visible: int = 0
+    """Starting per-camera bucket of visible Gaussians compacted for each training step
+    (`ExactTrain`; grows exactly on overflow). 0: no compaction (all slots every step)."""
     seed: int = 0
     bootstrap: BootstrapConfig = BootstrapConfig()
     track: Any = None
@@ -476,7 +479,11 @@ class ExactTrain:
     sched, metrics)`` — one jitted `jaxrig.optimize.optimize_step` through
     `jaxrig.optimize.capacity_step` (per-LOD-level (tile, Gaussian) capacity buckets in
     ``capacities``; a step that would overflow is redone with a larger bucket, so every
-    step is exact), then the scheduler update of that keyframe.
+    step is exact), then the scheduler update of that keyframe. With ``visible``
+    (level → ``Batch.max_visible``), each camera's visible Gaussians are compacted into
+    that many slots before sorting and binning (`jaxrig.render.render_rig`), grown and
+    redone the same way: the per-slot cost then follows what the keyframe sees, not the
+    Gaussian capacity.
 
     The pair capacity sets the size of the binning sort and of the rasterizer's work
     lists, so a tight one roughly halves a full-resolution step against a worst-case
@@ -484,15 +491,16 @@ class ExactTrain:
     """
 
     def __init__(self, update_sched: Callable, capacities: dict[int, int],
-                 headroom: float = 2.0):
+                 headroom: float = 2.0, visible: dict[int, int] | None = None):
         self.optimize = jax.jit(opt.optimize_step)
         self.update_sched = update_sched
         self.capacities = capacities
         self.headroom = float(headroom)
+        self.visible = visible
 
     def __call__(self, optim, sched, slot, level: int):
         optim, m = opt.capacity_step(self.optimize, optim, slot, int(level),
-                                     self.capacities, self.headroom)
+                                     self.capacities, self.headroom, visible=self.visible)
         sched = self.update_sched(sched, jnp.asarray(slot, jnp.int32), jnp.int32(level),
                                   m["render_x"])
         return optim, sched, m
@@ -588,6 +596,12 @@ def make_steps(config: PipelineConfig, width: int, height: int) -> Steps:
         return key, slot, sched.level[slot]
 
     caps = initial_capacities(ocfg)
+    visible = None
+    if config.max_visible > 0:  # one starting bucket for every level (visibility barely
+        # depends on the level); grown per level on overflow
+        from jaxrig.render import visible_bucket
+
+        visible = {lvl: visible_bucket(config.max_visible, 1.0) for lvl in range(len(factors))}
     sched_update = jax.jit(s.update)
     full = len(factors) - 1
     return Steps(
@@ -595,7 +609,7 @@ def make_steps(config: PipelineConfig, width: int, height: int) -> Steps:
         insert=jax.jit(functools.partial(sampling.insert_timestep, config=config.insert)),
         fill=jax.jit(functools.partial(fill_uncovered, settings=config.depth)),
         render_kf=ExactKeyframeRender(caps, full),
-        train=ExactTrain(sched_update, caps),
+        train=ExactTrain(sched_update, caps, visible=visible),
         sample=jax.jit(sample),
         sched_update=sched_update,
         sched_add=jax.jit(s.add),
@@ -1040,7 +1054,9 @@ class Pipeline:
                    # (tile, Gaussian) buckets per LOD level after this keyframe: a change
                    # is one more compile of the training step
                    "pair_capacity": {str(k): v for k, v in sorted(st.train.capacities.items())}
-                   if hasattr(st.train, "capacities") else None}
+                   if hasattr(st.train, "capacities") else None,
+                   "visible_capacity": ({str(k): v for k, v in sorted(st.train.visible.items())}
+                                        if getattr(st.train, "visible", None) else None)}
         return state, ms, metrics
 
     # ------------------------------------------------------------------ results
