@@ -401,7 +401,7 @@ def render(
     if pose_delta is not None:
         cam_from_world = jaxlie.SE3.exp(jnp.asarray(pose_delta)) @ cam_from_world
     bg = jnp.zeros((3,), f) if background is None else jnp.asarray(background, f)
-    if max_visible is not None:
+    if max_visible is not None and int(max_visible) < gaussians.capacity:
         res = _render_rig_compact(
             gaussians, cam_from_world.wxyz_xyz[None], jnp.zeros((1, 6), f), intrinsics[None],
             bg[None], None, width, height, antialiased, tile_size, chunk, batch,
@@ -495,7 +495,8 @@ def render_rig(
         it unless a camera sees more than M Gaussians: then the excess is dropped,
         counted in ``visible_overflow`` and the whole view is reported in
         ``truncated_pixels``; size it from ``num_visible`` (a power-of-two bucket,
-        see `visible_bucket`). ``None``: no compaction (all N slots, as before).
+        see `visible_bucket`). ``None`` or ``>= N``: no compaction (all N slots, as
+        before; when most slots are visible the cull pass and gathers only add cost).
 
     Returns:
       A `RenderResult` whose every field has a leading ``[K]``. Equal to K separate
@@ -507,7 +508,7 @@ def render_rig(
     bg = jnp.zeros((3,), f) if background is None else jnp.asarray(background, f)
     bg = jnp.broadcast_to(bg, (k, 3))
     delta = jnp.zeros((k, 6), f) if pose_delta is None else jnp.asarray(pose_delta)
-    if max_visible is not None:
+    if max_visible is not None and int(max_visible) < gaussians.capacity:
         return _render_rig_compact(gaussians, pose, delta, intrinsics, bg, sh, width, height,
                                    antialiased, tile_size, chunk, batch, max_intersections,
                                    int(max_visible))
