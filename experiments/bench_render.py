@@ -2,6 +2,9 @@
 
 python -m experiments.bench_render --street320 DIR --street960 DIR2 [--cases a,b] [--repeats 5]
 
+``--compact`` renders with ``max_visible`` (visible-Gaussian compaction, see
+`jaxrig.render.render_rig`) at the power-of-two bucket of the view's visible count.
+
 Scenes are read from the on-disk layout of ``experiments.make_scene`` (images, GT depth,
 intrinsics, TUM poses); missing folders are generated with it. Gaussians are placed on
 the scene's surfaces by unprojecting the GT depth of random pixels (colour from the
@@ -31,6 +34,8 @@ _REPEATS = flags.DEFINE_integer("repeats", 5, "timed runs per figure (min report
 _TILE = flags.DEFINE_integer("tile", 8, "render(tile_size=)")
 _CHUNK = flags.DEFINE_integer("chunk", 32, "render(chunk=)")
 _BATCH = flags.DEFINE_integer("batch", 32, "render(batch=)")
+_COMPACT = flags.DEFINE_bool("compact", False, "render(max_visible=): the power-of-two bucket "
+                             "of the view's visible count (visible-Gaussian compaction)")
 
 # case: (scene flag, frames used for insertion (None: the rendered view only), N)
 _SPECS = {
@@ -113,7 +118,7 @@ def main(_):
     import jaxlie
 
     from experiments.common import setup_jax
-    from jaxrig.render import count_intersections, render
+    from jaxrig.render import count_intersections, project_gaussians, render, visible_bucket
 
     setup_jax()
     paths = {"s320": (_S320.value, 320, 240, 24), "s960": (_S960.value, 960, 540, 1)}
@@ -129,6 +134,9 @@ def main(_):
         need = int(jnp.sum(per_tile))
         sizes = dict(tile_size=_TILE.value, chunk=_CHUNK.value, batch=_BATCH.value,
                      max_intersections=-(-int(need * 1.05 + 1) // 4096) * 4096)
+        if _COMPACT.value:
+            nvis = int(jnp.sum(project_gaussians(g, pose, intr, w, h)[2]))
+            sizes["max_visible"] = visible_bucket(nvis)
         fwd = jax.jit(lambda g, p, k, s=sizes, w=w, h=h: render(g, p, k, w, h, **s))
 
         def loss(g, delta, p, k, target, s=sizes, w=w, h=h):
@@ -148,6 +156,7 @@ def main(_):
             fwd_bwd_cpu_ms=round(fb_cpu, 1), compile_s=round(compile_s, 1), temp_mib=round(temp, 1),
             truncated_pixels=int(out.truncated_pixels), intersections=need,
             visible=int(out.visible.sum()), max_tile=int(jnp.max(per_tile)),
+            max_visible=sizes.get("max_visible"),
             load=round(os.getloadavg()[0], 2))), flush=True)
 
 
