@@ -141,8 +141,9 @@ class PipelineConfig:
     """Initial Gaussian slots (grows in powers of two)."""
     max_gaussians: int = 1 << 20
     max_visible: int = 0
-    """Starting per-camera bucket of visible Gaussians compacted for each training step
-    (`ExactTrain`; grows exactly on overflow). 0: no compaction (all slots every step)."""
+    """Starting per-camera bucket of visible Gaussians compacted for each training step at
+    full resolution (LOD factor n: ``/ n``; `ExactTrain`, grows exactly on overflow).
+    0: no compaction (all slots every step)."""
     seed: int = 0
     bootstrap: BootstrapConfig = BootstrapConfig()
     track: Any = None
@@ -597,11 +598,12 @@ def make_steps(config: PipelineConfig, width: int, height: int) -> Steps:
 
     caps = initial_capacities(ocfg)
     visible = None
-    if config.max_visible > 0:  # one starting bucket for every level (visibility barely
-        # depends on the level); grown per level on overflow
+    if config.max_visible > 0:  # level with factor n starts at max_visible / n (at coarse
+        # levels Gaussians under a pixel are culled); grown per level on overflow
         from jaxrig.render import visible_bucket
 
-        visible = {lvl: visible_bucket(config.max_visible, 1.0) for lvl in range(len(factors))}
+        visible = {lvl: visible_bucket(max(config.max_visible // int(n), 1), 1.0)
+                   for lvl, n in enumerate(factors)}
     sched_update = jax.jit(s.update)
     full = len(factors) - 1
     return Steps(
