@@ -534,7 +534,7 @@ def _close_loops(feats, pid_of, rig_obs, tree, focal, cam_from_central, image_si
                     if qa >= 0:
                         d = votes[b].setdefault((t2, int(ib)), {})
                         d[int(qa)] = d.get(int(qa), 0) + 1
-        for cam, other in ((a, b), (b, a)):
+        for cam in (a, b):
             for (t, i), d in votes[cam].items():
                 q = max(d, key=d.get)
                 own = pid_of[cam][t][i]

@@ -17,9 +17,10 @@ Algorithm (all vectorised over pixels x depth hypotheses, no Python loop over pi
    where ``prior_valid``. Each pixel is warped at its own hypothesis, so a patch
    follows the prior surface rather than a fronto-parallel plane.
 3. **Cost**: zero-mean normalised cross-correlation (ZNCC) of grey ``(2r+1)^2``
-   patches (clipped by the image border, so border pixels are matched too), averaged over the sources in which the patch projects inside the image in
-   front of the camera, each weighted by its parallax (so a tiny rig baseline cannot
-   outvote a wide temporal one). Sub-hypothesis precision by a parabola through the
+   patches (clipped by the image border, so border pixels are matched too), averaged
+   over the sources in which the patch projects inside the image in front of the camera,
+   each weighted by its parallax (so a tiny rig baseline cannot outvote a wide temporal
+   one). Sub-hypothesis precision by a parabola through the
    best score and its two neighbours (in inverse depth).
 4. **Confidence** requires all of: aggregated ZNCC >= ``min_score``; a distinct coarse
    peak (best minus the best score more than two planes away >= ``min_margin``); a
@@ -466,7 +467,7 @@ def plane_sweep_depth(
     ref_c, src_c = _downsample(ref_g, cf), _downsample(src_g[order], cf)
 
     stats_c = _ref_stats(ref_c, coarse_radius)
-    planes_c = [_planes(a, b) for a, b in zip(a_c, b_c)]
+    planes_c = [_planes(a, b) for a, b in zip(a_c, b_c, strict=True)]
     flat_c = [(src_c[s].ravel(), h // cf, w // cf) for s in range(nc)]
 
     def coarse_chunk(hyp):
@@ -529,7 +530,7 @@ def plane_sweep_depth(
         b_f.append(b)
 
     stats_f = _ref_stats(ref_g, radius)
-    planes_f = [_planes(a, b) for a, b in zip(a_f, b_f)]
+    planes_f = [_planes(a, b) for a, b in zip(a_f, b_f, strict=True)]
     flat_f = [(src_g[s].ravel(), h, w) for s in range(num_src)]
 
     def refine(inv_hyp, step):

@@ -143,16 +143,17 @@ def test_p3p_contains_the_true_pose_and_agrees_with_opencv():
         y = pc / np.linalg.norm(pc, axis=1, keepdims=True)
         Rs, ts, valid = solve(jnp.asarray(X, jnp.float32), jnp.asarray(y, jnp.float32))
         Rs, ts = np.asarray(Rs)[np.asarray(valid)], np.asarray(ts)[np.asarray(valid)]
-        err = [np.linalg.norm(Ri - R) + np.linalg.norm(ti - t) for Ri, ti in zip(Rs, ts)]
+        err = [np.linalg.norm(Ri - R) + np.linalg.norm(ti - t)
+               for Ri, ti in zip(Rs, ts, strict=True)]
         best.append(min(err))
         # OpenCV's P3P (independent implementation): every solution of it is one of ours.
         uv = pc[:, :2] / pc[:, 2:] * 300.0 + [160, 120]
         n, rv, tv = cv2.solveP3P(X.astype(np.float64), uv.astype(np.float64), Kc, None,
                                  flags=cv2.SOLVEPNP_P3P)
-        for r_cv, t_cv in zip(rv, tv):
+        for r_cv, t_cv in zip(rv, tv, strict=True):
             Rcv = cv2.Rodrigues(r_cv)[0]
             d = [np.linalg.norm(Ri - Rcv) + np.linalg.norm(ti - t_cv.ravel())
-                 for Ri, ti in zip(Rs, ts)]
+                 for Ri, ti in zip(Rs, ts, strict=True)]
             assert min(d) < 0.2, d
     # float32: near a double root (a configuration close to the P3P danger cylinder) the
     # solution degrades smoothly, as OpenCV's does in float64 less so; most are exact.
