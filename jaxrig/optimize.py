@@ -711,21 +711,25 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
     return new, metrics
 
 
+def _keyframe_views(state: OptimState, slot, level: int):
+    """Gaussians, ``cam_from_world [K]`` (`jaxlie.SE3` list), intrinsics ``[K, 4]`` and
+    image size of keyframe ``slot`` at LOD ``level``."""
+    kf = state.keyframes
+    n = int(state.config.lod_factors[level])
+    w_full, h_full = kf.image_size
+    poses = camera_poses(state.params, kf, slot)
+    cams = [jaxlie.SE3(poses[k]) for k in range(kf.num_cameras)]
+    return state.gaussians(), cams, kf.intrinsics / n, w_full // n, h_full // n
+
+
 def keyframe_intersections(state: OptimState, slot, level: int) -> Array:
     """``[]`` int32: the most (tile, Gaussian) pairs one camera of keyframe ``slot`` needs
     at LOD ``level`` (projection only, no sort: cheap). Jit with ``level`` static."""
     config = state.config
-    kf = state.keyframes
-    n = int(config.lod_factors[level])
-    w_full, h_full = kf.image_size
-    g = state.gaussians()
-    poses = camera_poses(state.params, kf, slot)
-    counts = [
-        count_intersections(g, jaxlie.SE3(poses[k]), kf.intrinsics[k] / n, w_full // n,
-                            h_full // n, antialiased=config.antialiased,
-                            tile_size=config.tile_size)
-        for k in range(kf.num_cameras)
-    ]
+    g, cams, intr, w, h = _keyframe_views(state, slot, level)
+    counts = [count_intersections(g, cam, intr[k], w, h, antialiased=config.antialiased,
+                                  tile_size=config.tile_size)
+              for k, cam in enumerate(cams)]
     return jnp.max(jnp.stack(counts))
 
 
@@ -735,17 +739,9 @@ _count_jit = jax.jit(keyframe_intersections, static_argnums=2)
 def keyframe_visible(state: OptimState, slot, level: int) -> Array:
     """``[]`` int32: the most visible Gaussians one camera of keyframe ``slot`` has at LOD
     ``level`` (projection only: the ``Batch.max_visible`` an exact step needs)."""
-    config = state.config
-    kf = state.keyframes
-    n = int(config.lod_factors[level])
-    w_full, h_full = kf.image_size
-    g = state.gaussians()
-    poses = camera_poses(state.params, kf, slot)
-    counts = [
-        jnp.sum(project_gaussians(g, jaxlie.SE3(poses[k]), kf.intrinsics[k] / n, w_full // n,
-                                  h_full // n, config.antialiased)[2])
-        for k in range(kf.num_cameras)
-    ]
+    g, cams, intr, w, h = _keyframe_views(state, slot, level)
+    counts = [jnp.sum(project_gaussians(g, cam, intr[k], w, h, state.config.antialiased)[2])
+              for k, cam in enumerate(cams)]
     return jnp.max(jnp.stack(counts)).astype(jnp.int32)
 
 
