@@ -76,13 +76,15 @@ def get_config() -> ml_collections.ConfigDict:
     # the next power-of-two bucket (one ~25 s compile each). 0: size every level from a
     # first count. The binning sort and raster work lists scale with it (~50 ms per 2^17
     # pairs for a 3-camera step), so a growth costs as much as hundreds of steps with a
-    # generous bucket: this starts where a 320x240 street run ends (measured: up to ~2^17
-    # pairs per camera at full resolution).
+    # generous bucket. Measured on the default run (60 timesteps, cold start): this start
+    # held at levels 0 and 1 all run and at full resolution until keyframe 27, where it
+    # grew once (to 2^20).
     config.optim.max_intersections = 1 << 18
     # Starting bucket of visible Gaussians per camera compacted for each training step at
     # full resolution (factor n: / n): sorting, binning and the projection's backward then
     # follow what a keyframe sees, not the Gaussian capacity. Grows exactly on overflow
-    # (measured on the default run: up to ~52k at full resolution, ~26k at half). 0: off.
+    # (default run: held at levels 0 and 1, grew once at full resolution, keyframe 22).
+    # 0: off.
     config.optim.max_visible = 1 << 16
     config.optim.keyframe_capacity = 64
     config.optim.refine_iters = 0  # offline refinement after the stream

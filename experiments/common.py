@@ -403,13 +403,15 @@ def print_final_table(metrics: dict) -> None:
     print(f"ms per keyframe    {f(metrics['ms_per_keyframe'], '.0f')} (warm median "
           f"{f(metrics['ms_per_keyframe_warm'], '.0f')})")
     k_cams = len(metrics.get("cameras") or []) or None
+
+    def stage_row(name, v):
+        per_cam = f"{v / k_cams:13.1f}" if k_cams else f"{'n/a':>13s}"
+        print(f"  {name:18s} {v:11.1f} {per_cam}")
+
     print(f"  {'stage (Table 3)':18s} {'ms/keyframe':>11s} {'ms/camera-kf':>13s}")
     for k, v in metrics["stage_ms"].items():
-        per_cam = f"{v / k_cams:13.1f}" if k_cams else f"{'n/a':>13s}"
-        print(f"  {k:18s} {v:11.1f} {per_cam}")
-    total = sum(metrics["stage_ms"].values())
-    print(f"  {'total':18s} {total:11.1f} "
-          + (f"{total / k_cams:13.1f}" if k_cams else f"{'n/a':>13s}"))
+        stage_row(k, v)
+    stage_row("total", sum(metrics["stage_ms"].values()))
     print(f"wall               {metrics['seconds']:.1f} s")
     print("-" * 52)
 

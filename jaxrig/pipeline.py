@@ -777,7 +777,7 @@ class Pipeline:
     def _setup_track(self, frames: list, last_try: bool = False) -> bool:
         """Bootstrap on the buffered frames; False when it needs more frames. With
         ``last_try`` the focal-length determinacy gate (``max_focal_std``) is off and a
-        bootstrap that passes only without it is reported on stderr."""
+        bootstrap that passes only without it warns."""
         from jaxrig import bootstrap as bs
 
         images = [[f.images[k] for f in frames] for k in range(len(self.names))]
@@ -850,17 +850,12 @@ class Pipeline:
                 n, more = len(self._pending), max(need // 2, 1)
                 if n < need or (n - need) % more != 0:
                     return [StepOutput(t, "bootstrap")]
-                window = self._pending[-3 * need:]
-                t0 = time.perf_counter()
                 # At the largest window, accept a loosely determined focal length rather
                 # than wait forever (a live rig may never move more than this).
-                ok = self._setup_track(window, last_try=n >= 3 * need)
-                self.bootstrap_ms += 1e3 * (time.perf_counter() - t0)
-                if not ok:
+                if not self._try_bootstrap(last_try=n >= 3 * need):
                     if n >= 3 * need:
                         self._pending = self._pending[-(3 * need - more):]
                     return [StepOutput(t, "bootstrap")]
-                self._pending = window
             pending, self._pending = self._pending, []
             outs = []
             for f in pending:
@@ -1055,10 +1050,9 @@ class Pipeline:
                    "level_last": levels[-1] if levels else None,
                    # (tile, Gaussian) buckets per LOD level after this keyframe: a change
                    # is one more compile of the training step
-                   "pair_capacity": {str(k): v for k, v in sorted(st.train.capacities.items())}
-                   if hasattr(st.train, "capacities") else None,
-                   "visible_capacity": ({str(k): v for k, v in sorted(st.train.visible.items())}
-                                        if getattr(st.train, "visible", None) else None)}
+                   "pair_capacity": {str(k): v for k, v in sorted(st.train.capacities.items())},
+                   "visible_capacity": (None if st.train.visible is None else
+                                        {str(k): v for k, v in sorted(st.train.visible.items())})}
         return state, ms, metrics
 
     # ------------------------------------------------------------------ results
@@ -1070,16 +1064,21 @@ class Pipeline:
         there is nothing to do). Call before `finish_bootstrap_or_raise`."""
         need = self.config.bootstrap.n_init
         if (self.bootstrapped or self.config.pose_source != "track"
-                or len(self._pending) < need):
+                or len(self._pending) < need or not self._try_bootstrap(last_try=True)):
             return []
-        window = self._pending[-3 * need:]
-        t0 = time.perf_counter()
-        ok = self._setup_track(window, last_try=True)
-        self.bootstrap_ms += 1e3 * (time.perf_counter() - t0)
-        if not ok:
-            return []
-        self._pending = []
+        window, self._pending = self._pending, []
         return [self._map_timestep(f, bootstrap=True) for f in window]
+
+    def _try_bootstrap(self, last_try: bool) -> bool:
+        """Bootstrap on the newest ``3 n_init`` pending frames (timed into
+        ``bootstrap_ms``); on success the pending frames are exactly that window."""
+        window = self._pending[-3 * self.config.bootstrap.n_init:]
+        t0 = time.perf_counter()
+        ok = self._setup_track(window, last_try=last_try)
+        self.bootstrap_ms += 1e3 * (time.perf_counter() - t0)
+        if ok:
+            self._pending = window
+        return ok
 
     def finish_bootstrap_or_raise(self) -> None:
         """At the end of the stream: raise if no reconstruction could start."""
