@@ -178,9 +178,14 @@ def _log_blur(images: Array, sigma: float, norm: str, with_blur: bool):
         mag = functools.reduce(jnp.add, [jnp.abs(c) for c in chans])
     else:
         mag = jnp.sqrt(functools.reduce(jnp.add, [c * c for c in chans]))
-    blurred = jnp.moveaxis(_conv1d(gx, g, x.ndim - 2), -3, -1) if with_blur else None
+    # the colour blur of the first image only (the render's is never used)
+    blurred = None
+    if with_blur:
+        g0 = jax.lax.index_in_dim(gx, 0, axis=0, keepdims=False)
+        blurred = jnp.moveaxis(_conv1d(g0, g, g0.ndim - 2), -3, -1)
     # materialised once: several consumers (candidates, counts, top-k) would each
-    # recompute the fused last filter pass
+    # recompute the fused last filter pass (XLA CPU removes the barrier before fusion:
+    # `_filtered` materialises through a lax.map instead)
     return jax.lax.optimization_barrier((jnp.minimum(mag, 1.0), blurred))
 
 
@@ -227,13 +232,28 @@ def grow(gaussians: Gaussians, capacity: int) -> Gaussians:
 # --------------------------------------------------------------------------- insertion
 
 
-def _camera_samples(image, render, depth, conf, valid, intr, world_from_cam, cfg, key):
-    """Top-``max_samples`` samples of one camera (all arrays ``[M, ...]``) and counts."""
-    h, w = image.shape[:2]
-    # both LoGs and the colour blur in one pass over [2, 3, H, W]
-    p, blurred = _log_blur(jnp.stack([image, render]), cfg.sigma, cfg.norm, True)
-    p_img = p[0]
-    p_a = jnp.maximum(p[0] - p[1], 0.0)
+def _filtered(images, renders, cfg):
+    """``(P(I) [K, H, W], P_a [K, H, W], blur(I) [K, H, W, 3])`` of all K cameras.
+
+    One `jax.lax.map` step per camera (both LoGs and the colour blur in one pass over
+    ``[2, 3, H, W]``): the loop's outputs are materialised buffers, so the several
+    consumers of ``P`` read it instead of each recomputing the last filter pass
+    (XLA CPU drops ``optimization_barrier`` before fusion; measured ~2x on the filters).
+    """
+    def one(x):
+        p, blurred = _log_blur(jnp.stack(x), cfg.sigma, cfg.norm, True)
+        return p[0], jnp.maximum(p[0] - p[1], 0.0), blurred
+
+    return jax.lax.map(one, (images, renders))
+
+
+def _camera_samples(filtered, depth, conf, valid, intr, world_from_cam, cfg, key):
+    """Top-``max_samples`` samples of one camera (all arrays ``[M, ...]``) and counts.
+
+    ``filtered``: this camera's ``(P(I), P_a, blur(I))`` from `_filtered`.
+    """
+    p_img, p_a, blurred = filtered
+    h, w = p_img.shape
     if cfg.stochastic:
         u = jax.random.uniform(key, (h, w))
         cand = u < jnp.minimum(2.0 * p_a, 1.0)
@@ -260,7 +280,7 @@ def _camera_samples(image, render, depth, conf, valid, intr, world_from_cam, cfg
     f = 0.5 * (fx + fy)
     scale = dist / (2.0 * jnp.sqrt(p) * f)
     p_world = jnp.einsum("ij,mj->mi", world_from_cam[:3, :3], p_cam) + world_from_cam[None, :3, 3]
-    rgb = jnp.clip(blurred[0].reshape(h * w, 3)[idx], 0.0, 1.0)
+    rgb = jnp.clip(blurred.reshape(h * w, 3)[idx], 0.0, 1.0)
     opac = cfg.min_opacity + (cfg.max_opacity - cfg.min_opacity) * jnp.clip(c, 0.0, 1.0)
     sel = sel & jnp.all(jnp.isfinite(p_world), -1) & jnp.isfinite(scale) & (scale > 0)
     counts = dict(
@@ -450,11 +470,12 @@ def insert_timestep(
     born = []  # slots written by the cameras before i (capacity: none)
     g = gaussians
     rows = []
+    p_img, p_a, blurred = _filtered(images, renders, config)
     for i in range(num_cams):
         world_from_cam = jnp.linalg.inv(cam_from_world[i])
         smp, cnt = _camera_samples(
-            images[i], renders[i], depths[i], confidences[i], depth_valid[i], intrinsics[i],
-            world_from_cam, config, keys[i],
+            (p_img[i], p_a[i], blurred[i]), depths[i], confidences[i], depth_valid[i],
+            intrinsics[i], world_from_cam, config, keys[i],
         )
         zero = jnp.zeros((), jnp.int32)
         if config.merge and i > 0:
