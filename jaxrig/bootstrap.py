@@ -137,6 +137,12 @@ class BootstrapConfig:
         error must exceed ``max(min_parallax_px, min_parallax_ratio * median epipolar
         error)``, else `Status.NEED_MORE_FRAMES`.
       focal_candidates: initial focal guesses, as fractions of the image width.
+      focal_fallback_steps: when no focal candidate registers every central frame (the
+        resection's 3 px threshold fails once the guess is far from the true focal:
+        street/helmet5 s2, f = 0.40 w, failed at 0.6 w and registered at 0.30-0.45 w),
+        the initialisation is retried on this many log-spaced focal guesses spanning
+        ``pnp_focal_range`` (0: off). Every guess that registers all frames enters the
+        vmapped central BA, whose lowest truncated cost wins, as for the candidates.
       ba: LM settings of the central BA.
       rig_ba: LM settings of the joint rig BA (the focal valley of a nearly straight
         trajectory is long and flat: it gets more iterations).
@@ -170,6 +176,7 @@ class BootstrapConfig:
     min_parallax_px: float = 0.3
     min_parallax_ratio: float = 2.5
     focal_candidates: tuple[float, ...] = (0.6, 0.9, 1.4)
+    focal_fallback_steps: int = 14
     rig_ba: ba.LMConfig = ba.LMConfig(max_iters=100, rounds=2, rtol=1e-9)
     ba: ba.LMConfig = ba.LMConfig(max_iters=40, rounds=2, rtol=1e-6)
     pnp_hypotheses: int = 512
@@ -777,17 +784,28 @@ def bootstrap_from_features(
             f"median homography transfer error {h_err:.2f} px vs epipolar error "
             f"{f_err:.2f} px); static, purely rotating or planar: wait for more frames", diag)
 
-    inits = []
-    for frac in config.focal_candidates:
-        f0 = frac * w
-        Rt, X, has = _init_central(f0, pair, pairs[pair].model, tracks, fm, w, h)
-        if Rt is not None and has.sum() >= config.min_init_matches:
-            inits.append((f0, Rt, X, has))
+    def init_at(fracs):
+        out = []
+        for frac in fracs:
+            f0 = frac * w
+            Rt, X, has = _init_central(f0, pair, pairs[pair].model, tracks, fm, w, h)
+            if Rt is not None and has.sum() >= config.min_init_matches:
+                out.append((f0, Rt, X, has))
+        return out
+
+    inits = init_at(config.focal_candidates)
+    tried = tuple(config.focal_candidates)
+    if not inits and config.focal_fallback_steps > 0:
+        # A field of view outside the candidates' reach: a finer grid over the PnP range.
+        lo, hi = config.pnp_focal_range
+        tried = tuple(float(x) for x in np.geomspace(lo, hi, config.focal_fallback_steps))
+        inits = init_at(tried)
+        diag["focal_fallback"] = True
     if not inits:
         raise BootstrapError(
             f"central camera {nm[m]}: could not register all frames 0..{T - 1} from the "
-            f"initial pair {pair} at any focal guess {config.focal_candidates} x width; "
-            "try more frames or more features."
+            f"initial pair {pair} at any focal guess {tuple(round(x, 3) for x in tried)} x "
+            "width; try more frames or more features."
         )
     # Observations of all tracks (points without an initial triangulation are left out).
     has_any = np.any(np.stack([x[3] for x in inits]), axis=0)

@@ -1,5 +1,7 @@
 """End-to-end bootstrap on synthetic feature tracks (exact answers known), and bad inputs."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -200,3 +202,20 @@ def test_undetermined_focal_waits_for_more_frames():
                                      ["a", "b"])
     assert res.status == bs.Status.NEED_MORE_FRAMES and res.state is None
     assert "a, b" in res.message and "more frames" in res.message
+
+
+def test_focal_outside_the_candidates_registers_through_the_fallback_grid():
+    # A wide field of view (f = 0.4 w, as street/helmet5) with one far-off guess (1.4 w):
+    # the resection at that focal cannot register every frame; the log grid over
+    # pnp_focal_range can, and the BA then recovers the focal.
+    feats, gt = make_rig_tracks(yaws=(0.0,), focals=(128.0,), n_points=3000, yaw_rate=8.0,
+                                T=12)
+    off = bs.BootstrapConfig(n_init=12, focal_candidates=(1.4,), focal_fallback_steps=0)
+    with pytest.raises(bs.BootstrapError, match="could not register all frames"):
+        bs.bootstrap_from_features(feats, [(W, H)], off)
+    res = bs.bootstrap_from_features(feats, [(W, H)], dataclasses.replace(off,
+                                     focal_fallback_steps=14))
+    assert res.status == bs.Status.OK, res.message
+    assert res.diagnostics.get("focal_fallback")
+    f_err, _, c_err = evaluate(res, gt)
+    assert f_err[0] < 0.01 and c_err[0] < 0.01
