@@ -202,7 +202,11 @@ def _warp_terms(src_from_ref: Array, k_ref: Array, k_src: Array, uv: Array):
     )
     rot = src_from_ref[:3, :3]
     t = src_from_ref[:3, 3]
-    a = jnp.einsum("ij,hwj->hwi", ks @ rot, ray)
+    m = ks @ rot
+    # elementwise (the ray's z is 1): an einsum of [H*W, 3] x [3, 3] is a slow small-K
+    # matmul call on XLA CPU
+    a = jnp.stack([m[i, 0] * ray[..., 0] + m[i, 1] * ray[..., 1] + m[i, 2] for i in range(3)],
+                  -1)
     b = ks @ t
     return a, b
 
@@ -364,6 +368,7 @@ def plane_sweep_depth(
     coarse_radius: int = 3,
     coarse_factor: int = 2,
     coarse_chunk_size: int = 8,
+    fine_chunk_size: int = 3,
     coarse_sources: int | None = None,
     min_sharpness: float = 0.0,
     min_source_score: float = -1.0,
@@ -537,29 +542,33 @@ def plane_sweep_depth(
         def fine_chunk(inv):
             sc, cn, _, wo, ps = _sweep(ref_g, stats_f, flat_f, planes_f, b_f, 1.0 / inv, radius,
                                        min_parallax, per_source=check_agreement)
-            return (sc, cn, wo) + ((jnp.stack(ps),) if check_agreement else ())
+            # one stacked output: separate outputs were each fused with (and recomputed)
+            # the aggregation over the sources
+            return (jnp.stack([sc, cn, wo]),) + ((jnp.stack(ps),) if check_agreement else ())
 
         # hypotheses in chunks (lax.map), as the coarse planes: ~12 % less CPU
-        fc = 3 if num_fine % 3 == 0 else num_fine
+        fc = fine_chunk_size if num_fine % fine_chunk_size == 0 else num_fine
         outs = jax.lax.map(fine_chunk, inv_hyp.reshape(num_fine // fc, fc, h, w))
-        score_f, count_f, worst_f = (x.reshape(num_fine, h, w) for x in outs[:3])
+        score_f, count_f, worst_f = (
+            x.reshape(num_fine, h, w) for x in jnp.moveaxis(outs[0], 1, 0))
         per_src = []
         if check_agreement:
-            per_src = list(jnp.swapaxes(outs[3], 0, 1).reshape(num_src, num_fine, h, w))
+            per_src = list(jnp.swapaxes(outs[1], 0, 1).reshape(num_src, num_fine, h, w))
         ref_std = jnp.sqrt(stats_f[2])
         j = jnp.argmax(score_f, axis=0)
         s0 = jnp.max(score_f, axis=0)
         sm = jnp.take_along_axis(score_f, jnp.clip(j - 1, 0, num_fine - 1)[None], axis=0)[0]
         sp = jnp.take_along_axis(score_f, jnp.clip(j + 1, 0, num_fine - 1)[None], axis=0)[0]
+        inv_j = jnp.take_along_axis(inv_hyp, j[None], axis=0)[0]
+        count = jnp.take_along_axis(count_f, j[None], axis=0)[0]
+        worst = jnp.take_along_axis(worst_f, j[None], axis=0)[0]
         interior = (j > 0) & (j < num_fine - 1)
         denom = sm - 2.0 * s0 + sp
         delta = jnp.where(interior & (denom < -1e-6),
                           0.5 * (sm - sp) / jnp.minimum(denom, -1e-6), 0.0)
         delta = jnp.clip(delta, -0.5, 0.5)
-        inv_best = jnp.take_along_axis(inv_hyp, j[None], axis=0)[0] + delta * step
+        inv_best = inv_j + delta * step
         inv_best = jnp.maximum(inv_best, 1e-4)
-        count = jnp.take_along_axis(count_f, j[None], axis=0)[0]
-        worst = jnp.take_along_axis(worst_f, j[None], axis=0)[0]
         # every source with enough parallax must peak within one step of the joint peak
         agree = jnp.ones(j.shape, bool)
         for zs in per_src:
