@@ -8,7 +8,8 @@ per camera folder), matching of the pairs a video pipeline would use (every came
 a timestep, and every camera pair across ``--window`` timesteps), incremental mapping,
 largest model kept. Both are aligned to ``SCENE/gt`` with Sim(3) per camera; prints one
 JSON line each: ``{"method", "ate_pct" [K], "central_ate_pct", "rpe_trans_pct" [K],
-"registered", "images", "wall_s", ...}``.
+"registered", "images", "wall_s", "cpu_s", ...}`` (``cpu_s``: process CPU time, all
+threads; jaxrig's includes its bootstrap and JAX compilation, as its ``wall_s`` does).
 """
 
 import os
@@ -56,6 +57,7 @@ def run_colmap(scene: str, names, T: int, window: int) -> dict:
     with open(os.path.join(work, "pairs.txt"), "w") as f:
         f.write("\n".join(pairs) + "\n")
     t0 = time.perf_counter()
+    c0 = time.process_time()
     pycolmap.extract_features(db, scene, image_names=image_names,
                               camera_mode=pycolmap.CameraMode.PER_FOLDER)
     t1 = time.perf_counter()
@@ -65,7 +67,8 @@ def run_colmap(scene: str, names, T: int, window: int) -> dict:
     models = pycolmap.incremental_mapping(db, scene, os.path.join(work, "sparse"))
     t3 = time.perf_counter()
     out = {"method": "pycolmap", "images": len(image_names), "pairs": len(pairs),
-           "wall_s": round(t3 - t0, 2), "extract_s": round(t1 - t0, 2),
+           "wall_s": round(t3 - t0, 2), "cpu_s": round(time.process_time() - c0, 2),
+           "load": [round(x, 2) for x in os.getloadavg()], "extract_s": round(t1 - t0, 2),
            "match_s": round(t2 - t1, 2), "map_s": round(t3 - t2, 2), "models": len(models)}
     if not models:
         out["registered"] = 0
@@ -100,14 +103,17 @@ def main(argv):
     names, T = list(sc.names), len(sc)
     if not _SKIP_JAXRIG.value:
         t0 = time.perf_counter()
+        c0 = time.process_time()
         over = json.loads(flags.FLAGS.config) if flags.FLAGS.config else {}
         res = track.run(scene, max_frames=T, n_init=flags.FLAGS.n_init, seed=flags.FLAGS.seed,
                         single_ba=flags.FLAGS.single_ba, **over)
         wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0
         ev = res.pop("eval", {})
         print(json.dumps({"method": "jaxrig", "images": T * len(names), "registered":
                           (res["timesteps"] - res["lost"]) * len(names),
-                          "wall_s": round(wall, 2), **ev, **res}), flush=True)
+                          "wall_s": round(wall, 2), "cpu_s": round(cpu, 2), **ev, **res}),
+              flush=True)
     if not _SKIP_COLMAP.value:
         print(json.dumps(run_colmap(scene, names, T, _WINDOW.value)), flush=True)
     return 0
