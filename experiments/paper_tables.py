@@ -6,7 +6,15 @@
 For every scene (built-in synthetic ``scene:rig``, generated once into the cache) it
 writes off-trajectory / wide-FOV GT views (`jaxrig.io.synthetic.novel_views`) at the
 held-out timesteps, then runs each method through the same pipeline, one subprocess per
-run (peak memory per run; a crash or timeout costs only that cell):
+run (peak memory per run; a crash or timeout costs only that cell; its output in
+DIR/logs/), ``--jobs`` of them at a time (quick: 2; a cold JAX compile is mostly one
+thread, so two runs share the 2 cores; their times then include that contention). All
+runs share one persistent JAX compilation cache (``JAXRIG_COMPILATION_CACHE``, default
+~/.cache/jaxrig/jax; every compile is written, however short), so a later run of the
+same shapes loads instead of compiling. The ablations that cannot change tracking
+(`jaxrig.evaluation.SAME_TRACKING`) replay the full run's recorded bootstrap + tracking
+(DIR/pose_streams/, `jaxrig.evaluation.pose_stream`) instead of tracking again; the
+tables' notes say which runs did:
 
 * ``full``: the rig method. ``mono``: the central camera's stream only. ``sequential``:
   all streams flattened into one temporal sequence (t0 cam0, t0 cam1, ..., t1 cam0, ...),
@@ -44,19 +52,22 @@ from absl import app, flags
 _SCENES = flags.DEFINE_string("scenes", "street:front3,street:helmet5,aerial:drone2",
                               "comma-separated scene:rig of the built-in synthetic scenes")
 _OUT = flags.DEFINE_string("out", "", "output folder (tables, plots, records)")
-_QUICK = flags.DEFINE_bool("quick", False, "small frames and few timesteps (~15 min on 2 cores)")
+_QUICK = flags.DEFINE_bool("quick", False, "small frames and few timesteps (15 min budget)")
 _METHODS = flags.DEFINE_string("methods", "full,mono,sequential,single_ba,no_camera_align,"
                                "no_scheduling,no_merging", "methods to run")
 _POSE = flags.DEFINE_enum("pose_source", "track", ["track", "gt"], "pipeline pose source")
 _COLMAP = flags.DEFINE_bool("colmap", True, "run pycolmap for Table 2")
-_FRAMES = flags.DEFINE_integer("frames", 0, "timesteps per scene (0: 40, quick 12)")
+_FRAMES = flags.DEFINE_integer("frames", 0, "timesteps per scene (0: 40, quick 24)")
 _SIZE = flags.DEFINE_string("size", "", "WxH (default 320x240, quick 160x120)")
-_TIMEOUT = flags.DEFINE_integer("run_timeout", 0, "seconds per run (0: 1800; quick 780)")
+_TIMEOUT = flags.DEFINE_integer("run_timeout", 0, "seconds per run (0: 1800; quick 870)")
 _CACHE = flags.DEFINE_string("cache_dir", "~/.cache/jaxrig/scenes", "synthetic scene cache")
 _BUDGET = flags.DEFINE_integer("budget_s", -1, "total seconds for all runs; runs that no longer "
-                               "fit are recorded as skipped (-1: none, quick 780)")
+                               "fit are recorded as skipped (-1: none, quick 870)")
 _REUSE = flags.DEFINE_string("reuse", "", "records.json of an earlier run: its ok records with "
                               "the same settings are kept instead of rerun (resume)")
+_JOBS = flags.DEFINE_integer("jobs", 0, "runs at a time (0: 2 with --quick, else 1). A cold "
+                             "compile is mostly one thread, so two runs share 2 cores well; "
+                             "their times then include that contention")
 _WORKER = flags.DEFINE_string("worker", "", "internal: JSON spec of one run")
 _MIN_RUN_S = 45  # a run is not started with less time than this left in the budget
 
@@ -85,9 +96,13 @@ def _settings(quick: bool) -> Settings:
     s = Settings(pose_source=_POSE.value, views=tuple(v.name for v in DEFAULT_VIEWS))
     if quick:
         # 160x120: the calibration-free bootstrap needs >= 50 SIFT keypoints per camera
-        # frame, which 96x72 street views do not give.
-        s = dataclasses.replace(s, frames=12, width=160, height=120, test_every=6, test_offset=3,
-                                iters_per_keyframe=5, timeout_s=780,
+        # frame, which 96x72 street views do not give. 24 timesteps = the bootstrap's
+        # largest window (the pipeline grows it from n_init = 8 up to 3 n_init before its
+        # last try): with 12, every scene ended inside the bootstrap (front3 started only
+        # at the end-of-stream try, so nothing was tracked and single_ba equalled full;
+        # helmet5 never started), a property of the stream length, not of one scene.
+        s = dataclasses.replace(s, frames=24, width=160, height=120, test_every=6, test_offset=3,
+                                iters_per_keyframe=5, timeout_s=870,
                                 views=("yaw-30", "yaw+15", "lat-1.0", "lat+0.5", "wide"))
     if _FRAMES.value:
         s = dataclasses.replace(s, frames=_FRAMES.value)
@@ -129,31 +144,47 @@ def _run_order(scenes, methods, colmap: bool, quick: bool) -> list[tuple[str, st
     return order
 
 
-def _run_subprocess(spec: dict, timeout_s: int) -> dict:
-    """One run in a fresh process; its record, or an error record."""
-    fd, rec_path = tempfile.mkstemp(suffix=".json", prefix="jaxrig-run-")
-    os.close(fd)
-    spec = dict(spec, record=rec_path)
-    cmd = [sys.executable, "-m", "experiments.paper_tables", f"--worker={json.dumps(spec)}"]
-    base = {"scene": spec["scene"], "method": spec["method"]}
-    start = time.perf_counter()
-    try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        return {**base, "status": f"error: timed out after {timeout_s} s"}
-    finally:
-        wall = time.perf_counter() - start
-    try:
-        with open(rec_path) as f:
-            rec = json.load(f)
-    except (OSError, ValueError):
-        tail = " ".join((proc.stderr or proc.stdout or "").strip().splitlines()[-3:])[-300:]
-        rec = {**base, "status": f"error: exit {proc.returncode}: {tail}"}
-    finally:
-        if os.path.exists(rec_path):
-            os.remove(rec_path)
-    rec["process_seconds"] = round(wall, 1)
-    return rec
+class _Run:
+    """One run in a fresh process (started at once); `poll` gives its record when done.
+    The run's stdout + stderr go to ``log_path`` (JAX_LOG_COMPILES=1 in the environment
+    puts every compile and its time there)."""
+
+    def __init__(self, spec: dict, timeout_s: float, log_path: str):
+        fd, self.rec_path = tempfile.mkstemp(suffix=".json", prefix="jaxrig-run-")
+        os.close(fd)
+        spec = dict(spec, record=self.rec_path)
+        cmd = [sys.executable, "-m", "experiments.paper_tables", f"--worker={json.dumps(spec)}"]
+        self.base = {"scene": spec["scene"], "method": spec["method"]}
+        self.timeout_s, self.log_path = timeout_s, log_path
+        self.log = open(log_path, "w")  # noqa: SIM115 - closed in poll
+        self.start = time.perf_counter()
+        self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT)
+
+    def poll(self) -> dict | None:
+        wall = time.perf_counter() - self.start
+        timed_out = self.proc.poll() is None and wall > self.timeout_s
+        if timed_out:
+            self.proc.kill()
+            self.proc.wait()
+        elif self.proc.poll() is None:
+            return None
+        self.log.close()
+        try:
+            if timed_out:
+                rec = {**self.base, "status": f"error: timed out after {self.timeout_s:.0f} s"}
+            else:
+                with open(self.rec_path) as f:
+                    rec = json.load(f)
+        except (OSError, ValueError):
+            with open(self.log_path) as f:
+                lines = f.read().strip().splitlines()
+            tail = " ".join(lines[-3:])[-300:]
+            rec = {**self.base, "status": f"error: exit {self.proc.returncode}: {tail}"}
+        finally:
+            if os.path.exists(self.rec_path):
+                os.remove(self.rec_path)
+        rec["process_seconds"] = round(wall, 1)
+        return rec
 
 
 def main(argv):
@@ -163,9 +194,15 @@ def main(argv):
     common.setup_jax()
     if _WORKER.value:
         spec = json.loads(_WORKER.value)
+        # every compile into the shared persistent cache, however short: the next run
+        # of the same shapes (another method, another process) loads instead of compiling
+        import jax
+
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         rec = _worker(spec)
-        rec.setdefault("memory_mb", {})["peak_rss"] = round(
-            resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        rec.setdefault("memory_mb", {})["peak_rss"] = round(ru.ru_maxrss / 1024.0, 1)
+        rec["cpu_s"] = round(ru.ru_utime + ru.ru_stime, 1)
         with open(spec["record"], "w") as f:
             json.dump(rec, f)
         return 0
@@ -183,53 +220,86 @@ def main(argv):
     if bad:
         print(f"paper_tables: unknown methods {bad}; valid: {ALL_METHODS}", file=sys.stderr)
         return 2
-    budget = _BUDGET.value if _BUDGET.value >= 0 else (780 if _QUICK.value else 0)
+    budget = _BUDGET.value if _BUDGET.value >= 0 else (870 if _QUICK.value else 0)
     start = time.perf_counter()
     code_at_start = _git_describe()
-    records, paths = [], {}
+    paths = {}
     reuse = _reusable(_REUSE.value, settings)
-    for scene, m in _run_order(scenes, methods, _COLMAP.value, _QUICK.value):
-        if (scene, m) in reuse:
-            records.append(reuse[(scene, m)])
-            continue
-        left = budget - (time.perf_counter() - start) if budget else math.inf
-        if left < _MIN_RUN_S:
-            records.append({"scene": scene, "method": m, "status":
-                            f"skipped: time budget ({budget} s) spent"})
-            continue
-        if scene not in paths:
-            try:
-                paths[scene] = _prepare_scene(scene, settings, _CACHE.value)
-            except (ValueError, OSError) as e:
-                paths[scene] = e
-        if isinstance(paths[scene], Exception):
-            records.append({"scene": scene, "method": m,
-                            "status": f"error: scene: {paths[scene]}"})
-            continue
-        path = paths[scene]
-        timeout = int(min(settings.timeout_s, left))
-        if m == "pycolmap":
-            rec = _colmap_record(scene, path, settings)
-        else:
-            spec = {"scene": scene, "method": m, "path": path,
-                    "settings": dataclasses.asdict(settings)}
-            rec = _run_subprocess(spec, timeout)
-        print(json.dumps({"run": f"{scene}/{m}", "status": rec.get("status"),
-                          "seconds": rec.get("seconds"),
-                          "test_psnr": (rec.get("test") or {}).get("psnr"),
-                          "elapsed_s": round(time.perf_counter() - start, 1)}), flush=True)
-        records.append(rec)
+    for scene in scenes:  # a pose stream is only replayed from this invocation's full run
+        stale = os.path.join(out, "pose_streams", scene.replace(":", "_") + ".pkl")
+        if (scene, "full") not in reuse and os.path.exists(stale):
+            os.remove(stale)
+    order = _run_order(scenes, methods, _COLMAP.value, _QUICK.value)
+    done: dict = {}
+    running: dict = {}
+    jobs = _JOBS.value if _JOBS.value > 0 else (2 if _QUICK.value else 1)
+    os.makedirs(os.path.join(out, "logs"), exist_ok=True)
+    os.makedirs(os.path.join(out, "pose_streams"), exist_ok=True)
+    for task in order:
+        if task in reuse:
+            done[task] = reuse[task]
+    pending = [t for t in order if t not in done]
+
+    def waits(task) -> bool:  # replays the scene's full run: start it once that has ended
+        scene, m = task
+        return (m in ev.SAME_TRACKING and (scene, "full") in order
+                and (scene, "full") not in done)
+
+    while pending or running:
+        for task in list(pending):
+            if len(running) >= jobs:
+                break
+            if waits(task):
+                continue
+            pending.remove(task)
+            scene, m = task
+            left = budget - (time.perf_counter() - start) if budget else math.inf
+            if left < _MIN_RUN_S:
+                done[task] = {"scene": scene, "method": m,
+                              "status": f"skipped: time budget ({budget} s) spent"}
+                continue
+            if scene not in paths:
+                try:
+                    paths[scene] = _prepare_scene(scene, settings, _CACHE.value)
+                except (ValueError, OSError) as e:
+                    paths[scene] = e
+            if isinstance(paths[scene], Exception):
+                done[task] = {"scene": scene, "method": m,
+                              "status": f"error: scene: {paths[scene]}"}
+                continue
+            left = budget - (time.perf_counter() - start) if budget else math.inf
+            stem = scene.replace(":", "_")
+            spec = {"scene": scene, "method": m, "path": paths[scene],
+                    "settings": dataclasses.asdict(settings),
+                    "stream": os.path.join(out, "pose_streams", f"{stem}.pkl")}
+            running[task] = _Run(spec, min(settings.timeout_s, left),
+                                 os.path.join(out, "logs", f"{stem}_{m}.log"))
+        for task, run in list(running.items()):
+            rec = run.poll()
+            if rec is None:
+                continue
+            del running[task]
+            done[task] = rec
+            print(json.dumps({"run": f"{task[0]}/{task[1]}", "status": rec.get("status"),
+                              "seconds": rec.get("seconds"), "cpu_s": rec.get("cpu_s"),
+                              "test_psnr": (rec.get("test") or {}).get("psnr"),
+                              "elapsed_s": round(time.perf_counter() - start, 1),
+                              "load": _loadavg()}), flush=True)
+        time.sleep(0.5)
+    records = [done[t] for t in order if t in done]
     meta = {"settings": dataclasses.asdict(settings), "scenes": scenes, "methods": methods,
             "git": code_at_start if code_at_start == _git_describe() else
             f"{code_at_start} .. {_git_describe()} (the tree changed during the runs)",
-            "quick": _QUICK.value, "seconds": round(time.perf_counter() - start, 1),
+            "quick": _QUICK.value, "jobs": jobs,
+            "seconds": round(time.perf_counter() - start, 1),
             "protocol": ev.PROTOCOL}
     with open(os.path.join(out, "records.json"), "w") as f:
         json.dump({"meta": meta, "records": records}, f, indent=1, default=_json_default)
     tables = ev.write_tables(records, out, scenes)
     with open(os.path.join(out, "tables.md"), "a") as f:
         f.write(f"\nProtocol: {ev.PROTOCOL}\n\nSettings: {json.dumps(meta['settings'])}; "
-                f"code {meta['git']}; total wall time {meta['seconds']} s.\n")
+                f"code {meta['git']}; total wall time {meta['seconds']} s with {jobs} runs "
+                f"at a time (their Time cells include that contention).\n")
     ev.write_plots(records, os.path.join(out, "plots"), scenes)
     for name, md in tables.items():
         print(json.dumps({"figure": name, "markdown": md}))
@@ -244,12 +314,22 @@ def _worker(spec: dict) -> dict:
     from jaxrig import evaluation as ev
 
     st = spec["settings"]
+    if spec["method"] == "pycolmap":
+        return _colmap_record(spec["scene"], spec["path"], Settings(**{
+            k: tuple(v) if isinstance(v, list) else v for k, v in st.items()}))
     rs = ev.RunSettings(pose_source=st["pose_source"], test_every=st["test_every"],
                         test_offset=st["test_offset"],
                         iters_per_keyframe=st["iters_per_keyframe"], views=tuple(st["views"]),
                         lpips_net=st["lpips_net"], seed=st["seed"])
     try:
-        return ev.run_method(spec["path"], spec["scene"], spec["method"], rs)
+        try:
+            return ev.run_method(spec["path"], spec["scene"], spec["method"], rs,
+                                 stream=spec.get("stream", ""))
+        except ValueError as e:  # a stale / mismatched pose stream: track again
+            if "pose stream" not in str(e):
+                raise
+            print(f"paper_tables: {e}; tracking again", file=sys.stderr)
+            return ev.run_method(spec["path"], spec["scene"], spec["method"], rs)
     except Exception as e:  # noqa: BLE001 - one failed cell must not stop the tables
         traceback.print_exc()
         msg = " ".join(str(e).split())[:300] or type(e).__name__
@@ -317,6 +397,14 @@ def _colmap_record(scene: str, path: str, s: Settings) -> dict:
         return {**base, "status": "ok", "seconds": round(seconds, 2), "pose": pose,
                 "notes": f"{model.num_reg_images()}/{len(files)} images registered in the "
                          f"largest of {len(models)} models; {len(est)} central poses"}
+
+
+def _loadavg() -> str:
+    try:
+        with open("/proc/loadavg") as f:
+            return " ".join(f.read().split()[:3])
+    except OSError:
+        return ""
 
 
 def _git_describe() -> str:

@@ -32,6 +32,7 @@ paper's Tables 1-5, `write_plots` into PNG plots (matplotlib, else OpenCV).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import functools
@@ -455,7 +456,22 @@ def table_ablations(records: Sequence[Mapping], scenes: Sequence[str],
                     _get(r, "pose", "ate")]
         t.rows.append(row)
     t.notes += [f"not available: {x}" for x in _failures(records, scenes, methods)]
+    t.notes += _replay_notes(records, scenes, methods)
     return t
+
+
+def _replay_notes(records: Sequence[Mapping], scenes: Sequence[str],
+                  methods: Sequence[str]) -> list[str]:
+    """What was reused: the runs that replayed the full run's recorded pose stream."""
+    idx = _index(records)
+    runs = [f"{s} / {m}" for s in scenes for m in methods
+            if _get(idx.get((s, m)), "pose_stream") == "replay"]
+    if not runs:
+        return []
+    return ["reused: " + ", ".join(runs) + " replayed the full run's recorded bootstrap and "
+            "tracking (the tracker reads only images and its own state, never the Gaussians, "
+            "so these switches cannot change it); their poses are full's, their times include "
+            "full's recorded tracking time, and their peak RSS excludes the tracker's."]
 
 
 def table_memory(records: Sequence[Mapping], scenes: Sequence[str]) -> Table:
@@ -471,6 +487,7 @@ def table_memory(records: Sequence[Mapping], scenes: Sequence[str]) -> Table:
                     _get(r, "memory_mb", "peak_rss")]
         t.rows.append(row)
     t.notes += [f"not available: {x}" for x in _failures(records, scenes, ("no_merging", "full"))]
+    t.notes += _replay_notes(records, scenes, ("no_merging",))
     return t
 
 
@@ -672,12 +689,119 @@ def _mat_from_se3(p7) -> np.ndarray:
     return np.asarray(jaxlie.SE3(jnp.asarray(p7, jnp.float32)).as_matrix(), np.float64)
 
 
-def run_method(scene_path: str, scene: str, method: str, s: RunSettings) -> dict:
+#: Ablations whose tracking is exactly the full method's: they switch only mapping
+#: (scheduling, merging, the optimisation's initial ``cam_from_central``), and the tracker
+#: reads images and its own state, never the Gaussians. They may replay full's recorded
+#: pose stream (`pose_stream`) instead of tracking again.
+SAME_TRACKING = ("no_scheduling", "no_merging", "no_camera_align")
+
+
+class _Replayed:
+    """Stands in for the tracking state while a recorded pose stream is replayed."""
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+@contextlib.contextmanager
+def pose_stream(path: str, mode: str, key: str):
+    """Record, or replay, everything the tracker gives a `jaxrig.pipeline.Pipeline`.
+
+    ``mode="record"``: the bootstrap results (in call order) and every
+    `jaxrig.tracking.track_timestep` output (by timestep) are pickled to ``path`` on a
+    clean exit, with the wall milliseconds they took. ``mode="replay"``: the pipeline
+    gets exactly those results back without running the bootstrap or the tracker (the
+    tracker's state is a placeholder). ``key`` names what the stream depends on (scene,
+    settings, bootstrap and tracking configs); a stream recorded under another key, or
+    a call sequence that does not match it, raises ``ValueError``.
+
+    Patches ``jaxrig.bootstrap.bootstrap``, ``jaxrig.tracking.init_tracking`` and
+    ``jaxrig.pipeline._track_call`` for the duration (one run per process).
+    Yields a dict: ``ms`` (bootstrap, init_tracking, track: recorded wall ms) after the
+    run.
+    """
+    import pickle
+
+    from jaxrig import bootstrap as bs
+    from jaxrig import pipeline as pl
+    from jaxrig import tracking
+
+    saved = (bs.bootstrap, tracking.init_tracking, pl._track_call)
+    if mode == "record":
+        rec = {"key": key, "boot": [], "track": {},
+               "ms": {"bootstrap": 0.0, "init_tracking": 0.0, "track": 0.0}}
+
+        def timed(name, fn):
+            def call(*a, **kw):
+                t0 = time.perf_counter()
+                out = fn(*a, **kw)
+                rec["ms"][name] += 1e3 * (time.perf_counter() - t0)
+                return out
+            return call
+
+        boot_fn, init_fn = timed("bootstrap", saved[0]), timed("init_tracking", saved[1])
+        track_timed = timed("track", saved[2])
+
+        def boot(*a, **kw):
+            out = boot_fn(*a, **kw)
+            rec["boot"].append(out)
+            return out
+
+        def track_call(track_state, images, t, config):
+            state, out = track_timed(track_state, images, t, config)
+            rec["track"][int(t)] = out
+            return state, out
+    elif mode == "replay":
+        with open(path, "rb") as f:
+            rec = pickle.load(f)
+        if rec.get("key") != key:
+            raise ValueError(f"pose stream {path}: recorded for another run ({rec.get('key')!r})")
+        boots = list(rec["boot"])
+
+        def boot(*a, **kw):
+            if not boots:
+                raise ValueError(f"pose stream {path}: more bootstrap calls than recorded")
+            return boots.pop(0)
+
+        def init_fn(*a, **kw):
+            return _Replayed()
+
+        def track_call(track_state, images, t, config):
+            if int(t) not in rec["track"]:
+                raise ValueError(f"pose stream {path}: timestep {t} was not tracked")
+            return track_state, rec["track"][int(t)]
+    else:
+        raise ValueError(f"pose_stream: mode must be 'record' or 'replay', got {mode!r}")
+    info = {"ms": rec["ms"]}
+    bs.bootstrap, tracking.init_tracking, pl._track_call = boot, init_fn, track_call
+    try:
+        yield info
+    finally:
+        bs.bootstrap, tracking.init_tracking, pl._track_call = saved
+    if mode == "record":
+        tmp = f"{path}.partial"
+        try:
+            with open(tmp, "wb") as f:
+                pickle.dump(rec, f)
+            os.replace(tmp, path)
+        except Exception as e:  # noqa: BLE001 - the run stands; its ablations track again
+            import warnings
+
+            warnings.warn(f"pose stream not saved ({type(e).__name__}: {e})", stacklevel=3)
+            if os.path.exists(tmp):
+                os.remove(tmp)
+
+
+def run_method(scene_path: str, scene: str, method: str, s: RunSettings,
+               stream: str = "") -> dict:
     """Reconstruct ``scene_path`` with ``method`` and score it: one run record (see top).
 
     ``method``: ``full``, ``mono``, ``sequential`` or an ablation (`ABLATIONS`);
     ``no_camera_align`` starts every camera at the central camera's pose (identity
     ``cam_from_central``: no alignment, the joint optimisation has to find the rig).
+    ``stream``: a pose-stream file (`pose_stream`): ``full`` records its tracking there,
+    the `SAME_TRACKING` ablations replay it when it exists (their ``seconds`` then add
+    the recorded tracking time, so times stay comparable); other methods ignore it.
     Raises whatever the pipeline raises (callers record it).
     """
     import json as _json
@@ -733,9 +857,24 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings) -> dict
 
         p._init_state = init_unaligned
 
+    mode = ""
+    if not stream or s.pose_source != "track":
+        pass
+    elif method == "full":
+        mode = "record"
+    elif method in SAME_TRACKING and os.path.isfile(stream):
+        mode = "replay"
+    key = _json.dumps([scene, os.path.basename(os.path.normpath(scene_path)),
+                       dataclasses.asdict(s), repr(cfg.bootstrap), repr(cfg.track)], default=str)
     start = time.perf_counter()
-    pl.run_stream(p, frames)
+    if mode:
+        with pose_stream(stream, mode, key) as info:
+            pl.run_stream(p, frames)
+    else:
+        pl.run_stream(p, frames)
     seconds = time.perf_counter() - start
+    replayed_s = sum(info["ms"].values()) / 1e3 if mode == "replay" else 0.0
+    seconds += replayed_s
 
     # ---- poses: {(t, k): cam_from_world [4, 4]} in the estimate's world
     cams = p.camera_poses()
@@ -836,7 +975,12 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings) -> dict
                    "gaussians": [row.get("gaussians") for row in log]},
         "trajectory": traj, "test_rows": test_rows, "novel_rows": novel_rows,
         "notes": f"pose_source={s.pose_source}; lost timesteps: "
-                 f"{sorted(set(range(num_t)) - set(central_est))}",
+                 f"{sorted(set(range(num_t)) - set(central_est))}"
+                 + (f"; bootstrap and tracking replayed from the full run's recorded pose "
+                    f"stream ({replayed_s:.1f} s recorded, included in seconds)"
+                    if mode == "replay" else ""),
+        "pose_stream": mode or None,
+        "bootstrap_s": round(p.bootstrap_ms / 1e3, 2),
     }
 
 

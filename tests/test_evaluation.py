@@ -7,6 +7,7 @@ through both frames, and fabricated run records whose table cells are known.
 
 from __future__ import annotations
 
+import copy
 import csv
 import math
 import os
@@ -130,6 +131,64 @@ def test_novel_view_pose_in_the_estimate_world():
     est[:3, 3] *= 0.1
     got = np.linalg.inv(ev.novel_view_pose(est, c_from_v, 0.1))
     np.testing.assert_allclose(got[:3, 3], 0.1 * (w @ c_from_v)[:3, 3], atol=1e-12)
+
+
+# ------------------------------------------------------------------ pose stream
+
+
+def test_pose_stream_replays_exactly_what_was_recorded(tmp_path, monkeypatch):
+    """Record the (stand-in) bootstrap / tracker calls, then replay them: the same
+    objects come back in the same order and neither is called again."""
+    from jaxrig import bootstrap as bs
+    from jaxrig import pipeline as pl
+    from jaxrig import tracking
+
+    calls = []
+
+    def fake_boot(images, cfg, names):
+        calls.append(("boot", len(images[0])))
+        return {"status": "ok", "n": len(images[0])}
+
+    def fake_init(res, images, cfg, names):
+        calls.append(("init",))
+        return ["track-state"]
+
+    def fake_track(state, images, t, config):
+        calls.append(("track", t))
+        return state + [t], {"t": t, "pose": np.eye(4) * (t + 1)}
+
+    monkeypatch.setattr(bs, "bootstrap", fake_boot)
+    monkeypatch.setattr(tracking, "init_tracking", fake_init)
+    monkeypatch.setattr(pl, "_track_call", fake_track)
+    path = str(tmp_path / "stream.pkl")
+
+    def drive():
+        outs = [bs.bootstrap([[0] * 8], None, ()), bs.bootstrap([[0] * 12], None, ())]
+        state = tracking.init_tracking(outs[-1], None, None, None)
+        for t in (12, 13, 14):
+            state, out = pl._track_call(copy.deepcopy(state), None, t, None)
+            outs.append(out)
+        return outs
+
+    with ev.pose_stream(path, "record", "k1") as info:
+        recorded = drive()
+    assert [c[0] for c in calls] == ["boot", "boot", "init", "track", "track", "track"]
+    assert set(info["ms"]) == {"bootstrap", "init_tracking", "track"}
+    # the wrappers are gone after the block
+    assert bs.bootstrap is fake_boot and pl._track_call is fake_track
+    calls.clear()
+    with ev.pose_stream(path, "replay", "k1"):
+        replayed = drive()
+    assert calls == []
+    assert len(replayed) == len(recorded)
+    for a, b in zip(replayed, recorded, strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+    with pytest.raises(ValueError, match="another run"), ev.pose_stream(path, "replay", "k2"):
+        pass
+    with pytest.raises(ValueError, match="not tracked"), ev.pose_stream(path, "replay", "k1"):
+        pl._track_call(None, None, 99, None)
 
 
 # --------------------------------------------------------------------- table writers
