@@ -154,6 +154,8 @@ def pipeline_config(config):
                                       scheduling=not ab.no_scheduling),
         refine_iters=int(c.optim.refine_iters), sh_degree=int(c.optim.sh_degree),
         max_visible=int(c.optim.get("max_visible", 0)),
+        iters_per_frame=int(c.optim.get("iters_per_frame", 0)),
+        prewarm=bool(c.optim.get("prewarm", True)),
     )
 
 
@@ -241,7 +243,9 @@ def run_job(config, workdir: str, log=print) -> dict:
     from jaxrig import pipeline as pl
     from jaxrig.checkpoint import Checkpointer, CheckpointWriteError
 
+    t_scene = time.perf_counter()
     path, generated, scene, gt = _scene_and_gt(config)
+    scene_s = time.perf_counter() - t_scene
     pcfg = pipeline_config(config)
     if pcfg.pose_source == "gt" and gt is None:
         raise JobError(f"pose.source=gt needs ground truth, but {path}/gt does not exist")
@@ -307,12 +311,22 @@ def run_job(config, workdir: str, log=print) -> dict:
             raise KeyboardInterrupt(f"interrupted during the bootstrap after {pipe._seen} "
                                     "timestep(s): nothing to save")
         raise JobError("nothing was reconstructed")
+    pipe.close()  # no more compiles ahead
     refined = pcfg.refine_iters > 0 and not interrupted
+    t_end = time.perf_counter()
     checkpoint_save(ckpt, pipe, config, int(pipe.state.timestep) + (1 if refined else 0))
     ckpt.close()
-    metrics = write_metrics(workdir, pipe, gt, time.perf_counter() - t_start,
-                            partial=interrupted)
+    t_ck = time.perf_counter()
+    metrics = write_metrics(workdir, pipe, gt, t_end - t_start, partial=interrupted)
+    t_ev = time.perf_counter()
     metrics["exports"] = export_all(workdir, pipe, config, gt)
+    metrics["phase_seconds"] = {"scene": round(scene_s, 2), "stream": round(t_end - t_start, 2),
+                                "checkpoint": round(t_ck - t_end, 2),
+                                "evaluation": round(t_ev - t_ck, 2),
+                                "exports": round(time.perf_counter() - t_ev, 2)}
+    pre = pipe.steps.prewarm
+    if pre is not None:
+        metrics["prewarmed"] = {"compiles": len(pre.compiled), "seconds": round(pre.seconds, 1)}
     metrics.update(scene=path, generated=generated, resumed=resumed, interrupted=interrupted,
                    compiles=pipe.steps.compiles(), cameras=list(scene.names),
                    image_sizes=[list(s) for s in scene.image_sizes],
@@ -371,12 +385,16 @@ def write_metrics(workdir: str, pipe, gt, seconds: float, partial: bool = False)
         "num_gaussians": pipe.num_gaussians,
         "peak_gaussians": int(pipe.state.peak_gaussians),
         "keyframes": pipe.num_keyframes,
+        "train_steps": int(pipe.state.optim.step),  # one step = the K cameras of a keyframe
         "timesteps": len(pipe.timestamps),
         "ms_per_keyframe": float(np.mean(pipe.keyframe_ms)) if pipe.keyframe_ms else None,
         "ms_per_keyframe_warm": (float(np.median(pipe.keyframe_ms[len(pipe.keyframe_ms) // 2:]))
                                  if pipe.keyframe_ms else None),
         "stage_ms": {k: v / n_kf for k, v in pipe.stage_ms.items()},
         "bootstrap_ms": pipe.bootstrap_ms,
+        # iters_per_frame steps on non-keyframe timesteps: total, and per keyframe
+        "frame_optimization_ms": pipe.frame_opt_ms,
+        "frame_optimization_per_keyframe_ms": pipe.frame_opt_ms / n_kf,
         "seconds": seconds,
         "partial": partial,
         "per_view": rows,
@@ -402,6 +420,10 @@ def print_final_table(metrics: dict) -> None:
           f"{f(metrics.get('ate_percent'), '.3f')} % of {f(metrics.get('path_length'), '.1f')} m")
     print(f"ms per keyframe    {f(metrics['ms_per_keyframe'], '.0f')} (warm median "
           f"{f(metrics['ms_per_keyframe_warm'], '.0f')})")
+    if metrics.get("frame_optimization_ms"):
+        print(f"+ non-keyframe optimisation {metrics['frame_optimization_ms'] / 1e3:.1f} s "
+              f"({metrics['frame_optimization_per_keyframe_ms']:.0f} ms per keyframe); "
+              f"{metrics.get('train_steps')} training steps")
     k_cams = len(metrics.get("cameras") or []) or None
 
     def stage_row(name, v):

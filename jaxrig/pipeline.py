@@ -29,11 +29,15 @@ poses are jaxlie ``wxyz_xyz [7]`` arrays unless a name says ``_mat`` (``[4, 4]``
 
 from __future__ import annotations
 
+import atexit
 import copy
 import dataclasses
 import functools
+import queue
+import threading
 import time
 import warnings
+import weakref
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
@@ -58,6 +62,7 @@ __all__ = [
     "PipelineConfig",
     "PipelineError",
     "Pipeline",
+    "Prewarm",
     "ReconState",
     "Steps",
     "StreamEndedDuringBootstrap",
@@ -154,6 +159,12 @@ class PipelineConfig:
     scheduler: sch.SchedulerConfig = sch.SchedulerConfig()
     prune_max_radius_frac: float = 0.5
     """Prune Gaussians whose screen radius exceeds this fraction of the image width."""
+    iters_per_frame: int = 0
+    """Optimisation steps on every training timestep that is not a keyframe (over the
+    keyframes so far, drawn by the scheduler as after a keyframe): the mapping budget
+    then follows the stream's length, not the tracker's keyframe rule. 0: none."""
+    prewarm: bool = True
+    """Compile training-step shapes ahead of need in a background thread (`Prewarm`)."""
     refine_iters: int = 0
     """Offline refinement steps after the stream (0 = pure on-the-fly)."""
     sh_degree: int = 0
@@ -475,6 +486,92 @@ def keyframe_central_poses(state: ReconState) -> Array:
 # -------------------------------------------------------------------------- jitting
 
 
+class Prewarm:
+    """Compiles jitted steps before they are needed, in one background (daemon) thread.
+
+    XLA compiles on one core while the host loop computes on the others, so a step shape
+    the run will need (the training step of an LOD level not reached yet, the next
+    capacity bucket when a bucket is nearly full) costs little wall time when it is
+    compiled ahead. ``submit(key, fn)`` queues ``fn()`` (a ``jit(f).lower(...).compile()``:
+    jax keeps the executable, so the later call with the same shapes does not compile
+    again); ``wait(key)`` before that call waits for a running compile of it, or takes a
+    queued one off the queue (the caller then compiles it itself). Results are unchanged:
+    the same executable runs either way.
+    """
+
+    def __init__(self) -> None:
+        self._q: queue.Queue = queue.Queue()
+        self._jobs: dict = {}  # key -> [state, Event]; state: queued|running|done|dropped
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self.compiled: list = []
+        self.seconds = 0.0
+
+    def submit(self, key, fn: Callable[[], Any]) -> None:
+        with self._lock:
+            if key in self._jobs:
+                return
+            job = ["queued", threading.Event()]
+            self._jobs[key] = job
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="jaxrig-prewarm",
+                                                daemon=True)
+                self._thread.start()
+        self._q.put((key, fn, job))
+
+    def wait(self, key) -> None:
+        with self._lock:
+            job = self._jobs.get(key)
+            if job is None or job[0] == "done":
+                return
+            if job[0] == "queued":
+                job[0] = "dropped"
+                return
+        job[1].wait()
+
+    def pending(self) -> int:
+        with self._lock:
+            return sum(j[0] in ("queued", "running") for j in self._jobs.values())
+
+    def close(self) -> None:
+        """Drop queued compiles and wait for a running one (call before exiting)."""
+        with self._lock:
+            for j in self._jobs.values():
+                if j[0] == "queued":
+                    j[0] = "dropped"
+            thread = self._thread
+        if thread is not None:
+            self._q.put(None)
+            thread.join()
+            with self._lock:
+                self._thread = None
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            key, fn, job = item
+            with self._lock:
+                if job[0] != "queued":
+                    job[1].set()
+                    continue
+                job[0] = "running"
+            t0 = time.perf_counter()
+            try:
+                fn()
+                ok = True
+            except Exception as e:  # a failed prewarm only means the call compiles
+                _debug("prewarm failed", key, repr(e))
+                ok = False
+            with self._lock:
+                job[0] = "done"
+                if ok:
+                    self.compiled.append(key)
+                    self.seconds += time.perf_counter() - t0
+            job[1].set()
+
+
 class ExactTrain:
     """The training step as a host callable: ``(optim, sched, slot, level) -> (optim,
     sched, metrics)`` — one jitted `jaxrig.optimize.optimize_step` through
@@ -492,19 +589,64 @@ class ExactTrain:
     """
 
     def __init__(self, update_sched: Callable, capacities: dict[int, int],
-                 headroom: float = 2.0, visible: dict[int, int] | None = None):
+                 headroom: float = 2.0, visible: dict[int, int] | None = None,
+                 prewarm: Prewarm | None = None, near_full: float = 0.7):
         self.optimize = jax.jit(opt.optimize_step)
         self.update_sched = update_sched
         self.capacities = capacities
         self.headroom = float(headroom)
         self.visible = visible
+        self.prewarm = prewarm
+        self.near_full = float(near_full)
+        self.on_pair_growth: Callable | None = None  # (optim, level, next bucket) hook
+
+    def _step(self, optim, batch):
+        if self.prewarm is not None:
+            self.prewarm.wait(("train", batch.level, batch.max_intersections,
+                               batch.max_visible))
+        return self.optimize(optim, batch)
 
     def __call__(self, optim, sched, slot, level: int):
-        optim, m = opt.capacity_step(self.optimize, optim, slot, int(level),
+        optim, m = opt.capacity_step(self._step, optim, slot, int(level),
                                      self.capacities, self.headroom, visible=self.visible)
         sched = self.update_sched(sched, jnp.asarray(slot, jnp.int32), jnp.int32(level),
                                   m["render_x"])
+        if self.prewarm is not None:
+            self._predict(optim, int(level), m)
         return optim, sched, m
+
+    def prewarm_level(self, optim, level: int, cap: int | None = None,
+                      mv: int | None = None) -> None:
+        """Queue the compile of the step at ``level`` with pair bucket ``cap`` and visible
+        bucket ``mv`` (default: the current buckets; nothing when the level has none)."""
+        if self.prewarm is None:
+            return
+        cap = self.capacities.get(level) if cap is None else cap
+        if cap is None:
+            return
+        if mv is None and self.visible is not None:
+            mv = self.visible.get(level)
+            if mv is None:
+                return
+        batch = opt.Batch(jnp.asarray(0, jnp.int32), int(level), int(cap),
+                          None if mv is None else int(mv))
+        self.prewarm.submit(("train", int(level), int(cap), batch.max_visible),
+                            lambda: self.optimize.lower(optim, batch).compile())
+
+    def _predict(self, optim, level: int, m: dict) -> None:
+        """A bucket used beyond ``near_full`` of its size: compile the bucket a growth
+        would pick (`capacity_step`'s rule) before the step that overflows needs it."""
+        cap = self.capacities[level]
+        mv = None if self.visible is None else self.visible[level]
+        if int(m["num_intersections"]) > self.near_full * cap:
+            nxt = opt.intersection_bucket(cap + 1, self.headroom)
+            self.prewarm_level(optim, level, nxt, mv)
+            if self.on_pair_growth is not None:
+                self.on_pair_growth(optim, level, nxt)
+        if mv is not None and int(m["num_visible"]) > self.near_full * mv:
+            from jaxrig.render import visible_bucket
+
+            self.prewarm_level(optim, level, cap, visible_bucket(mv + 1, 1.25))
 
     def _cache_size(self) -> int:
         return int(self.optimize._cache_size())
@@ -515,10 +657,12 @@ class ExactKeyframeRender:
     ``(optim, slot) -> (rgb [K, H, W, 3] in [0, 1], alpha [K, H, W])`` (for insertion and
     the fill). Shares the full-resolution capacity bucket of `ExactTrain`."""
 
-    def __init__(self, capacities: dict[int, int], level: int, headroom: float = 2.0):
+    def __init__(self, capacities: dict[int, int], level: int, headroom: float = 2.0,
+                 prewarm: Prewarm | None = None):
         self.capacities = capacities
         self.level = int(level)
         self.headroom = float(headroom)
+        self.prewarm = prewarm
 
         def render_kf(optim, slot, cap):
             rgb, res = opt.render_keyframe(optim.params, optim.alive, optim.keyframes, slot,
@@ -534,10 +678,21 @@ class ExactKeyframeRender:
             caps[self.level] = opt.intersection_bucket(
                 opt._count_jit(optim, jnp.asarray(slot, jnp.int32), self.level), self.headroom)
         while True:
+            if self.prewarm is not None:
+                self.prewarm.wait(("render_kf", caps[self.level]))
             rgb, alpha, over, need = self._render(optim, slot, caps[self.level])
             if int(over) == 0:
                 return rgb, alpha
             caps[self.level] = opt.intersection_bucket(int(need), self.headroom)
+
+    def prewarm_bucket(self, optim, level: int, cap: int) -> None:
+        """Queue the compile of this render with pair bucket ``cap`` (a hook of
+        `ExactTrain.on_pair_growth`: the two share the full-resolution bucket)."""
+        if self.prewarm is None or int(level) != self.level:
+            return
+        slot = jnp.asarray(0, jnp.int32)
+        self.prewarm.submit(("render_kf", int(cap)),
+                            lambda: self._render.lower(optim, slot, int(cap)).compile())
 
     def _cache_size(self) -> int:
         return int(self._render._cache_size())
@@ -574,11 +729,15 @@ class Steps:
     sched_add: Callable
     gt_x: Callable
     views: Callable
+    prewarm: Prewarm | None = None
+    """The background compiler shared by ``train`` and ``render_kf`` (None: off)."""
 
     def compiles(self) -> dict:
         """Number of compiled variants per step (``_cache_size`` of each jit)."""
         out = {}
         for f in dataclasses.fields(self):
+            if f.name == "prewarm":
+                continue
             fn = getattr(self, f.name)
             size = getattr(fn, "_cache_size", None)
             out[f.name] = int(size()) if callable(size) else -1
@@ -606,19 +765,35 @@ def make_steps(config: PipelineConfig, width: int, height: int) -> Steps:
                    for lvl, n in enumerate(factors)}
     sched_update = jax.jit(s.update)
     full = len(factors) - 1
+    pre = Prewarm() if config.prewarm else None
+    if pre is not None:
+        _PREWARMS.add(pre)
+    render_kf = ExactKeyframeRender(caps, full, prewarm=pre)
+    train = ExactTrain(sched_update, caps, visible=visible, prewarm=pre)
+    train.on_pair_growth = render_kf.prewarm_bucket
     return Steps(
         depth=jax.jit(functools.partial(keyframe_depth, settings=config.depth)),
         insert=jax.jit(functools.partial(sampling.insert_timestep, config=config.insert)),
         fill=jax.jit(functools.partial(fill_uncovered, settings=config.depth)),
-        render_kf=ExactKeyframeRender(caps, full),
-        train=ExactTrain(sched_update, caps, visible=visible),
+        render_kf=render_kf,
+        train=train,
         sample=jax.jit(sample),
         sched_update=sched_update,
         sched_add=jax.jit(s.add),
         gt_x=jax.jit(lambda imgs: sch.gt_spectral_pyramid(imgs, factors)),
         views=ViewRenderer(width, height, background=jnp.asarray(ocfg.background),
                            minimum=caps.get(full, 4096)),
+        prewarm=pre,
     )
+
+
+_PREWARMS: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _close_prewarms() -> None:  # never exit while XLA compiles in a daemon thread
+    for p in list(_PREWARMS):
+        p.close()
 
 
 # ----------------------------------------------------------------------- host driver
@@ -695,6 +870,8 @@ class Pipeline:
         self.keyframe_ms: list[float] = []
         self._pending: list = []  # bootstrap frames
         self.bootstrap_ms = 0.0
+        self.frame_opt_ms = 0.0  # `iters_per_frame` steps on non-keyframe timesteps
+        self.frame_opt_count = 0
         self._train_since_kf = 0
         self._seen = 0
 
@@ -744,6 +921,18 @@ class Pipeline:
             num_keyframes=jnp.zeros((), jnp.int32), timestep=jnp.asarray(-1, jnp.int32),
             peak_gaussians=jnp.zeros((), jnp.int32))
         self.rig = rig
+        # compile every LOD level's training step (and the keyframe render) in the
+        # background while the first keyframes compute: a level is otherwise compiled
+        # only when the scheduler first reaches it
+        tr = self.steps.train
+        if self.steps.prewarm is not None:
+            for lvl in range(len(c.optim.lod_factors)):
+                tr.prewarm_level(self.state.optim, lvl)
+
+    def close(self) -> None:
+        """Stop compiling ahead (waits for a compile in flight); the pipeline stays usable."""
+        if self.steps.prewarm is not None:
+            self.steps.prewarm.close()
 
     def _setup_gt(self, first_frames: list) -> None:
         """Oracle rig from ground truth: intrinsics, cam_from_central at t0."""
@@ -906,6 +1095,9 @@ class Pipeline:
                    **{f"ms_{k}": round(v, 1) for k, v in ms.items()}}
             if track_ms:
                 row["track_ms"] = {k: round(float(v), 2) for k, v in track_ms.items()}
+        elif self.config.iters_per_frame > 0 and int(state.num_keyframes) > 0:
+            state, frame_ms = self._frame_optimize(state)
+            ms["frame_optimization"] = frame_ms
         # ---- commit
         if self.config.pose_source == "track":
             self.track = track
@@ -915,6 +1107,9 @@ class Pipeline:
             self.trajectory[t] = [float(x) for x in pose]
         if phase == "test":
             self.test_timesteps.append(t)
+        if "frame_optimization" in ms:
+            self.frame_opt_ms += ms["frame_optimization"]
+            self.frame_opt_count += 1
         if phase == "keyframe":
             for s_ in STAGES:
                 self.stage_ms[s_] += ms.get(s_, 0.0)
@@ -1023,16 +1218,8 @@ class Pipeline:
         jax.block_until_ready(sched.r)
         sched_ms = 1e3 * (time.perf_counter() - t0)
         t0 = time.perf_counter()
-        key = state.key
-        m = {}
-        levels = []
-        for _ in range(c.iters_per_keyframe):
-            key, kslot, lvl = st.sample(sched, key)
-            lvl = int(lvl)
-            levels.append(lvl)
-            optim, sched, m = st.train(optim, sched, kslot, lvl)
-        if m:
-            jax.block_until_ready(m["loss"])
+        optim, sched, key, m, levels = self._optimize(optim, sched, state.key,
+                                                      c.iters_per_keyframe)
         ms["optimization"] = 1e3 * (time.perf_counter() - t0)
         ms["scheduling"] = sched_ms
         alive = int(jnp.sum(optim.alive))
@@ -1054,6 +1241,27 @@ class Pipeline:
                    "visible_capacity": (None if st.train.visible is None else
                                         {str(k): v for k, v in sorted(st.train.visible.items())})}
         return state, ms, metrics
+
+    def _optimize(self, optim, sched, key, n: int):
+        """``n`` scheduled training steps: ``(optim, sched, key, last metrics, levels)``."""
+        st = self.steps
+        m, levels = {}, []
+        for _ in range(n):
+            key, kslot, lvl = st.sample(sched, key)
+            lvl = int(lvl)
+            levels.append(lvl)
+            optim, sched, m = st.train(optim, sched, kslot, lvl)
+        if m:
+            jax.block_until_ready(m["loss"])
+        return optim, sched, key, m, levels
+
+    def _frame_optimize(self, state: ReconState) -> tuple[ReconState, float]:
+        """`PipelineConfig.iters_per_frame` steps on a training non-keyframe timestep."""
+        t0 = time.perf_counter()
+        optim, sched, key, _, _ = self._optimize(state.optim, state.sched, state.key,
+                                                 self.config.iters_per_frame)
+        state = dataclasses.replace(state, optim=optim, sched=sched, key=key)
+        return state, 1e3 * (time.perf_counter() - t0)
 
     # ------------------------------------------------------------------ results
 
@@ -1165,6 +1373,8 @@ class Pipeline:
             "train_since_kf": self._train_since_kf,
             "seen": self._seen,
             "bootstrap_ms": self.bootstrap_ms,
+            "frame_opt_ms": self.frame_opt_ms,
+            "frame_opt_count": self.frame_opt_count,
             "rig": None if self.rig is None else {
                 "names": list(self.rig.names), "central": self.rig.central,
                 "intrinsics": self.rig.intrinsics.tolist(),
@@ -1188,6 +1398,8 @@ class Pipeline:
         self._train_since_kf = int(host["train_since_kf"])
         self._seen = int(host["seen"])
         self.bootstrap_ms = float(host.get("bootstrap_ms", 0.0))
+        self.frame_opt_ms = float(host.get("frame_opt_ms", 0.0))
+        self.frame_opt_count = int(host.get("frame_opt_count", 0))
         r = host["rig"]
         self.rig = Rig(tuple(r["names"]), int(r["central"]), np.asarray(r["intrinsics"],
                        np.float32), np.asarray(r["cam_from_central"], np.float32), r["tree"])

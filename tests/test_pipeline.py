@@ -276,3 +276,58 @@ def test_tiny_track_end_to_end_writes_every_export(cache, tmp_path):
     assert m["keyframes"] >= 1 and np.isfinite(m["test_psnr"])
     for name in ("point_cloud.ply", "flythrough.mp4", "colmap/cameras.txt"):
         assert (wd / name).is_file(), name
+
+
+def test_prewarm_compiles_ahead_and_the_call_reuses_it():
+    """A shape compiled by `Prewarm` in the background is not compiled again by the call
+    (jit's cache holds it) and gives the same result as a fresh jit; a queued job that
+    the caller waits for is dropped (the caller compiles it) instead of waited on."""
+    import threading
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxrig import pipeline as pl
+
+    f = jax.jit(lambda x: jnp.sort(jnp.sin(x) @ x.T, axis=-1).sum())
+    x = jnp.arange(12.0).reshape(3, 4)
+    pre = pl.Prewarm()
+    gate = threading.Event()
+    pre.submit("a", lambda: f.lower(x).compile())
+    pre.submit("block", gate.wait)  # holds the worker: "b" stays queued
+    pre.submit("b", lambda: 1 / 0)
+    pre.wait("b")  # queued -> dropped, returns at once
+    gate.set()
+    deadline = time.time() + 120
+    while pre.pending() and time.time() < deadline:
+        time.sleep(0.05)
+    assert "a" in pre.compiled and "b" not in pre.compiled
+    compiles = []
+
+    def on_event(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    try:
+        y = f(x)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_event)
+    assert compiles == []  # the call reused the worker's executable
+    np.testing.assert_allclose(y, jax.jit(lambda x: jnp.sort(jnp.sin(x) @ x.T, -1).sum())(x))
+    pre.submit("c", lambda: 1 / 0)  # a failing prewarm only means the call compiles
+    pre.close()
+    assert pre.pending() == 0 and "c" not in pre.compiled
+
+
+def test_iters_per_frame_optimises_on_non_keyframe_training_timesteps(cache, tmp_path):
+    """Oracle poses, a keyframe every 2nd training timestep: t = 0, 3 are keyframes, t = 1
+    a training non-keyframe (optimised iters_per_frame steps), t = 2 held out (never)."""
+    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={tmp_path / 'w'}",
+                "--config.pose.keyframe_every=2", "--config.optim.iters_per_frame=2",
+                "--config.export.video=False", "--config.export.colmap=False")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    m = json.loads((tmp_path / "w" / "metrics.json").read_text())
+    assert m["keyframes"] == 2
+    assert m["train_steps"] == 2 * 3 + 1 * 2  # iters_per_keyframe 3 (tiny) x 2 + 2 x 1
+    assert m["frame_optimization_ms"] > 0
