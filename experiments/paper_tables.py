@@ -59,7 +59,8 @@ _POSE = flags.DEFINE_enum("pose_source", "track", ["track", "gt"], "pipeline pos
 _COLMAP = flags.DEFINE_bool("colmap", True, "run pycolmap for Table 2")
 _FRAMES = flags.DEFINE_integer("frames", 0, "timesteps per scene (0: 40, quick 24)")
 _SIZE = flags.DEFINE_string("size", "", "WxH (default 320x240, quick 160x120)")
-_TIMEOUT = flags.DEFINE_integer("run_timeout", 0, "seconds per run (0: 1800; quick 870)")
+_TIMEOUT = flags.DEFINE_integer("run_timeout", 0, "seconds per run (0: 1800; quick: only the "
+                                "budget left, so one slow cold run is not cut off)")
 _CACHE = flags.DEFINE_string("cache_dir", "~/.cache/jaxrig/scenes", "synthetic scene cache")
 _BUDGET = flags.DEFINE_integer("budget_s", -1, "total seconds for all runs; runs that no longer "
                                "fit are recorded as skipped (-1: none, quick 870)")
@@ -87,7 +88,7 @@ class Settings:
     iters_per_keyframe: int = 10
     views: tuple[str, ...] = ()
     lpips_net: str = "alex"
-    timeout_s: int = 1800
+    timeout_s: int = 1800  # <= 0: only the budget left bounds a run
 
 
 def _settings(quick: bool) -> Settings:
@@ -102,7 +103,7 @@ def _settings(quick: bool) -> Settings:
         # at the end-of-stream try, so nothing was tracked and single_ba equalled full;
         # helmet5 never started), a property of the stream length, not of one scene.
         s = dataclasses.replace(s, frames=24, width=160, height=120, test_every=6, test_offset=3,
-                                iters_per_keyframe=5, timeout_s=870,
+                                iters_per_keyframe=5, timeout_s=0,
                                 views=("yaw-30", "yaw+15", "lat-1.0", "lat+0.5", "wide"))
     if _FRAMES.value:
         s = dataclasses.replace(s, frames=_FRAMES.value)
@@ -245,6 +246,21 @@ def main(argv):
         return (m in ev.SAME_TRACKING and (scene, "full") in order
                 and (scene, "full") not in done)
 
+    def save():
+        """DIR/records.json of the runs done so far (after every run: a killed invocation
+        can be resumed with --reuse)."""
+        records = [done[t] for t in order if t in done]
+        meta = {"settings": dataclasses.asdict(settings), "scenes": scenes, "methods": methods,
+                "git": code_at_start if code_at_start == _git_describe() else
+                f"{code_at_start} .. {_git_describe()} (the tree changed during the runs)",
+                "quick": _QUICK.value, "jobs": jobs,
+                "seconds": round(time.perf_counter() - start, 1), "protocol": ev.PROTOCOL}
+        tmp = os.path.join(out, "records.json.partial")
+        with open(tmp, "w") as f:
+            json.dump({"meta": meta, "records": records}, f, indent=1, default=_json_default)
+        os.replace(tmp, os.path.join(out, "records.json"))
+        return records, meta
+
     while pending or running:
         for task in list(pending):
             if len(running) >= jobs:
@@ -272,7 +288,8 @@ def main(argv):
             spec = {"scene": scene, "method": m, "path": paths[scene],
                     "settings": dataclasses.asdict(settings),
                     "stream": os.path.join(out, "pose_streams", f"{stem}.pkl")}
-            running[task] = _Run(spec, min(settings.timeout_s, left),
+            running[task] = _Run(spec, min(settings.timeout_s, left) if settings.timeout_s > 0
+                                 else left,
                                  os.path.join(out, "logs", f"{stem}_{m}.log"))
         for task, run in list(running.items()):
             rec = run.poll()
@@ -280,21 +297,14 @@ def main(argv):
                 continue
             del running[task]
             done[task] = rec
+            save()
             print(json.dumps({"run": f"{task[0]}/{task[1]}", "status": rec.get("status"),
                               "seconds": rec.get("seconds"), "cpu_s": rec.get("cpu_s"),
                               "test_psnr": (rec.get("test") or {}).get("psnr"),
                               "elapsed_s": round(time.perf_counter() - start, 1),
                               "load": _loadavg()}), flush=True)
         time.sleep(0.5)
-    records = [done[t] for t in order if t in done]
-    meta = {"settings": dataclasses.asdict(settings), "scenes": scenes, "methods": methods,
-            "git": code_at_start if code_at_start == _git_describe() else
-            f"{code_at_start} .. {_git_describe()} (the tree changed during the runs)",
-            "quick": _QUICK.value, "jobs": jobs,
-            "seconds": round(time.perf_counter() - start, 1),
-            "protocol": ev.PROTOCOL}
-    with open(os.path.join(out, "records.json"), "w") as f:
-        json.dump({"meta": meta, "records": records}, f, indent=1, default=_json_default)
+    records, meta = save()
     tables = ev.write_tables(records, out, scenes)
     with open(os.path.join(out, "tables.md"), "a") as f:
         f.write(f"\nProtocol: {ev.PROTOCOL}\n\nSettings: {json.dumps(meta['settings'])}; "
