@@ -630,6 +630,7 @@ def central_ba(
     principal: Array,
     fix_focal: bool = False,
     config: LMConfig = LMConfig(),
+    num_frames: Array | int | None = None,
 ):
     """BA of one camera over T keyframes: shared focal, poses and points.
 
@@ -641,8 +642,11 @@ def central_ba(
       mask: ``[O]`` bool, observations to use (padding False).
       principal: ``[2]`` principal point.
       fix_focal: keep the focal fixed.
+      num_frames: the first ``num_frames`` poses are real (default: all T); the others are
+        capacity padding (no observations) and held fixed, so one compiled solve serves
+        every window up to T frames. May be traced.
 
-    Gauge: pose 0 fixed, and the dominant component of the last pose's translation
+    Gauge: pose 0 fixed, and the dominant component of the last (real) pose's translation
     increment (removes the scale direction to first order); apply `normalize_scale` after.
 
     Returns:
@@ -650,9 +654,12 @@ def central_ba(
     """
     T = cams.num_frames
     free = jnp.ones((1 + 6 * T,), bool).at[1:7].set(False)
+    nf = T if num_frames is None else num_frames
+    if num_frames is not None:
+        free = free.at[1:].set(free[1:] & jnp.repeat(jnp.arange(T) < num_frames, 6))
     # Scale gauge: fix the dominant translation component of the last pose (first order).
-    i_s = jnp.argmax(jnp.abs(cams.cam_from_world.wxyz_xyz[T - 1, 4:]))
-    free = free.at[1 + 6 * (T - 1) + i_s].set(T < 2)
+    i_s = jnp.argmax(jnp.abs(cams.cam_from_world.wxyz_xyz[nf - 1, 4:]))
+    free = free.at[1 + 6 * (nf - 1) + i_s].set(nf < 2)
     if fix_focal:
         free = free.at[0].set(False)
     obs = {"frame": frame_idx, "uv": uv, "principal": principal,
@@ -672,42 +679,51 @@ def rig_ba(
     principal: Array,
     central: int,
     config: LMConfig = LMConfig(),
+    num_frames: Array | int | None = None,
 ):
     """Joint rig BA over K focals, ``cam_from_central [K]``, ``central_from_world [T]``, points.
 
     Observation ``o`` sees point ``pt_idx[o]`` in camera ``cam_idx[o]`` at timestep
     ``frame_idx[o]`` through ``cam_from_central[k] @ central_from_world[t]``.
     Gauge: ``cam_from_central[central]`` and ``central_from_world[0]`` fixed, and the dominant
-    translation increment of ``central_from_world[T-1]`` (scale).
+    translation increment of ``central_from_world[T-1]`` (scale). ``num_frames``: as in
+    `central_ba` (central poses from ``num_frames`` on are padding, held fixed; the scale
+    gauge is on the last real one).
 
     Returns:
       ``(RigCams, points [P, 3], LMInfo)``.
     """
-    free, obs = _rig_problem(cams, cam_idx, frame_idx, uv, principal, central)
+    free, obs = _rig_problem(cams, cam_idx, frame_idx, uv, principal, central, num_frames)
     return schur_lm(rig_residuals, cams, points, pt_idx, obs, mask, free, config,
                     rig_jacobians)
 
 
-def _rig_problem(cams: RigCams, cam_idx, frame_idx, uv, principal, central: int):
+def _rig_problem(cams: RigCams, cam_idx, frame_idx, uv, principal, central: int,
+                 num_frames=None):
     """Gauge mask ``free`` and observation dict of the joint rig BA."""
     K = cams.log_focal.shape[0]
     T = cams.central_from_world.wxyz_xyz.shape[0]
     free = jnp.ones((7 * K + 6 * T,), bool)
     free = free.at[K + 6 * central : K + 6 * central + 6].set(False)
     free = free.at[7 * K : 7 * K + 6].set(False)
+    nf = T if num_frames is None else num_frames
+    if num_frames is not None:
+        # Padding central poses (no observations): held fixed (identity normal block).
+        free = free.at[7 * K :].set(free[7 * K :] & jnp.repeat(jnp.arange(T) < num_frames, 6))
     # Scale gauge: fix the dominant translation component of the last central pose.
-    i_s = jnp.argmax(jnp.abs(cams.central_from_world.wxyz_xyz[T - 1, 4:]))
-    free = free.at[7 * K + 6 * (T - 1) + i_s].set(T < 2)
+    i_s = jnp.argmax(jnp.abs(cams.central_from_world.wxyz_xyz[nf - 1, 4:]))
+    free = free.at[7 * K + 6 * (nf - 1) + i_s].set(nf < 2)
     obs = {"cam": cam_idx, "frame": frame_idx, "uv": uv, "principal": principal,
            "cols": rig_cols(cam_idx, frame_idx, K)}
     return free, obs
 
 
 def rig_focal_std(cams: RigCams, points, pt_idx, cam_idx, frame_idx, uv, mask, principal,
-                  central: int, huber: float = 1.0) -> Array:
+                  central: int, huber: float = 1.0, num_frames=None) -> Array:
     """``[K]`` standard deviation of each camera's log-focal (≈ relative focal error) at a
-    joint rig BA solution (`camera_std`; ``mask`` = the BA's final inliers)."""
-    free, obs = _rig_problem(cams, cam_idx, frame_idx, uv, principal, central)
+    joint rig BA solution (`camera_std`; ``mask`` = the BA's final inliers; ``num_frames``
+    as in `rig_ba`)."""
+    free, obs = _rig_problem(cams, cam_idx, frame_idx, uv, principal, central, num_frames)
     K = cams.log_focal.shape[0]
     return camera_std(rig_residuals, cams, points, pt_idx, obs, mask, free, huber,
                       rig_jacobians)[:K]

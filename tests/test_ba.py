@@ -254,3 +254,58 @@ def test_camera_std_equals_dense_covariance():
     ref = np.zeros(n)
     ref[np.asarray(free)] = np.sqrt(np.diag(cov)[: int(np.sum(free))] * sigma2)
     np.testing.assert_allclose(np.asarray(std), ref, rtol=0.05, atol=1e-7)
+
+
+def _pad_poses(cfw, cap):
+    eye = jnp.broadcast_to(jaxlie.SE3.identity().wxyz_xyz, (cap - cfw.wxyz_xyz.shape[0], 7))
+    return jaxlie.SE3(jnp.concatenate([cfw.wxyz_xyz, eye], 0))
+
+
+def test_padded_frames_are_held_fixed_and_change_nothing():
+    # Capacity padding of the frame axis (poses with no observations, num_frames < T): the
+    # padding's normal block is empty, so it must be frozen (identity block), not solved;
+    # the real poses, focal and points must come out as from the unpadded problem.
+    cfw, pts, pi, fi, uv = make_problem(T=4, P=40, noise=0.3)
+    cfw_p, pts_p = perturb(cfw, pts, rot=0.01, trans=0.05, pt_noise=0.1)
+    cams0 = ba.CentralCams(jnp.log(jnp.float32(F * 1.04)), cfw_p)
+    mask = jnp.ones(pi.shape, bool)
+    cfg = ba.LMConfig(max_iters=30, rounds=2)
+    solve = jax.jit(functools.partial(ba.central_ba, config=cfg))
+    ref, pts_r, info_r = solve(cams0, pts_p, pi, fi, uv, mask, PP)
+    pad0 = ba.CentralCams(cams0.log_focal, _pad_poses(cfw_p, 7))
+    out, pts_o, info_o = solve(pad0, pts_p, pi, fi, uv, mask, PP, num_frames=jnp.int32(4))
+    q = np.asarray(out.cam_from_world.wxyz_xyz)
+    assert np.all(np.isfinite(q)) and np.all(np.isfinite(np.asarray(pts_o)))
+    np.testing.assert_array_equal(q[4:], np.asarray(_pad_poses(cfw_p, 7).wxyz_xyz)[4:])
+    np.testing.assert_allclose(q[:4], np.asarray(ref.cam_from_world.wxyz_xyz), atol=2e-4)
+    np.testing.assert_allclose(float(out.log_focal), float(ref.log_focal), atol=1e-4)
+    np.testing.assert_allclose(pts_o, pts_r, atol=2e-3)
+    assert int(info_o.num_inliers) == int(info_r.num_inliers)
+    # Rig BA and its focal std with padded central poses: same answers.
+    _, _, c1, f1 = _rig_problem(T=4, P=40)
+    cfc = jaxlie.SE3(jnp.stack([jaxlie.SE3.identity().wxyz_xyz, c1.wxyz_xyz]))
+    ci, fr, pj = np.meshgrid(np.arange(2), np.arange(4), np.arange(40), indexing="ij")
+    ci, fr, pj = (jnp.asarray(a.ravel(), jnp.int32) for a in (ci, fr, pj))
+    pose = ba.se3_compose(jaxlie.SE3(cfc.wxyz_xyz[ci]), jaxlie.SE3(cfw.wxyz_xyz[fr]))
+    pc = ba.se3_apply(pose, pts[pj])
+    focal = jnp.array([F, f1], jnp.float32)
+    uvr = focal[ci][:, None] * pc[:, :2] / pc[:, 2:3] + PP[None, :]
+    uvr = uvr + 0.3 * jnp.asarray(np.random.default_rng(5).normal(size=uvr.shape), jnp.float32)
+    rmask = (pc[:, 2] > 0) & jnp.all((uvr > 0) & (uvr < jnp.array([[W, H]])), -1)
+    rc0 = ba.RigCams(jnp.log(focal * jnp.array([1.02, 0.98])), cfc, cfw_p)
+    rsolve = jax.jit(functools.partial(ba.rig_ba, central=0, config=cfg))
+    fstd = jax.jit(functools.partial(ba.rig_focal_std, central=0))
+    rr, rp, ri = rsolve(rc0, pts_p, pj, ci, fr, uvr, rmask, PP)
+    rc_pad = ba.RigCams(rc0.log_focal, cfc, _pad_poses(cfw_p, 6))
+    ro, op, oi = rsolve(rc_pad, pts_p, pj, ci, fr, uvr, rmask, PP, num_frames=jnp.int32(4))
+    qo = np.asarray(ro.central_from_world.wxyz_xyz)
+    assert np.all(np.isfinite(qo))
+    np.testing.assert_array_equal(qo[4:], np.asarray(rc_pad.central_from_world.wxyz_xyz)[4:])
+    np.testing.assert_allclose(qo[:4], np.asarray(rr.central_from_world.wxyz_xyz), atol=2e-4)
+    np.testing.assert_allclose(ro.log_focal, rr.log_focal, atol=1e-4)
+    np.testing.assert_allclose(ro.cam_from_central.wxyz_xyz, rr.cam_from_central.wxyz_xyz,
+                               atol=2e-4)
+    s_ref = np.asarray(fstd(rr, rp, pj, ci, fr, uvr, ri.inlier, PP))
+    s_pad = np.asarray(fstd(ro, op, pj, ci, fr, uvr, oi.inlier, PP, num_frames=jnp.int32(4)))
+    assert np.all(np.isfinite(s_pad)) and np.all(s_pad > 0)
+    np.testing.assert_allclose(s_pad, s_ref, rtol=1e-2)
