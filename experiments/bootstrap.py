@@ -9,8 +9,11 @@ Prints one JSON line ``{"central", "tree", "focal", "cam_from_central" ([qw,qx,q
 per camera), "reproj_rmse_px", "num_points", "seconds", "seconds_warm", "status", "tum"}``
 (plus ``"eval"`` against ``SCENE/gt`` when it exists) and writes the N_init central poses
 (``world_from_cam``) as a TUM file. ``seconds`` is the first run (with compilation),
-``seconds_warm`` a second run in the same process (``cpu_seconds_warm`` its process CPU time,
-``loadavg`` the 1/5/15-minute load average at the end: the machine may be shared).
+``seconds_warm`` a second run in the same process (``cpu_seconds`` / ``cpu_seconds_warm``
+their process CPU time, ``loadavg`` the 1/5/15-minute load average at the end: the machine
+may be shared). ``compiles`` / ``compile_seconds``: XLA backend compilations during the
+first run and their summed duration (jax.monitoring; a persistent-cache hit is not one),
+``compiles_warm`` those of the second (0 when every try reuses its executables).
 """
 
 import json
@@ -75,6 +78,15 @@ def main(argv):
     from experiments.common import setup_jax
 
     setup_jax()
+    import jax
+
+    compiles = []  # durations of XLA backend compilations
+
+    def on_event(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
     from jaxrig import bootstrap as bs
     from jaxrig import features as ft
     from jaxrig.io.tum import TumTrajectory, write_tum
@@ -88,20 +100,25 @@ def main(argv):
                              close_loops=_CLOSE_LOOPS.value,
                              max_focal_std=_MAX_FOCAL_STD.value if _MAX_FOCAL_STD.value > 0
                              else None)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = bs.bootstrap_growing(images, cfg, names)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n_compiles, compile_s = len(compiles), sum(compiles)
     warm = cpu_warm = None
     if _WARM.value and res.status == bs.Status.OK:
         t0, c0 = time.perf_counter(), time.process_time()
         res = bs.bootstrap_growing(images, cfg, names)
         warm, cpu_warm = time.perf_counter() - t0, time.process_time() - c0
     out = {"status": res.status.value, "seconds": round(seconds, 3),
+           "cpu_seconds": round(cpu, 3), "compiles": n_compiles,
+           "compile_seconds": round(compile_s, 3),
+           "compiles_warm": len(compiles) - n_compiles if warm is not None else None,
            "seconds_warm": None if warm is None else round(warm, 3),
            # the box is shared: wall time moves with other load; CPU time and load say how much
            "cpu_seconds_warm": None if cpu_warm is None else round(cpu_warm, 3),
            "loadavg": [round(x, 2) for x in os.getloadavg()],
            "frames_tried": res.diagnostics.get("frames_tried"),
+           "jit_shapes": res.diagnostics.get("jit_shapes"),
            "focal_std_rel": [round(x, 5) for x in res.diagnostics.get("focal_std_rel", [])]}
     if res.status != bs.Status.OK:
         out["message"] = res.message

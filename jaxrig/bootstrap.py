@@ -7,7 +7,10 @@ every camera's focal, every camera's ``cam_from_central``, the N_init central po
 
 Pipeline (host driver; the numeric steps are pure JAX functions from `jaxrig.ba` and
 `jaxrig.ransac`, jitted here at the driver level with shapes padded to power-of-two
-buckets so a second run with similar sizes does not recompile):
+buckets so a second run with similar sizes does not recompile; the PnP and mini BA
+buckets have a floor of 2048 so the tries of a growing window share them, and
+``frame_capacity`` (off by default: it costs more than it saves) also pads the frame axis
+so that every try reuses one executable per step):
 
 1. Features for every (camera, frame) (`jaxrig.features`). A camera frame with fewer
    than ``min_features`` keypoints (black, textureless) → `BootstrapError` naming it.
@@ -166,6 +169,18 @@ class BootstrapConfig:
         See the module docstring, "Waiting for more frames".
       target_step: scale gauge, mean step between consecutive central camera centres.
       seed: PRNG seed of the RANSAC.
+      frame_capacity: frame axis of the jitted steps (central BA, PnP, mini BA, rig BA,
+        focal std). A window of T <= ``frame_capacity`` timesteps is padded to it (padding
+        poses have no observations and are held fixed), and the point / observation
+        buckets are sized for the full capacity (``n * capacity / T``, power of two), so
+        the tries of a growing window (`bootstrap_growing`, the pipeline: n_init, +n_init/2,
+        ... up to 3 n_init) reuse one compiled executable per step and rig; a longer window
+        takes capacity x 2^k. 0 (default): off, each window its own frame axis. Off by
+        default because the padded solves cost more than the compiles they save: measured
+        on street/front3 s0 (tries 8 and 12 frames, capacity 24, load ~4), compiles of the
+        five steps 10 -> 7 (35.7 s of compilation) but the warm bootstrap 16.7 -> 58.8 s
+        (the Schur step's dense ``[P, 7K + 6T, 3]`` coupling block and ``[n, n]`` system
+        grow with the padded T, and the observation buckets with ``n * capacity / T``).
     """
 
     n_init: int = 8
@@ -193,6 +208,7 @@ class BootstrapConfig:
     max_focal_std: float | None = 0.003
     target_step: float = 0.1
     seed: int = 0
+    frame_capacity: int = 0
 
 
 class BootstrapState(eqx.Module):
@@ -237,6 +253,34 @@ def _pad(values, size: int, dtype) -> np.ndarray:
     out = np.zeros((size,) + values.shape[1:], dtype)
     out[: len(values)] = values
     return out
+
+
+def _frame_capacity(T: int, config: BootstrapConfig) -> int:
+    """Frame-axis capacity for a window of ``T`` timesteps (`BootstrapConfig.frame_capacity`;
+    0: ``T`` itself)."""
+    if config.frame_capacity <= 0:
+        return T
+    cap = config.frame_capacity
+    while cap < T:
+        cap *= 2
+    return cap
+
+
+def _cap_bucket(n: int, T: int, cap: int, lo: int = 64) -> int:
+    """Power-of-two bucket for ``n`` items of a ``T``-frame window, sized for ``cap`` frames
+    (``n * cap / T``: the counts grow about linearly with the window, so the tries of a
+    growing window land in the same bucket)."""
+    return _bucket(max(n, int(np.ceil(n * cap / max(T, 1)))), lo)
+
+
+def _pad_frames(poses: jaxlie.SE3, cap: int) -> jaxlie.SE3:
+    """SE3 batch ``[T]`` padded with identities to ``[cap]``."""
+    q = poses.wxyz_xyz
+    T = q.shape[0]
+    if T == cap:
+        return poses
+    eye = jnp.broadcast_to(jaxlie.SE3.identity().wxyz_xyz.astype(q.dtype), (cap - T, 7))
+    return jaxlie.SE3(jnp.concatenate([q, eye], 0))
 
 
 def _valid_mask(n: int, size: int) -> np.ndarray:
@@ -592,12 +636,13 @@ def _se3_from_rt(Rt: np.ndarray) -> jaxlie.SE3:
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def _central_ba_candidates(cams, points, pt_idx, frame_idx, uv, mask, principal, config):
+def _central_ba_candidates(cams, points, pt_idx, frame_idx, uv, mask, principal, num_frames,
+                           config):
     """`ba.central_ba` vmapped over focal candidates; plus a truncated cost per candidate."""
 
     def one(c, p):
         c2, p2, info = ba.central_ba(c, p, pt_idx, frame_idx, uv, mask, principal,
-                                     config=config)
+                                     config=config, num_frames=num_frames)
         r, z = ba.central_residuals(c2, jnp.zeros((pt_idx.shape[0], 7)), p2[pt_idx],
                                     {"frame": frame_idx, "uv": uv, "principal": principal})
         e2 = jnp.sum(r**2, -1)
@@ -605,11 +650,6 @@ def _central_ba_candidates(cams, points, pt_idx, frame_idx, uv, mask, principal,
         return c2, p2, info, tcost
 
     return jax.vmap(one)(cams, points)
-
-
-@functools.partial(jax.jit, static_argnames=("config",))
-def _central_ba(cams, points, pt_idx, frame_idx, uv, mask, principal, config):
-    return ba.central_ba(cams, points, pt_idx, frame_idx, uv, mask, principal, config=config)
 
 
 @functools.partial(jax.jit, static_argnames=("num_hypotheses", "threshold_px", "min_inliers"))
@@ -625,9 +665,10 @@ _focal_std = jax.jit(ba.rig_focal_std, static_argnames=("central", "huber"))
 
 
 @functools.partial(jax.jit, static_argnames=("central", "config"))
-def _rig_ba(cams, points, pt_idx, cam_idx, frame_idx, uv, mask, principal, central, config):
+def _rig_ba(cams, points, pt_idx, cam_idx, frame_idx, uv, mask, principal, num_frames,
+           central, config):
     return ba.rig_ba(cams, points, pt_idx, cam_idx, frame_idx, uv, mask, principal,
-                     central=central, config=config)
+                     central=central, config=config, num_frames=num_frames)
 
 
 # ----------------------------------------------------------------------------- pipeline
@@ -818,7 +859,12 @@ def bootstrap_from_features(
             obs_t.append(t)
             obs_uv.append(fm[t].uv[i])
     n_obs = len(obs_p)
-    Pb, Ob = _bucket(P), _bucket(n_obs)
+    # Capacity buckets shared by every window up to Tc frames (one compile per rig): the
+    # frame axis padded to Tc (padding poses fixed), points to max_tracks (P <= it), the
+    # observations sized for Tc frames.
+    Tc = _frame_capacity(T, config)
+    Pb = _bucket(max(P, config.max_tracks) if config.frame_capacity > 0 else P)
+    Ob = _cap_bucket(n_obs, T, Tc)
     pt_idx = _pad(obs_p, Ob, np.int32)
     fr_idx = _pad(obs_t, Ob, np.int32)
     uv = _pad(np.reshape(obs_uv, (n_obs, 2)), Ob, np.float32)
@@ -839,6 +885,12 @@ def bootstrap_from_features(
             pts[:P][~ok] = fill
             pts_l[c] = pts
     n_cand = len(inits)
+    if config.frame_capacity > 0:
+        # Candidate axis padded to the number of guesses tried (copies of the first: same
+        # cost, never strictly better, so the argmin is a real one).
+        cams_l += [cams_l[0]] * (len(tried) - n_cand)
+        pts_l += [pts_l[0]] * (len(tried) - n_cand)
+    cams_l = [ba.CentralCams(c.log_focal, _pad_frames(c.cam_from_world, Tc)) for c in cams_l]
     cams_b = jax.tree.map(lambda *xs: jnp.stack(xs), *cams_l)
     pts_b = jnp.asarray(np.stack(pts_l))
     timing["central_init"] = time.perf_counter() - t_start
@@ -846,24 +898,29 @@ def bootstrap_from_features(
     args = (jnp.asarray(pt_idx), jnp.asarray(fr_idx), jnp.asarray(uv), jnp.asarray(base_mask),
             principal)
     # Full BA for every focal candidate at once (vmapped); the lowest truncated cost wins.
-    cams_s, pts_s, info_s, tcost = _central_ba_candidates(cams_b, pts_b, *args,
+    cams_s, pts_s, info_s, tcost = _central_ba_candidates(cams_b, pts_b, *args, jnp.int32(T),
                                                           config=config.ba)
-    tcost = np.asarray(tcost)
+    tcost = np.asarray(tcost)[:n_cand]
     best = int(np.argmin(tcost))
     cams_c = jax.tree.map(lambda a: a[best], cams_s)
     points = pts_s[best]
     info_c = jax.tree.map(lambda a: a[best], info_s)
     timing["central_ba"] = time.perf_counter() - tb
-    diag["central_ba_shapes"] = {"points": Pb, "observations": Ob, "candidates": len(inits)}
+    diag["central_ba_shapes"] = {"points": Pb, "observations": Ob, "candidates": len(inits),
+                                 "frames": Tc}
     diag["focal_candidates_px"] = [float(x[0]) for x in inits]
-    diag["focal_candidates_result_px"] = np.exp(np.asarray(cams_s.log_focal)).tolist()
+    diag["focal_candidates_result_px"] = np.exp(np.asarray(cams_s.log_focal))[:n_cand].tolist()
     diag["focal_candidates_cost"] = tcost.tolist()
     inl_central = np.asarray(info_c.inlier)
     diag["central_rmse_px"] = float(info_c.rmse_px)
     diag["central_focal_px"] = float(jnp.exp(cams_c.log_focal))
-    central_from_world, points, _ = ba.normalize_scale(cams_c.cam_from_world, points,
-                                                       config.target_step)
-    del n_cand
+    central_from_world, points, _ = ba.normalize_scale(
+        jaxlie.SE3(cams_c.cam_from_world.wxyz_xyz[:T]), points, config.target_step)
+    cfw_pad = _pad_frames(central_from_world, Tc)
+    # The mini BA only gathers central poses by frame: a padded axis costs it nothing and
+    # lets the tries of a growing window (T <= 32) share its executable.
+    cfw_mini = _pad_frames(central_from_world, max(Tc, _bucket(T, lo=32)))
+    jit_shapes = diag["jit_shapes"] = {}
 
     # Point id of every (camera, frame, keypoint): central from its tracks.
     pid_of = [[np.full(len(feats[k][t]), -1, np.int64) for t in range(T)] for k in range(K)]
@@ -942,8 +999,12 @@ def bootstrap_from_features(
         probs = [(k, None) for k in cams_layer]
         if config.pnp_per_timestep:
             probs += [(k, t) for k in cams_layer for t in range(T)]
-        N = _bucket(max(len(pooled[k][0]) for k in cams_layer))
-        B = len(probs)
+        # 2D-3D correspondences do not grow with the window once the parent's points
+        # saturate (max_tracks): a plain bucket with a coarse floor shared by the tries.
+        N = _bucket(max(len(pooled[k][0]) for k in cams_layer), lo=2048)
+        # Problem axis padded to its size at Tc frames (copies of problem 0, ignored).
+        B = len(cams_layer) * (1 + Tc if config.pnp_per_timestep else 1)
+        jit_shapes[f"pnp_layer{layer}"] = [B, N]
         Xb = np.zeros((B, N, 3), np.float32)
         Ub = np.zeros((B, N, 2), np.float32)
         Vb = np.zeros((B, N), bool)
@@ -958,6 +1019,7 @@ def bootstrap_from_features(
             Xb[b, :n] = X_
             Ub[b, :n] = U_
             Vb[b, :n] = True
+        Xb[len(probs):], Ub[len(probs):], Vb[len(probs):] = Xb[0], Ub[0], Vb[0]
         principal_k = jnp.asarray(
             np.array([image_sizes[cams_layer[0]][0] / 2, image_sizes[cams_layer[0]][1] / 2],
                      np.float32))
@@ -1020,7 +1082,8 @@ def bootstrap_from_features(
             uv_all = np.concatenate(uv_o)
             kp_all = np.concatenate(kp_o)
             n = len(ps_all)
-            Nb = _bucket(n)
+            Nb = _bucket(n, lo=2048)
+            jit_shapes[f"mini_ba_{nm[k]}"] = Nb
             Xo = _pad(points_np[ps_all], Nb, np.float32)
             Fo = _pad(fr_all, Nb, np.int32)
             Uo = _pad(np.reshape(uv_all, (n, 2)), Nb, np.float32)
@@ -1029,7 +1092,7 @@ def bootstrap_from_features(
                                       np.float32))
             tb = time.perf_counter()
             T_est, lf, rm, inl = _mini_ba(c_from_c, jnp.log(jnp.float32(focal_b[bstar])),
-                                          central_from_world, jnp.asarray(Xo), jnp.asarray(Fo),
+                                          cfw_mini, jnp.asarray(Xo), jnp.asarray(Fo),
                                           jnp.asarray(Uo), jnp.asarray(Mo), pk)
             inl = np.asarray(inl)[:n]
             timing[f"mini_ba_{nm[k]}"] = time.perf_counter() - tb
@@ -1066,17 +1129,18 @@ def bootstrap_from_features(
                                        image_sizes, config, diag)
         timing["close_loops"] = time.perf_counter() - tb
     P = len(points_np)
-    Pb = _bucket(P)
+    Pb = _cap_bucket(P, T, Tc)
     points = jnp.asarray(np.concatenate([points_np, np.zeros((Pb - P, 3))]), jnp.float32)
 
     rig_cams = ba.RigCams(jnp.log(jnp.asarray(focal, jnp.float32)),
-                          jaxlie.SE3(jnp.stack(cam_from_central)), central_from_world)
+                          jaxlie.SE3(jnp.stack(cam_from_central)), cfw_pad)
     op = np.concatenate([o[0] for o in rig_obs]).astype(np.int32)
     oc = np.concatenate([o[1] for o in rig_obs]).astype(np.int32)
     ot = np.concatenate([o[2] for o in rig_obs]).astype(np.int32)
     ou = np.concatenate([o[3] for o in rig_obs]).astype(np.float32)
     n = len(op)
-    Nb = _bucket(n)
+    Nb = _cap_bucket(n, T, Tc)
+    jit_shapes["rig_ba"] = {"points": Pb, "observations": Nb, "frames": Tc}
 
     def pad(a, fill=0):
         out = np.full((Nb,) + a.shape[1:], fill, a.dtype)
@@ -1096,19 +1160,21 @@ def bootstrap_from_features(
         rig_cams, points, info = _rig_ba(rig_cams, points, jnp.asarray(pad(op)),
                                          jnp.asarray(pad(oc)), jnp.asarray(pad(ot)),
                                          jnp.asarray(pad(ou)), jnp.asarray(mask), principal_all,
-                                         central=m, config=config.rig_ba)
+                                         jnp.int32(T), central=m, config=config.rig_ba)
         inl_all = np.asarray(info.inlier)[:n]
         timing["rig_ba"] = time.perf_counter() - tb
         tb = time.perf_counter()
         fstd = np.asarray(_focal_std(rig_cams, points, jnp.asarray(pad(op)), jnp.asarray(pad(oc)),
                                      jnp.asarray(pad(ot)), jnp.asarray(pad(ou)), info.inlier,
-                                     principal_all, central=m))
+                                     principal_all, central=m, num_frames=jnp.int32(T)))
         timing["focal_std"] = time.perf_counter() - tb
         diag["focal_std_rel"] = [float(x) for x in fstd]
     else:
         inl_all = np.ones(n, bool)
         fstd = None
     # Scale gauge again (the joint BA may drift in scale within its damping).
+    rig_cams = ba.RigCams(rig_cams.log_focal, rig_cams.cam_from_central,
+                          jaxlie.SE3(rig_cams.central_from_world.wxyz_xyz[:T]))
     cfw, points, s = ba.normalize_scale(rig_cams.central_from_world, points, config.target_step)
     cfc = rig_cams.cam_from_central.wxyz_xyz
     cfc = jnp.concatenate([cfc[:, :4], cfc[:, 4:] * s], -1)

@@ -219,3 +219,22 @@ def test_focal_outside_the_candidates_registers_through_the_fallback_grid():
     assert res.diagnostics.get("focal_fallback")
     f_err, _, c_err = evaluate(res, gt)
     assert f_err[0] < 0.01 and c_err[0] < 0.01
+
+
+def test_growing_window_compiles_once():
+    # The tries of a growing window (n_init, then more frames) share the frame-axis
+    # capacity and the capacity-sized buckets: the second try compiles nothing, and its
+    # answer is still right.
+    feats, gt = make_rig_tracks(yaws=(0.0, 50.0), focals=(240.0, 260.0), n_points=3000, T=12)
+    cfg = bs.BootstrapConfig(n_init=8, frame_capacity=12)
+    res8 = bs.bootstrap_from_features(feats, [(W, H)] * 2, cfg)
+    assert res8.status == bs.Status.OK, res8.message
+    fns = [bs._central_ba_candidates, bs._pnp, bs._mini_ba, bs._rig_ba, bs._focal_std]
+    sizes = [f._cache_size() for f in fns]
+    res12 = bs.bootstrap_from_features(feats, [(W, H)] * 2, dataclasses.replace(cfg, n_init=12))
+    assert res12.status == bs.Status.OK, res12.message
+    assert res12.state.central_from_world.wxyz_xyz.shape[0] == 12
+    assert [f._cache_size() for f in fns] == sizes, (res8.diagnostics["jit_shapes"],
+                                                     res12.diagnostics["jit_shapes"])
+    f_err, r_err, c_err = evaluate(res12, gt)
+    assert np.all(f_err < 0.01) and np.all(r_err < 0.5) and np.all(c_err < 0.01)
