@@ -221,6 +221,9 @@ def test_focal_outside_the_candidates_registers_through_the_fallback_grid():
     assert f_err[0] < 0.01 and c_err[0] < 0.01
 
 
+# Opt-in path (BootstrapConfig.frame_capacity, off by default): 26 s cold on 2 cores, so it
+# runs with the slow tests and keeps the default run inside CI's budget.
+@pytest.mark.slow
 def test_growing_window_compiles_once():
     # The tries of a growing window (n_init, then more frames) share the frame-axis
     # capacity and the capacity-sized buckets: the second try compiles nothing, and its
