@@ -130,15 +130,21 @@ def _sim3_centre_error(est_cfw, gt_cfw):
     return np.max(np.linalg.norm(s * A @ R.T - B, axis=1))
 
 
+def central_start(T, P, noise, focal_scale, rot, trans, pt_noise, max_iters):
+    """A central-BA problem from a perturbed start: ``(gt cam_from_world, gt points,
+    start cams, start points, (pt_idx, frame_idx, uv, mask, principal), jitted BA)``."""
+    cfw, pts, pi, fi, uv = make_problem(T=T, P=P, noise=noise)
+    cfw_p, pts_p = perturb(cfw, pts, rot=rot, trans=trans, pt_noise=pt_noise)
+    cams0 = ba.CentralCams(jnp.log(jnp.float32(F * focal_scale)), cfw_p)
+    cfg = ba.LMConfig(max_iters=max_iters, rounds=2)
+    solve = jax.jit(functools.partial(ba.central_ba, config=cfg))
+    return cfw, pts, cams0, pts_p, (pi, fi, uv, jnp.ones(pi.shape, bool), PP), solve
+
+
 @pytest.mark.parametrize("noise", [0.0, 0.3])
 def test_central_ba_recovers_focal_poses_points(noise):
-    cfw, pts, pi, fi, uv = make_problem(T=5, P=60, noise=noise)
-    cfw_p, pts_p = perturb(cfw, pts, rot=0.02, trans=0.1, pt_noise=0.2)
-    cams0 = ba.CentralCams(jnp.log(jnp.float32(F * 1.08)), cfw_p)
-    mask = jnp.ones(pi.shape, bool)
-    cfg = ba.LMConfig(max_iters=60, rounds=2)
-    solve = jax.jit(functools.partial(ba.central_ba, config=cfg))
-    cams, pts_e, info = solve(cams0, pts_p, pi, fi, uv, mask, PP)
+    cfw, _, cams0, pts_p, obs, solve = central_start(5, 60, noise, 1.08, 0.02, 0.1, 0.2, 60)
+    cams, pts_e, info = solve(cams0, pts_p, *obs)
     f_est = float(jnp.exp(cams.log_focal))
     # Noise-free: exact. With 0.3 px noise the focal is only observable through 14 degrees
     # of yaw over 5 frames; the GT itself is not the noisy optimum (checked: LM started at
@@ -265,15 +271,11 @@ def test_padded_frames_are_held_fixed_and_change_nothing():
     # Capacity padding of the frame axis (poses with no observations, num_frames < T): the
     # padding's normal block is empty, so it must be frozen (identity block), not solved;
     # the real poses, focal and points must come out as from the unpadded problem.
-    cfw, pts, pi, fi, uv = make_problem(T=4, P=40, noise=0.3)
-    cfw_p, pts_p = perturb(cfw, pts, rot=0.01, trans=0.05, pt_noise=0.1)
-    cams0 = ba.CentralCams(jnp.log(jnp.float32(F * 1.04)), cfw_p)
-    mask = jnp.ones(pi.shape, bool)
-    cfg = ba.LMConfig(max_iters=30, rounds=2)
-    solve = jax.jit(functools.partial(ba.central_ba, config=cfg))
-    ref, pts_r, info_r = solve(cams0, pts_p, pi, fi, uv, mask, PP)
+    cfw, pts, cams0, pts_p, obs, solve = central_start(4, 40, 0.3, 1.04, 0.01, 0.05, 0.1, 30)
+    cfw_p = cams0.cam_from_world
+    ref, pts_r, info_r = solve(cams0, pts_p, *obs)
     pad0 = ba.CentralCams(cams0.log_focal, _pad_poses(cfw_p, 7))
-    out, pts_o, info_o = solve(pad0, pts_p, pi, fi, uv, mask, PP, num_frames=jnp.int32(4))
+    out, pts_o, info_o = solve(pad0, pts_p, *obs, num_frames=jnp.int32(4))
     q = np.asarray(out.cam_from_world.wxyz_xyz)
     assert np.all(np.isfinite(q)) and np.all(np.isfinite(np.asarray(pts_o)))
     np.testing.assert_array_equal(q[4:], np.asarray(_pad_poses(cfw_p, 7).wxyz_xyz)[4:])
@@ -293,7 +295,8 @@ def test_padded_frames_are_held_fixed_and_change_nothing():
     uvr = uvr + 0.3 * jnp.asarray(np.random.default_rng(5).normal(size=uvr.shape), jnp.float32)
     rmask = (pc[:, 2] > 0) & jnp.all((uvr > 0) & (uvr < jnp.array([[W, H]])), -1)
     rc0 = ba.RigCams(jnp.log(focal * jnp.array([1.02, 0.98])), cfc, cfw_p)
-    rsolve = jax.jit(functools.partial(ba.rig_ba, central=0, config=cfg))
+    rsolve = jax.jit(functools.partial(ba.rig_ba, central=0,
+                                       config=ba.LMConfig(max_iters=30, rounds=2)))
     fstd = jax.jit(functools.partial(ba.rig_focal_std, central=0))
     rr, rp, ri = rsolve(rc0, pts_p, pj, ci, fr, uvr, rmask, PP)
     rc_pad = ba.RigCams(rc0.log_focal, cfc, _pad_poses(cfw_p, 6))
