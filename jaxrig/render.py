@@ -122,6 +122,37 @@ def _check_inputs(cam_from_world: jaxlie.SE3, intrinsics: Array, width, height):
     return cam_from_world, intrinsics
 
 
+@jax.custom_vjp
+def _materialized(x):
+    """Identity whose cotangent XLA must compute once, as an array, before using it.
+
+    XLA:CPU otherwise fuses the whole projection backward (cotangents of the conic,
+    mean and covariance columns) into each consumer of these cotangents and recomputes
+    it per output element: once per quaternion component, once per scale, ... (about
+    50 ms of a 3-camera 320x240 step's backward at 32k slots per camera).
+    `lax.optimization_barrier` is dropped there and an identity loop is simplified
+    away; a scatter through indices XLA cannot see is opaque to fusion, so the
+    cotangents are materialised (one ``[L, ...]`` stack, a few MiB). ``x``: a pytree
+    of equal-shape arrays.
+    """
+    return x
+
+
+def _materialized_fwd(x):
+    return x, None
+
+
+def _materialized_bwd(_, ct):
+    leaves, treedef = jax.tree.flatten(ct)
+    stack = jnp.stack(leaves)
+    rows = jnp.argsort(jnp.zeros(stack.shape[0], stack.dtype)).astype(jnp.int32)  # = iota
+    stack = jnp.zeros_like(stack).at[rows].set(stack, unique_indices=True)
+    return (jax.tree.unflatten(treedef, list(stack)),)
+
+
+_materialized.defvjp(_materialized_fwd, _materialized_bwd)
+
+
 def _cols(x: Array) -> list[Array]:
     """The last axis as a list of arrays (a split: its transpose is one concatenate,
     where per-column indexing would give one full-size pad per column)."""
@@ -159,9 +190,12 @@ def _gaussian_terms(g: Gaussians, valid: Array | None = None) -> _GaussianTerms:
     ]
     scale = _cols(jnp.exp(log_scales))
     rs = [[rq[i][j] * scale[j] for j in range(3)] for i in range(3)]
+    # The projection's cotangents of R_q S and the mean are computed once (see
+    # `_materialized`), not again inside the quaternion, scale and mean backward.
+    rs, mean = _materialized((rs, _cols(means)))
     return _GaussianTerms(
         valid=valid,
-        mean=_cols(means),
+        mean=mean,
         rs=rs,
         opac=jax.nn.sigmoid(logits),
         sh=jnp.where(valid[..., None, None], g.sh, 0.0),
