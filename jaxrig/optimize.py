@@ -611,12 +611,22 @@ def dssim(img_a: Array, img_b: Array) -> Array:
     y = jnp.asarray(img_b, jnp.float32)
     if x.shape != y.shape or x.ndim < 3:
         raise ValueError(f"dssim: need equal [..., H, W, C] shapes, got {x.shape}, {y.shape}")
-    m = jnp.stack([x, y, x * x, y * y, x * y])  # [5, ..., H, W, C]
-    m = _blur(_blur(m, m.ndim - 3), m.ndim - 2)
-    ux, uy = m[0], m[1]
-    vx = m[2] - ux * ux
-    vy = m[3] - uy * uy
-    vxy = m[4] - ux * uy
+    # Channels first, so that both blurs run along contiguous rows (with C = 3 as the
+    # minor axis, XLA:CPU's pads and shifted sums did not vectorise: 2x slower). The
+    # moments of ``x`` and of ``y`` are blurred apart: when only ``x`` is differentiated
+    # (a render against its ground truth), the backward blurs 3 moments, not 5.
+    x = jnp.moveaxis(x, -1, -3)  # [..., C, H, W]
+    y = jnp.moveaxis(y, -1, -3)
+
+    def blur(m):
+        return _blur(_blur(m, m.ndim - 1), m.ndim - 2)
+
+    mx = blur(jnp.stack([x, x * x, x * y]))
+    my = blur(jnp.stack([y, y * y]))
+    ux, uy = mx[0], my[0]
+    vx = mx[1] - ux * ux
+    vy = my[1] - uy * uy
+    vxy = mx[2] - ux * uy
     c1, c2 = 0.01**2, 0.03**2
     num = (2.0 * ux * uy + c1) * (2.0 * vxy + c2)
     den = (ux * ux + uy * uy + c1) * (vx + vy + c2)
