@@ -551,48 +551,35 @@ def _shifted_sum(xp: Array, taps, axis: int, n: int) -> Array:
     return out
 
 
+_SSIM_RADIUS = (len(_SSIM_TAPS) - 1) // 2
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
-def _blur(x: Array, axis: int) -> Array:
-    """Correlation with the SSIM Gaussian along ``axis``, half-sample symmetric borders.
+def _blur_valid(xp: Array, axis: int) -> Array:
+    """Correlation with the SSIM Gaussian along ``axis``, valid part only: ``xp`` is
+    already padded by the window radius r on both sides, the result is 2r shorter.
 
-    The same operator as `jaxrig.metrics` uses (scipy ``reflect``), with a hand-written
-    VJP: autodiff of the 11 shifted slices gives 11 full-size pad-and-add fusions that
-    XLA:CPU runs an order of magnitude slower than the forward. The taps are
-    symmetric, so the adjoint is the same shifted sum over the zero-padded cotangent,
-    followed by folding the reflected border back.
+    Hand-written VJP: autodiff of the 11 shifted slices gives 11 full-size pad-and-add
+    fusions that XLA:CPU runs an order of magnitude slower than the forward. The taps
+    are symmetric, so the adjoint is the same shifted sum over the cotangent
+    zero-padded by 2r.
     """
-    r = (len(_SSIM_TAPS) - 1) // 2
-    pad = [(0, 0)] * x.ndim
-    pad[axis] = (r, r)
-    return _shifted_sum(jnp.pad(x, pad, mode="symmetric"), _SSIM_TAPS, axis, x.shape[axis])
+    n = xp.shape[axis] - 2 * _SSIM_RADIUS
+    return _shifted_sum(xp, _SSIM_TAPS, axis, n)
 
 
-def _blur_fwd(x, axis):
-    return _blur(x, axis), None
+def _blur_valid_fwd(xp, axis):
+    return _blur_valid(xp, axis), None
 
 
-def _blur_bwd(axis, _, ct):
-    r = (len(_SSIM_TAPS) - 1) // 2
-    n = ct.shape[axis]
+def _blur_valid_bwd(axis, _, ct):
+    r = _SSIM_RADIUS
     pad = [(0, 0)] * ct.ndim
     pad[axis] = (2 * r, 2 * r)
-    g = _shifted_sum(jnp.pad(ct, pad), _SSIM_TAPS, axis, n + 2 * r)  # cotangent of x_pad
-
-    def sl(a, b):
-        idx = [slice(None)] * ct.ndim
-        idx[axis] = slice(a, b)
-        return g[tuple(idx)]
-
-    left = jnp.flip(sl(0, r), axis)  # x_pad[k] = x[r − 1 − k] for k < r
-    right = jnp.flip(sl(n + r, n + 2 * r), axis)  # x_pad[n + r + k] = x[n − 1 − k]
-    pl = [(0, 0)] * ct.ndim
-    pl[axis] = (0, n - r)
-    pr = [(0, 0)] * ct.ndim
-    pr[axis] = (n - r, 0)
-    return (sl(r, n + r) + jnp.pad(left, pl) + jnp.pad(right, pr),)
+    return (_shifted_sum(jnp.pad(ct, pad), _SSIM_TAPS, axis, ct.shape[axis] + 2 * r),)
 
 
-_blur.defvjp(_blur_fwd, _blur_bwd)
+_blur_valid.defvjp(_blur_valid_fwd, _blur_valid_bwd)
 
 
 def _mean_hwc(x: Array) -> Array:
@@ -603,26 +590,29 @@ def _mean_hwc(x: Array) -> Array:
 def dssim(img_a: Array, img_b: Array) -> Array:
     """D-SSIM ``1 − mean(ssim_map)`` over ``[..., H, W, C]`` (whole map, no border crop).
 
-    ``ssim_map`` is `jaxrig.metrics.ssim_map` (scikit-image's Gaussian-weighted SSIM),
-    computed here with the five local moments blurred together and a hand-written
-    VJP for the blur (see `_blur`); ``H, W > 5`` (the window radius).
+    ``ssim_map`` is `jaxrig.metrics.ssim_map` (scikit-image's Gaussian-weighted SSIM,
+    half-sample symmetric borders), computed with a hand-written VJP for the blur (see
+    `_blur_valid`); ``H, W > 5`` (the window radius).
     """
     x = jnp.asarray(img_a, jnp.float32)
     y = jnp.asarray(img_b, jnp.float32)
     if x.shape != y.shape or x.ndim < 3:
         raise ValueError(f"dssim: need equal [..., H, W, C] shapes, got {x.shape}, {y.shape}")
     # Channels first, so that both blurs run along contiguous rows (with C = 3 as the
-    # minor axis, XLA:CPU's pads and shifted sums did not vectorise: 2x slower). The
-    # moments of ``x`` and of ``y`` are blurred apart: when only ``x`` is differentiated
-    # (a render against its ground truth), the backward blurs 3 moments, not 5.
-    x = jnp.moveaxis(x, -1, -3)  # [..., C, H, W]
-    y = jnp.moveaxis(y, -1, -3)
+    # minor axis XLA:CPU's shifted sums do not vectorise). The two images are padded
+    # once (reflection commutes with the pointwise moments), not the five moments
+    # twice. The moments of ``x`` and ``y`` are blurred apart: when only ``x`` is
+    # differentiated (a render against its ground truth) the backward blurs 3 moments.
+    r = _SSIM_RADIUS
+    pad = [(0, 0)] * (x.ndim - 3) + [(0, 0), (r, r), (r, r)]
+    xp = jnp.pad(jnp.moveaxis(x, -1, -3), pad, mode="symmetric")  # [..., C, H + 2r, W + 2r]
+    yp = jnp.pad(jnp.moveaxis(y, -1, -3), pad, mode="symmetric")
 
     def blur(m):
-        return _blur(_blur(m, m.ndim - 1), m.ndim - 2)
+        return _blur_valid(_blur_valid(m, m.ndim - 1), m.ndim - 2)
 
-    mx = blur(jnp.stack([x, x * x, x * y]))
-    my = blur(jnp.stack([y, y * y]))
+    mx = blur(jnp.stack([xp, xp * xp, xp * yp]))  # [3, ..., C, H, W]
+    my = blur(jnp.stack([yp, yp * yp]))
     ux, uy = mx[0], my[0]
     vx = mx[1] - ux * ux
     vy = my[1] - uy * uy
