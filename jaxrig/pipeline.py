@@ -586,10 +586,14 @@ class ExactTrain:
     The pair capacity sets the size of the binning sort and of the rasterizer's work
     lists, so a tight one roughly halves a full-resolution step against a worst-case
     static one; buckets only grow (each new bucket is one ~25 s compile on 2 cores).
+    Buckets are powers of two, so after the first sizing every growth doubles the
+    bucket whatever ``headroom`` is: a larger headroom saves at most the first growth
+    and makes every step sort and walk up to that much more capacity (1.25: buckets
+    1.25-2.5x the count; 2.0 gave 2-4x).
     """
 
     def __init__(self, update_sched: Callable, capacities: dict[int, int],
-                 headroom: float = 2.0, visible: dict[int, int] | None = None,
+                 headroom: float = 1.25, visible: dict[int, int] | None = None,
                  prewarm: Prewarm | None = None, near_full: float = 0.7):
         self.optimize = jax.jit(opt.optimize_step)
         self.update_sched = update_sched
@@ -657,7 +661,7 @@ class ExactKeyframeRender:
     ``(optim, slot) -> (rgb [K, H, W, 3] in [0, 1], alpha [K, H, W])`` (for insertion and
     the fill). Shares the full-resolution capacity bucket of `ExactTrain`."""
 
-    def __init__(self, capacities: dict[int, int], level: int, headroom: float = 2.0,
+    def __init__(self, capacities: dict[int, int], level: int, headroom: float = 1.25,
                  prewarm: Prewarm | None = None):
         self.capacities = capacities
         self.level = int(level)
