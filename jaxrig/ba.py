@@ -66,6 +66,7 @@ __all__ = [
     "so3_angle_deg",
     "mini_ba",
     "normalize_scale",
+    "pad_frames",
     "project_pinhole",
     "rig_ba",
     "rig_cols",
@@ -192,6 +193,20 @@ def huber_weights(err: Array, delta: float) -> Array:
 def huber_cost(err: Array, delta: float) -> Array:
     """Huber ρ per residual norm ``[O]``: ½e² inside ``delta``, δ(e − δ/2) beyond."""
     return jnp.where(err <= delta, 0.5 * err**2, delta * (err - 0.5 * delta))
+
+
+def pad_frames(poses: jaxlie.SE3, capacity: int) -> jaxlie.SE3:
+    """SE3 batch ``[T]`` padded with identities to ``[capacity]``: the frame-axis capacity
+    padding that `central_ba` / `rig_ba` / `rig_focal_std` hold fixed when given
+    ``num_frames = T``."""
+    q = poses.wxyz_xyz
+    t = q.shape[0]
+    if t == capacity:
+        return poses
+    if t > capacity:
+        raise ValueError(f"pad_frames: {t} poses do not fit a capacity of {capacity}")
+    eye = jnp.broadcast_to(jaxlie.SE3.identity().wxyz_xyz.astype(q.dtype), (capacity - t, 7))
+    return jaxlie.SE3(jnp.concatenate([q, eye], 0))
 
 
 def _take_se3(T: jaxlie.SE3, idx: Array) -> jaxlie.SE3:

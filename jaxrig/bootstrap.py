@@ -273,16 +273,6 @@ def _cap_bucket(n: int, T: int, cap: int, lo: int = 64) -> int:
     return _bucket(max(n, int(np.ceil(n * cap / max(T, 1)))), lo)
 
 
-def _pad_frames(poses: jaxlie.SE3, cap: int) -> jaxlie.SE3:
-    """SE3 batch ``[T]`` padded with identities to ``[cap]``."""
-    q = poses.wxyz_xyz
-    T = q.shape[0]
-    if T == cap:
-        return poses
-    eye = jnp.broadcast_to(jaxlie.SE3.identity().wxyz_xyz.astype(q.dtype), (cap - T, 7))
-    return jaxlie.SE3(jnp.concatenate([q, eye], 0))
-
-
 def _valid_mask(n: int, size: int) -> np.ndarray:
     """``[size]`` bool, True for the first ``n`` (real) entries of a padded bucket."""
     return np.arange(size) < n
@@ -890,7 +880,7 @@ def bootstrap_from_features(
         # cost, never strictly better, so the argmin is a real one).
         cams_l += [cams_l[0]] * (len(tried) - n_cand)
         pts_l += [pts_l[0]] * (len(tried) - n_cand)
-    cams_l = [ba.CentralCams(c.log_focal, _pad_frames(c.cam_from_world, Tc)) for c in cams_l]
+    cams_l = [ba.CentralCams(c.log_focal, ba.pad_frames(c.cam_from_world, Tc)) for c in cams_l]
     cams_b = jax.tree.map(lambda *xs: jnp.stack(xs), *cams_l)
     pts_b = jnp.asarray(np.stack(pts_l))
     timing["central_init"] = time.perf_counter() - t_start
@@ -916,10 +906,10 @@ def bootstrap_from_features(
     diag["central_focal_px"] = float(jnp.exp(cams_c.log_focal))
     central_from_world, points, _ = ba.normalize_scale(
         jaxlie.SE3(cams_c.cam_from_world.wxyz_xyz[:T]), points, config.target_step)
-    cfw_pad = _pad_frames(central_from_world, Tc)
+    cfw_pad = ba.pad_frames(central_from_world, Tc)
     # The mini BA only gathers central poses by frame: a padded axis costs it nothing and
     # lets the tries of a growing window (T <= 32) share its executable.
-    cfw_mini = _pad_frames(central_from_world, max(Tc, _bucket(T, lo=32)))
+    cfw_mini = ba.pad_frames(central_from_world, max(Tc, _bucket(T, lo=32)))
     jit_shapes = diag["jit_shapes"] = {}
 
     # Point id of every (camera, frame, keypoint): central from its tracks.

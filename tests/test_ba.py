@@ -262,11 +262,6 @@ def test_camera_std_equals_dense_covariance():
     np.testing.assert_allclose(np.asarray(std), ref, rtol=0.05, atol=1e-7)
 
 
-def _pad_poses(cfw, cap):
-    eye = jnp.broadcast_to(jaxlie.SE3.identity().wxyz_xyz, (cap - cfw.wxyz_xyz.shape[0], 7))
-    return jaxlie.SE3(jnp.concatenate([cfw.wxyz_xyz, eye], 0))
-
-
 def test_padded_frames_are_held_fixed_and_change_nothing():
     # Capacity padding of the frame axis (poses with no observations, num_frames < T): the
     # padding's normal block is empty, so it must be frozen (identity block), not solved;
@@ -274,11 +269,11 @@ def test_padded_frames_are_held_fixed_and_change_nothing():
     cfw, pts, cams0, pts_p, obs, solve = central_start(4, 40, 0.3, 1.04, 0.01, 0.05, 0.1, 30)
     cfw_p = cams0.cam_from_world
     ref, pts_r, info_r = solve(cams0, pts_p, *obs)
-    pad0 = ba.CentralCams(cams0.log_focal, _pad_poses(cfw_p, 7))
+    pad0 = ba.CentralCams(cams0.log_focal, ba.pad_frames(cfw_p, 7))
     out, pts_o, info_o = solve(pad0, pts_p, *obs, num_frames=jnp.int32(4))
     q = np.asarray(out.cam_from_world.wxyz_xyz)
     assert np.all(np.isfinite(q)) and np.all(np.isfinite(np.asarray(pts_o)))
-    np.testing.assert_array_equal(q[4:], np.asarray(_pad_poses(cfw_p, 7).wxyz_xyz)[4:])
+    np.testing.assert_array_equal(q[4:], np.asarray(ba.pad_frames(cfw_p, 7).wxyz_xyz)[4:])
     np.testing.assert_allclose(q[:4], np.asarray(ref.cam_from_world.wxyz_xyz), atol=2e-4)
     np.testing.assert_allclose(float(out.log_focal), float(ref.log_focal), atol=1e-4)
     np.testing.assert_allclose(pts_o, pts_r, atol=2e-3)
@@ -299,7 +294,7 @@ def test_padded_frames_are_held_fixed_and_change_nothing():
                                        config=ba.LMConfig(max_iters=30, rounds=2)))
     fstd = jax.jit(functools.partial(ba.rig_focal_std, central=0))
     rr, rp, ri = rsolve(rc0, pts_p, pj, ci, fr, uvr, rmask, PP)
-    rc_pad = ba.RigCams(rc0.log_focal, cfc, _pad_poses(cfw_p, 6))
+    rc_pad = ba.RigCams(rc0.log_focal, cfc, ba.pad_frames(cfw_p, 6))
     ro, op, oi = rsolve(rc_pad, pts_p, pj, ci, fr, uvr, rmask, PP, num_frames=jnp.int32(4))
     qo = np.asarray(ro.central_from_world.wxyz_xyz)
     assert np.all(np.isfinite(qo))
