@@ -24,6 +24,7 @@ Usage: ``python -m experiments.bench_optimize --scene_dir DIR [--frames 24] ...`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import os
@@ -39,6 +40,7 @@ import numpy as np
 from PIL import Image
 
 from experiments.common import setup_jax
+from jaxrig import metrics as jm
 from jaxrig import optimize as opt
 from jaxrig import sampling
 from jaxrig import scheduler as sch
@@ -159,6 +161,68 @@ def _fill(g, images_u8, depth, cams7, intr, alpha, stride, sky_depth):
     return g, int(idx.size)
 
 
+def _wfc(p7):
+    """``[..., 7]`` cam_from_world (wxyz_xyz) -> ``[..., 4, 4]`` world_from_cam, float64."""
+    m = np.asarray(jax.vmap(lambda q: jaxlie.SE3(q).inverse().as_matrix())(
+        jnp.asarray(p7).reshape(-1, 7)), np.float64)
+    return m.reshape(np.shape(p7)[:-1] + (4, 4))
+
+
+def _angle_deg(r):
+    c = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.rad2deg(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def _align(e, g, with_scale, lever=1.0):
+    """``g ≈ [s R | t] e`` for ``[T, 4, 4]`` world_from_cam sets: Umeyama
+    (`jaxrig.metrics.umeyama`) on each camera's centre plus the three points ``lever``
+    metres along its axes. Centres alone (evo's ATE alignment) leave the roll about a
+    near-straight street trajectory undetermined (7° rotation errors here); orientations
+    alone weigh a 0.15° mean rotation by the 35 m lever of the trajectory. Returns
+    ``(R, t, s)``."""
+    def pts(m):
+        c = m[:, None, :3, 3]
+        return np.concatenate([c, c + lever * np.swapaxes(m[:, :3, :3], -1, -2)], 1)
+
+    return jm.umeyama(pts(e).reshape(-1, 3), pts(g).reshape(-1, 3), with_scale=with_scale)
+
+
+def pose_errors(est, gt, central, rel_est, rel_gt):
+    """Pose errors of ``est [T, K, 7]`` against ``gt [T, K, 7]`` (cam_from_world).
+
+    ``none``: absolute; ``se3`` / ``sim3``: after aligning the estimate's world to GT
+    on the central cameras (`_align`) and applying it to every camera — the
+    reconstruction's gauge (a common rigid / similarity offset the photometric loss
+    cannot see) removed. Each: mean rotation angle (deg) and camera-centre distance
+    (cm) over all T x K cameras. ``rpe``: consecutive central keyframes' relative
+    motion error (gauge-free). ``rel``: non-central cameras' cam_from_central
+    (``rel_est`` / ``rel_gt [K, 7]``) rotation angle and centre distance."""
+    e, g = _wfc(est), _wfc(gt)
+    out = {}
+    for mode in ("none", "se3", "sim3"):
+        r, t, s = np.eye(3), np.zeros(3), 1.0
+        if mode != "none":
+            r, t, s = _align(e[:, central], g[:, central], mode == "sim3")
+        c = s * e[..., :3, 3] @ r.T + t
+        rot = r @ e[..., :3, :3]
+        out[mode] = {
+            "rot_deg": float(np.mean(_angle_deg(np.swapaxes(g[..., :3, :3], -1, -2) @ rot))),
+            "centre_cm": float(100 * np.mean(np.linalg.norm(c - g[..., :3, 3], axis=-1))),
+            "scale": float(s)}
+    ec, gc = e[:, central], g[:, central]
+    de = np.linalg.inv(ec[:-1]) @ ec[1:]
+    dg = np.linalg.inv(gc[:-1]) @ gc[1:]
+    err = np.linalg.inv(dg) @ de
+    out["rpe"] = {"rot_deg": float(np.mean(_angle_deg(err[:, :3, :3]))),
+                  "trans_cm": float(100 * np.mean(np.linalg.norm(err[:, :3, 3], axis=-1)))}
+    nc = [k for k in range(e.shape[1]) if k != central]
+    re, rg = _wfc(np.asarray(rel_est)[nc]), _wfc(np.asarray(rel_gt)[nc])
+    out["rel"] = {
+        "rot_deg": float(np.mean(_angle_deg(np.swapaxes(rg[:, :3, :3], -1, -2) @ re[:, :3, :3]))),
+        "centre_cm": float(100 * np.mean(np.linalg.norm(re[:, :3, 3] - rg[:, :3, 3], axis=-1)))}
+    return out
+
+
 def _psnr_test(state, test_poses, test_images, intr, render_test):
     vals = []
     g = state.gaussians()
@@ -227,8 +291,21 @@ def run(args):
         for slot, t in enumerate(train_t):
             pose = c_from_w[t] if perturb is None else perturb["central"][slot]
             st = opt.add_keyframe(st, slot, images[t], pose)
-            st, _ = _insert(insert_fn, st, slot, images[t], depths[t], args.max_samples,
-                            args.sky_depth, render_fn)
+            if perturb is not None and args.insert_gt_poses:  # diagnostic: map from GT
+                p = dict(st.params)
+                p["central_delta"] = p["central_delta"].at[slot].set(0.0)
+                p["rel_delta"] = jnp.zeros_like(p["rel_delta"])
+                kf_gt = dataclasses.replace(
+                    st.keyframes, cam_from_central=jnp.asarray(rel, jnp.float32),
+                    central_from_world=st.keyframes.central_from_world.at[slot].set(
+                        jnp.asarray(c_from_w[t], jnp.float32)))
+                tmp, _ = _insert(insert_fn, dataclasses.replace(st, params=p, keyframes=kf_gt),
+                                 slot, images[t], depths[t], args.max_samples, args.sky_depth,
+                                 render_fn)
+                st = opt.set_gaussians(st, tmp.gaussians())
+            else:
+                st, _ = _insert(insert_fn, st, slot, images[t], depths[t], args.max_samples,
+                                args.sky_depth, render_fn)
             ss = s.add(ss, slot, sch.gt_spectral_pyramid(
                 jnp.asarray(images[t], jnp.float32) / 255.0, (4, 2, 1)))
             for _ in range(args.iters):
@@ -352,34 +429,55 @@ def run(args):
                                  for i in range(k)])}
         cfg = opt.OptimConfig(**{**base.__dict__, "optimize_poses": True,
                                  "lr_pose_rot": args.lr_pose_rot,
-                                 "lr_rel_rot": args.lr_pose_rot,
+                                 "lr_rel_rot": args.lr_rel_rot or args.lr_pose_rot,
                                  "lr_pose_trans": args.lr_pose_trans,
-                                 "lr_rel_trans": args.lr_pose_trans})
+                                 "lr_rel_trans": args.lr_rel_trans or args.lr_pose_trans,
+                                 "lazy_keyframe_adam": bool(args.lazy_keyframe_adam)})
+
+        def _est_poses(st):
+            est = np.stack([np.asarray(opt.camera_poses(st.params, st.keyframes, slot))
+                            for slot in range(len(train_t))])
+            rel_est = np.asarray(opt.camera_poses(
+                {**st.params, "central_delta": jnp.zeros_like(st.params["central_delta"])},
+                dataclasses.replace(st.keyframes, central_from_world=jnp.tile(
+                    jnp.array([1.0, 0, 0, 0, 0, 0, 0]), (st.keyframes.capacity, 1))), 0))
+            return est, rel_est
 
         def errors(st):
-            rot, tr = [], []
-            for slot, t in enumerate(train_t):
-                cams = opt.camera_poses(st.params, st.keyframes, slot)
-                for i in range(k):
-                    gt_i = jaxlie.SE3(jnp.asarray(cam_from_world[t, i]))
-                    e = jaxlie.SE3(cams[i]) @ gt_i.inverse()
-                    e_w = (jaxlie.SE3(cams[i]).inverse().translation()
-                           - gt_i.inverse().translation())
-                    rot.append(float(jnp.linalg.norm(e.rotation().log())))
-                    tr.append(float(jnp.linalg.norm(e_w)))
-            return float(np.rad2deg(np.mean(rot))), float(100 * np.mean(tr))
+            est, rel_est = _est_poses(st)
+            return pose_errors(est, cam_from_world[train_t], central, rel_est, rel)
 
         st0 = fresh(cfg, pert)
         for slot, t in enumerate(train_t):
             st0 = opt.add_keyframe(st0, slot, images[t], pert["central"][slot])
         before = errors(st0)
+        c0 = time.process_time()
         st, ss, n, secs = stream(cfg, True, args.seed, perturb=pert)
+        cpu_s = time.process_time() - c0
         after = errors(st)
+        if args.save_poses:
+            np.savez(args.save_poses, gt=cam_from_world[train_t], central=central, rel_gt=rel,
+                     **{f"{w}_{n_}": a for w, s_ in (("before", st0), ("after", st))
+                        for n_, a in zip(("est", "rel"), _est_poses(s_), strict=True)})
         p = _psnr_test(st, test_poses, test_images, intr, render_test)
-        _emit(figure="pose_refinement", steps=n, rot_err_deg_before=before[0],
-              trans_err_cm_before=before[1], rot_err_deg_after=after[0],
-              trans_err_cm_after=after[1], psnr_test_gt_poses=p, seconds=secs,
+        _emit(figure="pose_refinement", steps=n,
+              rot_err_deg_before=before["none"]["rot_deg"],
+              trans_err_cm_before=before["none"]["centre_cm"],
+              rot_err_deg_after=after["none"]["rot_deg"],
+              trans_err_cm_after=after["none"]["centre_cm"],
+              before=before, after=after,
+              metric="mean over keyframes x cameras of the rotation angle and camera-centre "
+                     "distance to GT; 'none' absolute, 'se3'/'sim3' after aligning the "
+                     "central cameras (Umeyama on centres + 1 m axis points; applied to "
+                     "every camera); 'rpe' "
+                     "consecutive central keyframes; 'rel' cam_from_central of non-central "
+                     "cameras (gauge-free)",
+              psnr_test_gt_poses=p, seconds=secs, cpu_seconds=cpu_s,
+              steps_per_keyframe=np.percentile(np.asarray(ss.steps)[: len(train_t)],
+                                               [0, 50, 100]).tolist(),
               lr_pose_rot=args.lr_pose_rot, lr_pose_trans_scene_units=args.lr_pose_trans,
+              lr_rel_rot=cfg.lr_rel_rot, lr_rel_trans_scene_units=cfg.lr_rel_trans,
+              lazy_keyframe_adam=cfg.lazy_keyframe_adam, insert_gt_poses=args.insert_gt_poses,
               scene_scale=scene_scale)
     _emit(figure="meta", uptime_str=subprocess.run(["uptime"], capture_output=True,
                                                    text=True).stdout.strip(),
@@ -400,6 +498,18 @@ def main():
     ap.add_argument("--ceiling_factor", type=int, default=20)
     ap.add_argument("--lr_pose_rot", type=float, default=1e-3)
     ap.add_argument("--lr_pose_trans", type=float, default=4e-4)
+    ap.add_argument("--lr_rel_rot", type=float, default=0.0,
+                    help="pose figure: cam_from_central rotation lr (0: --lr_pose_rot)")
+    ap.add_argument("--lr_rel_trans", type=float, default=0.0,
+                    help="pose figure: cam_from_central translation lr (0: --lr_pose_trans)")
+    ap.add_argument("--insert_gt_poses", type=int, default=0,
+                    help="pose figure diagnostic: insert each keyframe's Gaussians from its "
+                         "GT cameras (the optimisation still starts from the perturbed poses)")
+    ap.add_argument("--lazy_keyframe_adam", type=int,
+                    default=int(opt.OptimConfig().lazy_keyframe_adam),
+                    help="pose figure: 1 lazy Adam rows for keyframe poses, 0 plain Adam")
+    ap.add_argument("--save_poses", default="",
+                    help="pose figure: .npz of GT / estimated poses before and after")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scheduling", default="both", choices=("both", "on", "off"),
                     help="on_the_fly figure: which scheduler settings to run")
