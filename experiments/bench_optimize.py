@@ -168,9 +168,10 @@ def _wfc(p7):
     return m.reshape(np.shape(p7)[:-1] + (4, 4))
 
 
-def _angle_deg(r):
-    c = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.rad2deg(np.arccos(np.clip(c, -1.0, 1.0)))
+def _mean_angle_deg(rot_ref, rot_est):
+    """Mean angle (deg) of ``rot_refᵀ rot_est`` over ``[..., 3, 3]`` rotations."""
+    rel = np.swapaxes(rot_ref, -1, -2) @ rot_est
+    return float(np.mean(jm.rotation_angle_deg(rel)))
 
 
 def _align(e, g, with_scale, lever=1.0):
@@ -206,19 +207,19 @@ def pose_errors(est, gt, central, rel_est, rel_gt):
         c = s * e[..., :3, 3] @ r.T + t
         rot = r @ e[..., :3, :3]
         out[mode] = {
-            "rot_deg": float(np.mean(_angle_deg(np.swapaxes(g[..., :3, :3], -1, -2) @ rot))),
+            "rot_deg": _mean_angle_deg(g[..., :3, :3], rot),
             "centre_cm": float(100 * np.mean(np.linalg.norm(c - g[..., :3, 3], axis=-1))),
             "scale": float(s)}
     ec, gc = e[:, central], g[:, central]
     de = np.linalg.inv(ec[:-1]) @ ec[1:]
     dg = np.linalg.inv(gc[:-1]) @ gc[1:]
     err = np.linalg.inv(dg) @ de
-    out["rpe"] = {"rot_deg": float(np.mean(_angle_deg(err[:, :3, :3]))),
+    out["rpe"] = {"rot_deg": float(np.mean(jm.rotation_angle_deg(err[:, :3, :3]))),
                   "trans_cm": float(100 * np.mean(np.linalg.norm(err[:, :3, 3], axis=-1)))}
     nc = [k for k in range(e.shape[1]) if k != central]
     re, rg = _wfc(np.asarray(rel_est)[nc]), _wfc(np.asarray(rel_gt)[nc])
     out["rel"] = {
-        "rot_deg": float(np.mean(_angle_deg(np.swapaxes(rg[:, :3, :3], -1, -2) @ re[:, :3, :3]))),
+        "rot_deg": _mean_angle_deg(rg[:, :3, :3], re[:, :3, :3]),
         "centre_cm": float(100 * np.mean(np.linalg.norm(re[:, :3, 3] - rg[:, :3, 3], axis=-1)))}
     return out
 
