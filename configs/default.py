@@ -98,6 +98,7 @@ def get_config() -> ml_collections.ConfigDict:
 
     config.scheduler = ml_collections.ConfigDict()
     config.scheduler.tau_f = 2.0
+    config.scheduler.power = 1.0
 
     config.checkpoint = ml_collections.ConfigDict()
     config.checkpoint.every = 10  # keyframes (0: only at the end and on Ctrl-C)

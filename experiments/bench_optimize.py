@@ -280,7 +280,8 @@ def run(args):
 
     def stream(config, scheduling, seed, perturb=None):
         s = sch.frequency_scheduler(sch.SchedulerConfig(
-            num_levels=3, scheduling=scheduling, steps_per_level=args.steps_per_level))
+            num_levels=3, scheduling=scheduling, steps_per_level=args.steps_per_level,
+            power=args.power))
         upd = jax.jit(s.update)
         sample = jax.jit(s.sample)
         st = fresh(config, perturb)
@@ -496,6 +497,8 @@ def main():
     ap.add_argument("--fill_stride", type=int, default=5)
     ap.add_argument("--sky_depth", type=float, default=300.0)
     ap.add_argument("--steps_per_level", type=int, default=3)
+    ap.add_argument("--power", type=float, default=sch.SchedulerConfig.power,
+                    help="on_the_fly figure: keyframes drawn proportional to r ** power")
     ap.add_argument("--ceiling_factor", type=int, default=20)
     ap.add_argument("--lr_pose_rot", type=float, default=1e-3)
     ap.add_argument("--lr_pose_trans", type=float, default=4e-4)

@@ -151,6 +151,7 @@ def pipeline_config(config):
         optim=optim,
         scheduler=sch.SchedulerConfig(num_levels=len(c.optim.lod_factors),
                                       tau_f=float(c.scheduler.tau_f),
+                                      power=float(c.scheduler.get("power", 1.0)),
                                       scheduling=not ab.no_scheduling),
         refine_iters=int(c.optim.refine_iters), sh_degree=int(c.optim.sh_degree),
         max_visible=int(c.optim.get("max_visible", 0)),

@@ -43,6 +43,13 @@ pass, before the Adam update). A newly added keyframe has no render yet: its ``r
 starts at ``initial_r`` (default: the largest ``r`` in the buffer, at least
 ``2 τ_f``), so new keyframes are drawn soon.
 
+``SchedulerConfig.power`` draws keyframes ``∝ r ** power`` (1, the default, is Eq. 9).
+On the default run (street/front3, 60 timesteps, 415 steps) a converged keyframe has
+``r ≈ 1.3`` and the least trained ones 1.7–2.3, so ``∝ r`` is nearly uniform; sharper
+weights did not help: held-out PSNR 25.41 / 25.29 / 25.29 / 24.43 / 23.99 dB for
+power 0 (uniform draws, the LOD test kept) / 0.5 / 1 / 4 / 8. What the scheduler buys
+there is the LOD schedule, not the draws.
+
 ``scheduling=False`` is the ablation: uniform sampling over valid keyframes and a fixed
 LOD schedule (one level finer after every ``steps_per_level`` steps of that keyframe).
 
@@ -137,6 +144,9 @@ class SchedulerConfig:
     """Fixed schedule only: steps of a keyframe at a level before it moves finer."""
     initial_r: float | None = None
     """``r`` of a new keyframe; None = max(largest r in the buffer, 2 tau_f)."""
+    power: float = 1.0
+    """Keyframes are drawn ``∝ r ** power`` (1: the paper's Eq. 9 weights). See
+    `sampling_weights`."""
 
 
 class SchedulerState(eqx.Module):
@@ -227,19 +237,28 @@ def frequency_scheduler(config: SchedulerConfig = SchedulerConfig()) -> Frequenc
         )
 
     def sample(state: SchedulerState, key: Array) -> Array:
-        """Draw one keyframe slot ``[] int32``: ∝ ``r`` (scheduling) or uniform, valid only."""
-        if config.scheduling:
-            w = jnp.where(state.valid, jnp.maximum(state.r, 0.0), 0.0)
-        else:
-            w = state.valid.astype(jnp.float32)
-        logits = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
+        """Draw one keyframe slot ``[] int32``: ∝ ``r ** power`` (scheduling) or uniform,
+        valid slots only."""
+        logits = _log_weights(state, config.scheduling, config.power)
         return jax.random.categorical(key, logits).astype(jnp.int32)
 
     return FrequencyScheduler(init, add, update, sample, config)
 
 
-def sampling_probabilities(state: SchedulerState, scheduling: bool = True) -> Array:
+def _log_weights(state: SchedulerState, scheduling: bool, power: float) -> Array:
+    """``[C]`` log sampling weights: ``power · log r`` (scheduling) or 0, ``-inf`` for
+    invalid slots (and slots with ``r <= 0``). In log space so a large ``power`` cannot
+    overflow."""
+    if scheduling:
+        ok = state.valid & (state.r > 0)
+        lw = float(power) * jnp.log(jnp.where(ok, state.r, 1.0))
+    else:
+        ok = state.valid
+        lw = jnp.zeros(state.r.shape, jnp.float32)
+    return jnp.where(ok, lw, -jnp.inf)
+
+
+def sampling_probabilities(state: SchedulerState, scheduling: bool = True,
+                           power: float = 1.0) -> Array:
     """``[C]`` probabilities `sample` draws from (for tests and diagnostics)."""
-    w = jnp.where(state.valid, jnp.maximum(state.r, 0.0), 0.0) if scheduling else (
-        state.valid.astype(jnp.float32))
-    return w / jnp.maximum(jnp.sum(w), 1e-30)
+    return jax.nn.softmax(_log_weights(state, scheduling, power))

@@ -98,6 +98,16 @@ def test_sampling_follows_weights_and_uniform_ablation():
     draws = np.asarray(jax.vmap(lambda k: u.sample(state, k))(keys))
     freq = np.bincount(draws, minlength=4) / draws.size
     np.testing.assert_allclose(freq, [1 / 3, 1 / 3, 1 / 3, 0.0], atol=0.015)
+    # power p: drawn ∝ r ** p (NumPy weights), also where r ** p overflows float32
+    for p in (2.0, 60.0):
+        sp = sch.frequency_scheduler(sch.SchedulerConfig(power=p))
+        want = np.array([1.0, 3.0, 6.0]) ** p
+        want = np.append(want / want.sum(), 0.0)
+        np.testing.assert_allclose(np.asarray(sch.sampling_probabilities(state, power=p)),
+                                   want, atol=1e-6)
+        draws = np.asarray(jax.vmap(lambda k, sp=sp: sp.sample(state, k))(keys))
+        np.testing.assert_allclose(np.bincount(draws, minlength=4) / draws.size, want,
+                                   atol=0.015)
 
 
 def test_fixed_schedule_without_scheduling():
