@@ -74,6 +74,12 @@ def get_config() -> ml_collections.ConfigDict:
     config.optim.prune_every = 50
     config.optim.optimize_poses = True
     config.optim.exposure = False
+    # Adam learning rates per parameter group (`jaxrig.optimize.OptimConfig.lr_*`; the
+    # peer's, see NOTES.md). Positions and pose translations are in scene units (scaled
+    # by the scene size), the rest per unit of the raw parameter.
+    config.optim.lr = ml_collections.ConfigDict(dict(
+        means=5e-5, log_scales=0.01, quats=2e-3, opacity=0.1, sh_dc=5e-3, sh_rest=2.5e-4,
+        pose_trans=1e-4, pose_rot=1e-4, rel_trans=1e-4, rel_rot=1e-4, exposure=5e-4))
     config.optim.sh_degree = 0
     # One capacity bucket for the whole default run: every growth recompiles the training
     # step (one compile per LOD level, ~50 s each at load 9 on 2 cores).

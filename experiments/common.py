@@ -126,13 +126,15 @@ def pipeline_config(config):
                                             if "single_ba" in fields else {}))
         except ImportError:
             track = None
-    lr_rel = {"lr_rel_trans": 0.0, "lr_rel_rot": 0.0} if ab.no_camera_align else {}
+    lrs = {f"lr_{k}": float(v) for k, v in c.optim.get("lr", {}).items()}
+    if ab.no_camera_align:
+        lrs.update(lr_rel_trans=0.0, lr_rel_rot=0.0)
     optim = opt.OptimConfig(lod_factors=tuple(c.optim.lod_factors),
                             prune_every=int(c.optim.prune_every),
                             optimize_poses=bool(c.optim.optimize_poses),
                             exposure=bool(c.optim.exposure),
                             max_intersections=int(c.optim.get("max_intersections", 0)) or None,
-                            **lr_rel)
+                            **lrs)
     return pl.PipelineConfig(
         pose_source=c.pose.source, mode=c.mode, test_every=int(c.data.test_every),
         test_offset=int(c.data.test_offset), keyframe_every=int(c.pose.keyframe_every),
