@@ -8,6 +8,7 @@ and where files are written.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import os
@@ -527,13 +528,17 @@ def export_renders(out_dir: str, pipe) -> int:
     rel = pl_rel(pipe)
     from jaxrig.pipeline import _compose
 
-    n = 0
-    for t in pipe.test_timesteps:
-        if t not in pipe.test_images:
-            continue
+    g = pipe.state.gaussians()
+    ts = [t for t in pipe.test_timesteps if t in pipe.test_images]
+
+    def render(t):
         poses = _compose(rel, jnp.asarray(pipe.trajectory[t], jnp.float32))
-        rgb = np.asarray(pipe.steps.views(pipe.state.gaussians(), poses,
-                                          pipe.state.optim.keyframes.intrinsics))
+        return np.asarray(pipe.steps.views(g, poses, pipe.state.optim.keyframes.intrinsics))
+
+    n = 0
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:  # as `export_video`
+        renders = list(pool.map(render, ts))
+    for t, rgb in zip(ts, renders, strict=True):
         for k, name in enumerate(pipe.names):
             img = np.concatenate([(rgb[k] * 255).round().astype(np.uint8),
                                   pipe.test_images[t][k]], axis=1)
@@ -550,18 +555,22 @@ def export_video(path: str, pipe, fps: int = 10) -> int:
     intr = pipe.state.optim.keyframes.intrinsics
     import jax.numpy as jnp
 
+    g = pipe.state.gaussians()
+
+    def frame(t):
+        rgb = np.asarray(pipe.steps.views(g, jnp.asarray(poses[t]), intr))
+        img = (np.concatenate(list(rgb), axis=1) * 255).round().astype(np.uint8)
+        h, w = img.shape[:2]
+        return img[: h - h % 2, : w - w % 2]
+
     frames = 0
     writer = imageio.get_writer(path, fps=fps, codec="libx264", quality=7,
                                 macro_block_size=2)
-    try:
-        for t in sorted(poses):
-            rgb = np.asarray(pipe.steps.views(pipe.state.gaussians(), jnp.asarray(poses[t]),
-                                              intr))
-            img = (np.concatenate(list(rgb), axis=1) * 255).round().astype(np.uint8)
-            h, w = img.shape[:2]
-            img = img[: h - h % 2, : w - w % 2]
-            writer.append_data(img)
-            frames += 1
+    try:  # two renders in flight (`ViewRenderer` is thread-safe), frames written in order
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            for img in pool.map(frame, sorted(poses)):
+                writer.append_data(img)
+                frames += 1
     finally:
         writer.close()
     return frames

@@ -409,6 +409,7 @@ class ViewRenderer:
         self.width, self.height = int(width), int(height)
         self.capacity = int(minimum)
         self.headroom = float(headroom)
+        self._lock = threading.Lock()
         self._count = jax.jit(functools.partial(view_intersections, width=self.width,
                                                 height=self.height))
         self._render = jax.jit(functools.partial(render_views, width=self.width,
@@ -417,10 +418,11 @@ class ViewRenderer:
 
     def __call__(self, gaussians: Gaussians, cam_from_world: Array, intrinsics: Array) -> Array:
         need = int(jnp.max(self._count(gaussians, cam_from_world, intrinsics)))
-        if need > self.capacity:
-            self.capacity = opt.intersection_bucket(need, self.headroom)
-        return self._render(gaussians, cam_from_world, intrinsics,
-                            max_intersections=self.capacity)
+        with self._lock:  # callers may render from several threads (`export_video`)
+            if need > self.capacity:
+                self.capacity = opt.intersection_bucket(need, self.headroom)
+            cap = self.capacity
+        return self._render(gaussians, cam_from_world, intrinsics, max_intersections=cap)
 
     def _cache_size(self) -> int:
         return int(self._render._cache_size())
