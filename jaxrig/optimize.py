@@ -166,7 +166,9 @@ class KeyframeBuffer(eqx.Module):
     ``cam_from_central [K, 7]`` initial relative transforms (identity for the central
     camera); ``intrinsics [K, 4]`` full-resolution ``(fx, fy, cx, cy)``;
     ``depths [C, K, H, W] float32`` optional depth targets (camera z, inf/NaN = none);
-    ``valid [C] bool``; ``central`` the central camera index (static).
+    ``valid [C] bool``; ``central [] int32`` the central camera index (traced, not
+    static: the compiled step does not depend on which camera the bootstrap picks, so
+    it can be compiled before the bootstrap has finished).
     """
 
     images: Array
@@ -175,7 +177,7 @@ class KeyframeBuffer(eqx.Module):
     intrinsics: Array
     depths: Array | None
     valid: Array
-    central: int = eqx.field(static=True)
+    central: Array
 
     @property
     def capacity(self) -> int:
@@ -344,7 +346,7 @@ def init_state(
         intrinsics=jnp.asarray(intrinsics, jnp.float32),
         depths=jnp.full((c, k, h, w), jnp.inf, jnp.float32) if with_depths else None,
         valid=jnp.zeros((c,), bool),
-        central=int(central),
+        central=jnp.asarray(int(central), jnp.int32),
     )
     g = gaussians
     ex = jnp.concatenate([jnp.eye(3), jnp.zeros((3, 1))], axis=1).astype(jnp.float32)
