@@ -221,6 +221,25 @@ def test_second_step_same_bucket_does_not_recompile():
     assert STEP._cache_size() == size + 1
 
 
+def test_step_compiled_for_one_rig_serves_another_central_camera():
+    """The pipeline compiles the step before the bootstrap picks the central camera and
+    the rig (a placeholder state of the same shapes): the step depends on neither."""
+    g = _gaussians(n=250, capacity=CAP)
+    st = _state(g, dataclasses.replace(g, means=g.means + 0.02), config=STEP_CONFIG)
+    batch = opt.Batch(jnp.asarray(0, jnp.int32), 1)
+    STEP(st, batch)
+    size = STEP._cache_size()
+    other_central = (CENTRAL + 1) % K
+    rel = np.tile(np.float32([[1, 0, 0, 0, 0, 0, 0]]), (K, 1))
+    rel[CENTRAL] = np.asarray(_se3(5.0, (0.1, 0.0, 0.0)).wxyz_xyz)
+    other = opt.init_state(g, st.keyframes.capacity, (K, H, W), jnp.asarray(rel),
+                           _intrinsics() * 1.1, other_central, STEP_CONFIG)
+    other = opt.add_keyframe(other, 0, np.asarray(st.keyframes.images[0]),
+                             st.keyframes.central_from_world[0])
+    _, m = STEP(other, batch)
+    assert STEP._cache_size() == size and np.isfinite(float(m["loss"]))
+
+
 def test_loss_decreases_on_tiny_scene():
     g = _gaussians(n=250, capacity=CAP)
     rng = np.random.default_rng(3)
