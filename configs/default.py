@@ -74,11 +74,15 @@ def get_config() -> ml_collections.ConfigDict:
     config.optim.prune_every = 50
     config.optim.optimize_poses = True
     config.optim.exposure = False
-    # Adam learning rates per parameter group (`jaxrig.optimize.OptimConfig.lr_*`; the
-    # peer's, see NOTES.md). Positions and pose translations are in scene units (scaled
-    # by the scene size), the rest per unit of the raw parameter.
+    # Adam learning rates per parameter group (`jaxrig.optimize.OptimConfig.lr_*`).
+    # Positions and pose translations are in scene units (scaled by the scene size), the
+    # rest per unit of the raw parameter. OptimConfig's defaults are the peer's (NOTES.md,
+    # tuned for 30 steps per keyframe); with 10 here, means / scales / rotations / DC
+    # colour move faster. Held-out PSNR of the default run, peer's -> these: 25.29 ->
+    # 25.61 dB (scene_seed=1: 24.50 -> 24.66); x2-3: 25.53, x3-6: 25.02, DC colour x3
+    # alone: 25.39.
     config.optim.lr = ml_collections.ConfigDict(dict(
-        means=5e-5, log_scales=0.01, quats=2e-3, opacity=0.1, sh_dc=5e-3, sh_rest=2.5e-4,
+        means=1e-4, log_scales=0.015, quats=3e-3, opacity=0.1, sh_dc=0.01, sh_rest=2.5e-4,
         pose_trans=1e-4, pose_rot=1e-4, rel_trans=1e-4, rel_rot=1e-4, exposure=5e-4))
     config.optim.sh_degree = 0
     # One capacity bucket for the whole default run: every growth recompiles the training

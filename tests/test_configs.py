@@ -20,10 +20,9 @@ def test_every_config_builds_a_pipeline_config(name):
 
 def test_learning_rates_reach_the_optimiser():
     config = importlib.import_module("configs.default").get_config()
-    defaults = opt.OptimConfig()
     pc = common.pipeline_config(config)
-    for k in config.optim.lr:  # the config's defaults are OptimConfig's
-        assert getattr(pc.optim, f"lr_{k}") == getattr(defaults, f"lr_{k}"), k
+    for k, v in config.optim.lr.items():
+        assert getattr(pc.optim, f"lr_{k}") == v, k
     fields = {f.name for f in dataclasses.fields(opt.OptimConfig)}
     assert {f"lr_{k}" for k in config.optim.lr} <= fields
     config.optim.lr.sh_dc = 0.02
