@@ -920,15 +920,6 @@ class Pipeline:
                               jnp.asarray(rig.cam_from_central), jnp.asarray(rig.intrinsics),
                               rig.central, optim_cfg)
 
-    def _placeholder_rig(self) -> Rig:
-        """A rig of the right shapes (identity transforms, focal = width) for compiling
-        ahead of the bootstrap."""
-        k = len(self.names)
-        intr = np.tile(np.float32([[self.width, self.width, self.width / 2,
-                                    self.height / 2]]), (k, 1))
-        rel = np.tile(np.float32([[1, 0, 0, 0, 0, 0, 0]]), (k, 1))
-        return Rig(self.names, 0, intr, rel)
-
     def _init_state(self, rig: Rig) -> None:
         c = self.config
         optim = self._initial_optim(rig)
@@ -942,8 +933,7 @@ class Pipeline:
         self.rig = rig
         # compile keyframe 0's mapping steps and every LOD level's training step in the
         # background while the first keyframes compute (a level is otherwise compiled
-        # only when the scheduler first reaches it); in track mode they were queued
-        # before the bootstrap and this queues nothing new
+        # only when the scheduler first reaches it)
         self._prewarm_mapping(self.state.optim)
 
     def close(self) -> None:
@@ -1044,8 +1034,6 @@ class Pipeline:
         if self.is_test(t):
             self.test_images[t] = [np.asarray(im) for im in frame.images]
         if not self.bootstrapped:
-            if self._seen == 1 and self.config.pose_source == "track":
-                self._prewarm_mapping(self._initial_optim(self._placeholder_rig()))
             self._pending.append(frame)
             need = self.config.bootstrap.n_init
             if self.config.pose_source == "gt":
@@ -1278,22 +1266,20 @@ class Pipeline:
                 jnp.float32(lo), jnp.float32(hi))
 
     def _prewarm_mapping(self, optim: opt.OptimState) -> None:
-        """Queue the compiles of keyframe 0's mapping steps (depth, keyframe render,
-        insertion, fill, the training step at every LOD level) on the background
-        compiler. Called with a placeholder state before the bootstrap (track mode):
-        their shapes and static settings follow from the config and the image size
-        alone (the central camera is a traced index, the bootstrap's gauge scale is 1),
-        so they compile on the idle core while the bootstrap runs on this one. Values do
-        not matter; the executables are the ones the stream then runs."""
+        """Queue the compiles of keyframe 0's mapping steps on the background compiler,
+        in the order keyframe 0 needs them: depth, keyframe render, insertion, fill, then
+        the training step at every LOD level. Only shapes and static settings matter
+        (the arguments are zeros of the right shapes); the executables are the ones the
+        stream then runs.
+
+        Measured on the default run: queueing these before the bootstrap instead (its
+        compiles then overlap them) made the bootstrap 30 -> 77-81 s and the whole job
+        slower (7:21 vs 6:31 at cold caches): on 2 cores a compile beside the
+        bootstrap's XLA work only adds contention."""
         st = self.steps
         pre = st.prewarm
         if pre is None:
             return
-        for lvl in range(len(self.config.optim.lod_factors)):
-            st.train.prewarm_level(optim, lvl)
-        full = len(self.config.optim.lod_factors) - 1
-        if full in st.render_kf.capacities:
-            st.render_kf.prewarm_bucket(optim, full, st.render_kf.capacities[full])
         k = len(self.names)
         zeros = functools.partial(jax.tree.map, lambda a: jnp.zeros(a.shape, a.dtype))
         dargs = self._depth_args(optim, 0, np.zeros((k, self.height, self.width, 3), np.uint8))
@@ -1304,10 +1290,15 @@ class Pipeline:
         alpha = jnp.zeros((k, self.height, self.width), jnp.float32)
         sky = jnp.float32(1.0)
         pre.submit(("depth",), lambda: st.depth.lower(*dargs).compile())
+        full = len(self.config.optim.lod_factors) - 1
+        if full in st.render_kf.capacities:
+            st.render_kf.prewarm_bucket(optim, full, st.render_kf.capacities[full])
         pre.submit(("insert",), lambda: st.insert.lower(
             g, images, cams, intr, rgb, dres.depth, dres.confidence, dres.valid).compile())
         pre.submit(("fill",), lambda: st.fill.lower(
             g, images, cams, intr, alpha, dres.depth, dres.valid, sky).compile())
+        for lvl in range(len(self.config.optim.lod_factors)):
+            st.train.prewarm_level(optim, lvl)
 
     def _optimize(self, optim, sched, key, n: int):
         """``n`` scheduled training steps: ``(optim, sched, key, last metrics, levels)``."""
