@@ -146,7 +146,7 @@ class SchedulerConfig:
     """``r`` of a new keyframe; None = max(largest r in the buffer, 2 tau_f)."""
     power: float = 1.0
     """Keyframes are drawn ``∝ r ** power`` (1: the paper's Eq. 9 weights). See
-    `sampling_weights`."""
+    `sampling_probabilities`."""
 
 
 class SchedulerState(eqx.Module):
@@ -260,5 +260,8 @@ def _log_weights(state: SchedulerState, scheduling: bool, power: float) -> Array
 
 def sampling_probabilities(state: SchedulerState, scheduling: bool = True,
                            power: float = 1.0) -> Array:
-    """``[C]`` probabilities `sample` draws from (for tests and diagnostics)."""
-    return jax.nn.softmax(_log_weights(state, scheduling, power))
+    """``[C]`` probabilities `sample` draws from (for tests and diagnostics); all zero
+    when no slot can be drawn."""
+    lw = _log_weights(state, scheduling, power)
+    p = jax.nn.softmax(jnp.where(jnp.isfinite(lw), lw, -1e30))
+    return jnp.where(jnp.isfinite(lw), p, 0.0)

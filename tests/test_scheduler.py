@@ -98,6 +98,8 @@ def test_sampling_follows_weights_and_uniform_ablation():
     draws = np.asarray(jax.vmap(lambda k: u.sample(state, k))(keys))
     freq = np.bincount(draws, minlength=4) / draws.size
     np.testing.assert_allclose(freq, [1 / 3, 1 / 3, 1 / 3, 0.0], atol=0.015)
+    empty = s.init(3)
+    np.testing.assert_array_equal(np.asarray(sch.sampling_probabilities(empty)), 0.0)
     # power p: drawn ∝ r ** p (NumPy weights), also where r ** p overflows float32
     for p in (2.0, 60.0):
         sp = sch.frequency_scheduler(sch.SchedulerConfig(power=p))
