@@ -167,7 +167,8 @@ class KeyframeBuffer(eqx.Module):
     camera); ``intrinsics [K, 4]`` full-resolution ``(fx, fy, cx, cy)``;
     ``depths [C, K, H, W] float32`` optional depth targets (camera z, inf/NaN = none);
     ``valid [C] bool``; ``central [] int32`` the central camera index (traced, not
-    static: the compiled step does not depend on which camera the bootstrap picks).
+    static: the compiled step does not depend on which camera the bootstrap picks, so
+    it can be compiled before the bootstrap has finished).
     """
 
     images: Array

@@ -909,16 +909,29 @@ class Pipeline:
 
     # ------------------------------------------------------------------ setup
 
-    def _init_state(self, rig: Rig) -> None:
+    def _initial_optim(self, rig: Rig) -> opt.OptimState:
         c = self.config
         k = len(self.names)
         optim_cfg = dataclasses.replace(
             c.optim, scene_scale=float(self.scene_scale),
             prune_max_radius=c.prune_max_radius_frac * self.width)
         g = Gaussians.empty(c.gaussian_capacity, c.sh_degree)
-        optim = opt.init_state(g, c.keyframe_capacity, (k, self.height, self.width),
-                               jnp.asarray(rig.cam_from_central), jnp.asarray(rig.intrinsics),
-                               rig.central, optim_cfg)
+        return opt.init_state(g, c.keyframe_capacity, (k, self.height, self.width),
+                              jnp.asarray(rig.cam_from_central), jnp.asarray(rig.intrinsics),
+                              rig.central, optim_cfg)
+
+    def _placeholder_rig(self) -> Rig:
+        """A rig of the right shapes (identity transforms, focal = width) for compiling
+        ahead of the bootstrap."""
+        k = len(self.names)
+        intr = np.tile(np.float32([[self.width, self.width, self.width / 2,
+                                    self.height / 2]]), (k, 1))
+        rel = np.tile(np.float32([[1, 0, 0, 0, 0, 0, 0]]), (k, 1))
+        return Rig(self.names, 0, intr, rel)
+
+    def _init_state(self, rig: Rig) -> None:
+        c = self.config
+        optim = self._initial_optim(rig)
         s = sch.frequency_scheduler(c.scheduler)
         self.state = ReconState(
             optim=optim, sched=s.init(c.keyframe_capacity),
@@ -927,13 +940,11 @@ class Pipeline:
             num_keyframes=jnp.zeros((), jnp.int32), timestep=jnp.asarray(-1, jnp.int32),
             peak_gaussians=jnp.zeros((), jnp.int32))
         self.rig = rig
-        # compile every LOD level's training step (and the keyframe render) in the
-        # background while the first keyframes compute: a level is otherwise compiled
-        # only when the scheduler first reaches it
-        tr = self.steps.train
-        if self.steps.prewarm is not None:
-            for lvl in range(len(c.optim.lod_factors)):
-                tr.prewarm_level(self.state.optim, lvl)
+        # compile keyframe 0's mapping steps and every LOD level's training step in the
+        # background while the first keyframes compute (a level is otherwise compiled
+        # only when the scheduler first reaches it); in track mode they were queued
+        # before the bootstrap and this queues nothing new
+        self._prewarm_mapping(self.state.optim)
 
     def close(self) -> None:
         """Stop compiling ahead (waits for a compile in flight); the pipeline stays usable."""
@@ -1033,6 +1044,8 @@ class Pipeline:
         if self.is_test(t):
             self.test_images[t] = [np.asarray(im) for im in frame.images]
         if not self.bootstrapped:
+            if self._seen == 1 and self.config.pose_source == "track":
+                self._prewarm_mapping(self._initial_optim(self._placeholder_rig()))
             self._pending.append(frame)
             need = self.config.bootstrap.n_init
             if self.config.pose_source == "gt":
@@ -1181,18 +1194,12 @@ class Pipeline:
         # ---- depth (plane sweep against the previous keyframes and the other cameras)
         t0 = time.perf_counter()
         kf = optim.keyframes
-        cams7 = opt.camera_poses(optim.params, kf, slot)
-        cams = jax.vmap(_se3_mat)(cams7)
-        p = c.depth.prev_keyframes
-        prev_slots = [max(slot - 1 - j, 0) for j in range(p)]
-        prev_valid = jnp.asarray([slot - 1 - j >= 0 for j in range(p)])
-        prev_imgs = jnp.stack([kf.images[s_] for s_ in prev_slots]).astype(jnp.float32) / 255.0
-        prev_cams = jnp.stack([jax.vmap(_se3_mat)(opt.camera_poses(optim.params, kf, s_))
-                               for s_ in prev_slots])
-        images = jnp.asarray(images_u8, jnp.float32) / 255.0
+        dargs = self._depth_args(optim, slot, images_u8)
+        images, cams = dargs[0], dargs[2]
         lo, hi = self.depth_range
-        dres = st.depth(images, kf.intrinsics, cams, prev_imgs, prev_cams, prev_valid,
-                        jnp.float32(lo), jnp.float32(hi))
+        if st.prewarm is not None:
+            st.prewarm.wait(("depth",))
+        dres = st.depth(*dargs)
         jax.block_until_ready(dres.depth)
         ms["depth"] = 1e3 * (time.perf_counter() - t0)
         _debug("depth", ms)
@@ -1203,6 +1210,8 @@ class Pipeline:
         g = optim.gaussians()
         k = images.shape[0]
         g = self._ensure_free(g, k * c.insert.max_samples)
+        if st.prewarm is not None:
+            st.prewarm.wait(("insert",))
         g, cnt = st.insert(g, images, cams, kf.intrinsics, renders, dres.depth,
                            dres.confidence, dres.valid)
         n_fill = 0
@@ -1211,6 +1220,8 @@ class Pipeline:
             g = self._ensure_free(g, k * len(range(s_ // 2, self.height, s_))
                                   * len(range(s_ // 2, self.width, s_)))
             sky = jnp.float32(c.depth.sky_factor * hi)
+            if st.prewarm is not None:
+                st.prewarm.wait(("fill",))
             g, nf = st.fill(g, images, cams, kf.intrinsics, alpha, dres.depth, dres.valid, sky)
             n_fill = int(nf)
         optim = opt.set_gaussians(optim, g)
@@ -1247,6 +1258,61 @@ class Pipeline:
                    "visible_capacity": (None if st.train.visible is None else
                                         {str(k): v for k, v in sorted(st.train.visible.items())})}
         return state, ms, metrics
+
+    def _depth_args(self, optim, slot: int, images_u8) -> tuple:
+        """`Steps.depth`'s arguments for keyframe ``slot`` (already in ``optim``) whose
+        images are ``images_u8 [K, H, W, 3]``: its camera poses, the previous
+        ``prev_keyframes`` keyframes (padded with slot 0, marked invalid) and the sweep
+        range."""
+        kf = optim.keyframes
+        cams = jax.vmap(_se3_mat)(opt.camera_poses(optim.params, kf, slot))
+        p = self.config.depth.prev_keyframes
+        prev_slots = [max(slot - 1 - j, 0) for j in range(p)]
+        prev_valid = jnp.asarray([slot - 1 - j >= 0 for j in range(p)])
+        prev_imgs = jnp.stack([kf.images[s_] for s_ in prev_slots]).astype(jnp.float32) / 255.0
+        prev_cams = jnp.stack([jax.vmap(_se3_mat)(opt.camera_poses(optim.params, kf, s_))
+                               for s_ in prev_slots])
+        images = jnp.asarray(images_u8, jnp.float32) / 255.0
+        lo, hi = self.depth_range
+        return (images, kf.intrinsics, cams, prev_imgs, prev_cams, prev_valid,
+                jnp.float32(lo), jnp.float32(hi))
+
+    def _prewarm_mapping(self, optim: opt.OptimState) -> None:
+        """Queue the compiles of keyframe 0's mapping steps (depth, keyframe render,
+        insertion, fill, the training step at every LOD level) on the background
+        compiler. Called with a placeholder state before the bootstrap (track mode):
+        their shapes and static settings follow from the config and the image size
+        alone (the central camera is a traced index, the bootstrap's gauge scale is 1),
+        so they compile on the idle core while the bootstrap runs on this one. Values do
+        not matter; the executables are the ones the stream then runs.
+
+        Measured on the default run at cold caches, two runs in the same machine state
+        (scene generation 22.4 / 22.6 s): 7:21 with this against 7:56 with only the
+        training levels queued after the bootstrap (CPU 740 against 783 s); the
+        bootstrap slows 39 -> 81 s, keyframe 0 goes 54 -> 3 s."""
+        st = self.steps
+        pre = st.prewarm
+        if pre is None:
+            return
+        for lvl in range(len(self.config.optim.lod_factors)):
+            st.train.prewarm_level(optim, lvl)
+        full = len(self.config.optim.lod_factors) - 1
+        if full in st.render_kf.capacities:
+            st.render_kf.prewarm_bucket(optim, full, st.render_kf.capacities[full])
+        k = len(self.names)
+        zeros = functools.partial(jax.tree.map, lambda a: jnp.zeros(a.shape, a.dtype))
+        dargs = self._depth_args(optim, 0, np.zeros((k, self.height, self.width, 3), np.uint8))
+        images, intr, cams = dargs[:3]
+        dres = zeros(jax.eval_shape(st.depth, *dargs))
+        g = optim.gaussians()
+        rgb = jnp.zeros((k, self.height, self.width, 3), jnp.float32)
+        alpha = jnp.zeros((k, self.height, self.width), jnp.float32)
+        sky = jnp.float32(1.0)
+        pre.submit(("depth",), lambda: st.depth.lower(*dargs).compile())
+        pre.submit(("insert",), lambda: st.insert.lower(
+            g, images, cams, intr, rgb, dres.depth, dres.confidence, dres.valid).compile())
+        pre.submit(("fill",), lambda: st.fill.lower(
+            g, images, cams, intr, alpha, dres.depth, dres.valid, sky).compile())
 
     def _optimize(self, optim, sched, key, n: int):
         """``n`` scheduled training steps: ``(optim, sched, key, last metrics, levels)``."""

@@ -222,8 +222,8 @@ def test_second_step_same_bucket_does_not_recompile():
 
 
 def test_step_compiled_for_one_rig_serves_another_central_camera():
-    """The compiled step depends on the shapes only, not on which camera is central nor
-    on the rig's values (the pipeline's background compiles use zero placeholders)."""
+    """The pipeline compiles the step before the bootstrap picks the central camera and
+    the rig (a placeholder state of the same shapes): the step depends on neither."""
     g = _gaussians(n=250, capacity=CAP)
     st = _state(g, dataclasses.replace(g, means=g.means + 0.02), config=STEP_CONFIG)
     batch = opt.Batch(jnp.asarray(0, jnp.int32), 1)
