@@ -1044,7 +1044,8 @@ class Pipeline:
         if self.is_test(t):
             self.test_images[t] = [np.asarray(im) for im in frame.images]
         if not self.bootstrapped:
-            if self._seen == 1 and self.config.pose_source == "track":
+            if (self._seen == 1 and self.config.pose_source == "track"
+                    and self.steps.prewarm is not None):
                 self._prewarm_mapping(self._initial_optim(self._placeholder_rig()))
             self._pending.append(frame)
             need = self.config.bootstrap.n_init
