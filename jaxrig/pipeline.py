@@ -880,6 +880,7 @@ class Pipeline:
         self.frame_opt_count = 0
         self._train_since_kf = 0
         self._seen = 0
+        self._mapping_prewarmed = False  # `_prewarm_mapping` queued its compiles
 
     # ------------------------------------------------------------------ helpers
 
@@ -943,7 +944,7 @@ class Pipeline:
         # compile keyframe 0's mapping steps and every LOD level's training step in the
         # background while the first keyframes compute (a level is otherwise compiled
         # only when the scheduler first reaches it); in track mode they were queued
-        # before the bootstrap and this queues nothing new
+        # before the bootstrap and this does nothing (no second trace of the depth step)
         self._prewarm_mapping(self.state.optim)
 
     def close(self) -> None:
@@ -1293,8 +1294,9 @@ class Pipeline:
         bootstrap slows 39 -> 81 s, keyframe 0 goes 54 -> 3 s."""
         st = self.steps
         pre = st.prewarm
-        if pre is None:
+        if pre is None or self._mapping_prewarmed:
             return
+        self._mapping_prewarmed = True
         for lvl in range(len(self.config.optim.lod_factors)):
             st.train.prewarm_level(optim, lvl)
         full = len(self.config.optim.lod_factors) - 1
