@@ -15,8 +15,10 @@ so that every try reuses one executable per step):
 1. Features for every (camera, frame) (`jaxrig.features`). A camera frame with fewer
    than ``min_features`` keypoints (black, textureless) → `BootstrapError` naming it.
 2. Pairwise match distances of the first frames → central camera and tree
-   (`jaxrig.rig`). Cameras that overlap nothing at t = 0 get cross-time distances (their
-   frame t against the other cameras' frames t') before the tree gives up on them.
+   (`jaxrig.rig`). Cameras that overlap nothing at t = 0 get two more chances before the
+   tree gives up on them: their same-time matches pooled over the N_init frames under one
+   fundamental matrix (the rig is rigid: a thin overlap strip adds up over frames), and
+   cross-time distances (their frame t against the other cameras' frames t').
 3. Central camera: exhaustive matching of its N_init frames (fundamental-matrix USAC),
    tracks by connected components (tracks visiting a frame twice are dropped), the
    ``max_tracks`` longest kept.
@@ -686,13 +688,16 @@ def bootstrap(
 
 
 def _cross_time_dist(feats, unreached, reached, config):
-    """min over (t, t') of the match distance between cameras u and r."""
+    """Match distance between cameras u and r where frame 0 alone shows no overlap: the
+    smaller of their same-time matches pooled over the frames (`features.rigid_pair_distance`:
+    a thin overlap strip) and the best single frame pair (t, t')."""
     k = len(feats)
     d = np.full((k, k), np.inf)
     T = len(feats[0])
     for u in unreached:
         for r in reached:
-            best = np.inf
+            best = ft.rigid_pair_distance(feats[u], feats[r], config.features)[0] if T > 1 \
+                else np.inf
             for t in range(T):
                 for t2 in range(T):
                     best = min(best, ft.match_pair(feats[u][t], feats[r][t2],

@@ -41,6 +41,7 @@ __all__ = [
     "match",
     "match_distance_matrix",
     "match_pair",
+    "rigid_pair_distance",
     "verify",
 ]
 
@@ -304,6 +305,55 @@ def match_pair(
     else:
         dist = dd + (1.0 - idx.shape[0] / max(min(len(a), len(b)), 1))
     return PairMatch(idx, int(put.shape[0]), model, dist, dd)
+
+
+def rigid_pair_distance(
+    frames_a: list[Features],
+    frames_b: list[Features],
+    config: FeatureConfig = FeatureConfig(),
+    min_inlier_ratio: float = 0.5,
+) -> tuple[float, int]:
+    """Match distance of two rigidly mounted, synchronized cameras over T timesteps.
+
+    The putative matches of every same-time pair ``(frames_a[t], frames_b[t])`` are pooled
+    and verified together with one fundamental matrix: the two cameras' relative pose and
+    intrinsics are the same at every timestep, so true matches of all timesteps share one
+    epipolar geometry. A thin overlap strip (a ring rig's neighbours: ~15-30 matches per
+    frame) then reaches ``min_matches`` on the evidence of several frames. The distance is
+    the module's formula over the pool: mean descriptor distance of the verified matches +
+    ``1 - n_verified / sum_t min(n_a[t], n_b[t])``; ``inf`` below ``min_matches`` or when
+    fewer than ``min_inlier_ratio`` of the pooled putative matches verify. The ratio test
+    matters because a large pool of wrong matches (repeated facade textures) leaves a few
+    dozen that fit *some* fundamental matrix: on the synthetic helmet5 street (8 frames) the
+    true neighbour pairs verified 159-485 matches at ratios 0.79-0.91, the non-overlapping
+    pairs 18-37 at 0.25-0.38.
+
+    Args:
+      frames_a, frames_b: ``[T]`` features of the two cameras at the same timesteps.
+      min_inlier_ratio: fraction of the pooled putative matches that must verify.
+
+    Returns:
+      ``(distance, n_verified)``.
+    """
+    if len(frames_a) != len(frames_b):
+        raise ValueError(f"rigid_pair_distance needs the same timesteps for both cameras "
+                         f"({len(frames_a)} vs {len(frames_b)})")
+    uv_a, uv_b, dd, denom = [], [], [], 0
+    for a, b in zip(frames_a, frames_b, strict=True):
+        if a.method != b.method:
+            raise ValueError(f"cannot match {a.method} features against {b.method} features")
+        put = match(a, b, config)
+        uv_a.append(a.uv[put[:, 0]])
+        uv_b.append(b.uv[put[:, 1]])
+        dd.append(_desc_dist(a, b, put))
+        denom += min(len(a), len(b))
+    if not uv_a:
+        return float("inf"), 0
+    inl, _ = verify(np.concatenate(uv_a), np.concatenate(uv_b), config)
+    n = int(inl.sum())
+    if n < config.min_matches or n < min_inlier_ratio * inl.shape[0]:
+        return float("inf"), n
+    return float(np.mean(np.concatenate(dd)[inl])) + (1.0 - n / max(denom, 1)), n
 
 
 def match_distance_matrix(

@@ -132,3 +132,35 @@ def test_gemm_knn_matches_opencv_bruteforce():
     np.testing.assert_array_equal(j1, j0)
     for x, y in ((d1, d0), (e1, e0), (f1, f0), (g1, g0)):
         np.testing.assert_allclose(x, y, atol=2e-3)
+
+
+def _rig_frames(strip: int, T: int = 6):
+    """Two rigidly mounted cameras whose views share a ``strip``-pixel column band of one
+    photo at every timestep (the rig moves: the photo shifts between timesteps)."""
+    img = _photo()
+    a, b = [], []
+    for t in range(T):
+        y0, x0 = 20 + 12 * t, 10 + 15 * t
+        view = img[y0:y0 + 240, x0:x0 + 2 * 200 - strip]
+        a.append(ft.extract(view[:, :200]))
+        b.append(ft.extract(view[:, 200 - strip:]))
+    return a, b
+
+
+def test_rigid_pair_distance_pools_a_thin_strip_over_timesteps():
+    cfg = ft.FeatureConfig()
+    a, b = _rig_frames(strip=16)
+    per_frame = [ft.match_pair(x, y, cfg) for x, y in zip(a, b, strict=True)]
+    pooled, n = ft.rigid_pair_distance(a, b, cfg)
+    # Each frame alone is too thin to count as an overlap; together they are.
+    assert all(pm.num_verified < cfg.min_matches for pm in per_frame)
+    assert np.isfinite(pooled) and n >= cfg.min_matches
+    assert n >= 0.8 * sum(pm.num_verified for pm in per_frame)
+    # The distance is the module formula over the pool.
+    assert 0.0 < pooled < 2.0
+    # Views that share nothing stay unconnected.
+    img = _photo()
+    far = [ft.extract(img[272:512, 300:500]) for _ in a]
+    assert ft.rigid_pair_distance(a, far, cfg)[0] == float("inf")
+    with pytest.raises(ValueError, match="same timesteps"):
+        ft.rigid_pair_distance(a, b[:-1], cfg)
