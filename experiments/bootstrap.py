@@ -30,6 +30,9 @@ _STRIDE = flags.DEFINE_integer("stride", 1, "read every stride-th frame")
 _JSON = flags.DEFINE_bool("json", False, "print only the JSON line")
 _FEATURES = flags.DEFINE_enum("features", "sift", ["sift", "orb"], "feature extractor")
 _MAX_FEATURES = flags.DEFINE_integer("max_features", 2000, "keypoints per image")
+_CONTRAST = flags.DEFINE_float("contrast_threshold", 0.02, "SIFT contrast threshold")
+_UPSCALE = flags.DEFINE_enum("sift_upscale", "opencv", ["opencv", "corrected", "precise"],
+                             "SIFT's first-octave upscale (jaxrig.features)")
 _TUM = flags.DEFINE_string("tum", "", "output TUM file (default: TMPDIR/<scene>_central.txt)")
 _WARM = flags.DEFINE_bool("warm", True, "run twice and report the second run as seconds_warm")
 _DROP = flags.DEFINE_bool("drop_unconnected", False, "drop cameras that overlap nothing")
@@ -95,7 +98,9 @@ def main(argv):
     max_frames = _MAX_FRAMES.value or 2 * _N_INIT.value
     images, names, stamps = read_frames(scene, max(max_frames, _N_INIT.value), _STRIDE.value)
     cfg = bs.BootstrapConfig(n_init=_N_INIT.value, features=ft.FeatureConfig(
-                                 _FEATURES.value, max_features=_MAX_FEATURES.value),
+                                 _FEATURES.value, max_features=_MAX_FEATURES.value,
+                                 contrast_threshold=_CONTRAST.value,
+                                 sift_upscale=_UPSCALE.value),
                              drop_unconnected=_DROP.value, seed=_SEED.value,
                              close_loops=_CLOSE_LOOPS.value,
                              max_focal_std=_MAX_FOCAL_STD.value if _MAX_FOCAL_STD.value > 0

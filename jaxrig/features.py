@@ -11,16 +11,22 @@ One small interface so a learned extractor can be added later:
 * `verify(...)` — geometric verification with USAC (MAGSAC++): the fundamental matrix
   when the focal length is unknown, the essential matrix when intrinsics are given.
 * `match_pair(a, b, config) -> PairMatch` — all three, plus the *match distance*.
+* `rigid_pair_distance(frames_a, frames_b, config)` — the match distance of two rigidly
+  mounted, synchronized cameras from their same-time matches pooled over timesteps and
+  verified with one fundamental matrix (for overlaps too thin to pass in one frame).
 
-Match distance (the paper's "pixel-wise feature distance" between two images)::
-
-    d(a, b) = mean_desc_dist(verified matches) + (1 - n_verified / min(n_a, n_b))
-
-where ``mean_desc_dist`` is the mean descriptor distance of the verified matches (SIFT:
-L2 distance between unit descriptors, in [0, 2]; ORB: Hamming distance / 256, in [0, 1])
-and the second term is the fraction of the smaller keypoint set that found no verified
-partner (0 = complete overlap). ``d = inf`` when fewer than ``min_matches`` matches
-survive verification (no usable overlap). Small = similar, overlapping views.
+SIFT localisation (``sift_upscale``): OpenCV's SIFT doubles the image before its first
+octave and, by default, reports the keypoints of the doubled image at half their index, so
+every keypoint lands a quarter pixel right of and below its blob (measured on blobs at
+known centres); to the BA that is a principal point 0.25 px off in every camera.
+``"opencv"`` (the default) keeps those keypoints as they are; ``"corrected"`` takes the
+shift off (the same keypoints, unbiased); ``"precise"`` uses OpenCV's exact upscale
+(unbiased, ~10 % fewer keypoints). The default stays ``"opencv"`` on measurement: on 9
+synthetic rigs (320x240, bootstrap n_init 8) the correction moved the focal errors only
+within their seed-to-seed spread (front3 max 0.49/0.92/0.77 % -> 0.79/0.69/0.37 %,
+helmet5 seed 2 0.96 -> 2.3 %), so this bias is not what limits the focal length, and it
+flipped a marginal relocalisation (160x120, after two black timesteps and a 12-degree bad
+prediction, `tests/test_tracking.py`) from found to lost.
 
 All of this is NumPy/OpenCV on the host; nothing here is traced by JAX.
 """
@@ -50,6 +56,13 @@ class FeatureError(ValueError):
     """Feature extraction or matching failed on an input (message names camera/frame)."""
 
 
+# OpenCV's default SIFT upscale resamples pixel centres correctly but reports the keypoints
+# of the doubled image at half their index: every keypoint, at every octave, lands a
+# quarter pixel right of and below the blob (measured on blobs at known centres: +0.2518,
+# +0.2501 px; `tests/test_features.py`).
+_SIFT_UPSCALE_SHIFT = 0.25
+
+
 @dataclasses.dataclass(frozen=True)
 class FeatureConfig:
     """Settings of extraction, matching and verification.
@@ -64,6 +77,7 @@ class FeatureConfig:
       max_iters: USAC iterations.
       min_matches: fewer verified matches than this → no overlap (distance inf).
       contrast_threshold: SIFT contrast threshold (lower finds more on weak texture).
+      sift_upscale: ``"opencv"``, ``"corrected"`` or ``"precise"`` (module docstring).
     """
 
     method: str = "sift"
@@ -75,6 +89,7 @@ class FeatureConfig:
     max_iters: int = 2000
     min_matches: int = 30
     contrast_threshold: float = 0.02
+    sift_upscale: str = "opencv"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,8 +158,12 @@ def extract(image: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Featu
     gray = _to_gray(image)
     h, w = gray.shape[:2]
     if config.method == "sift":
+        if config.sift_upscale not in ("opencv", "corrected", "precise"):
+            raise ValueError(f"unknown sift_upscale {config.sift_upscale!r} "
+                             "(use 'opencv', 'corrected' or 'precise')")
         det = cv2.SIFT_create(nfeatures=config.max_features,
-                              contrastThreshold=config.contrast_threshold)
+                              contrastThreshold=config.contrast_threshold,
+                              enable_precise_upscale=config.sift_upscale == "precise")
     elif config.method == "orb":
         det = cv2.ORB_create(nfeatures=config.max_features, fastThreshold=10, edgeThreshold=15,
                              patchSize=15)
@@ -157,6 +176,8 @@ def extract(image: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Featu
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, d), dt), config.method, (w, h))
     order = np.argsort([-k.response for k in kps], kind="stable")[: config.max_features]
     uv = np.array([kps[i].pt for i in order], np.float32) + 0.5
+    if config.method == "sift" and config.sift_upscale == "corrected":
+        uv -= _SIFT_UPSCALE_SHIFT
     desc = desc[order]
     if config.method == "sift":
         desc = desc.astype(np.float32)

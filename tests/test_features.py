@@ -63,16 +63,56 @@ def _photo():
     return skimage.data.astronaut()
 
 
-def test_keypoints_are_shifted_to_half_pixel_centres():
-    """A keypoint OpenCV reports at integer (x, y) is the pixel centre (x + 0.5, y + 0.5)."""
+@pytest.mark.parametrize("upscale", ["opencv", "corrected", "precise"])
+def test_keypoints_are_shifted_to_half_pixel_centres(upscale):
+    """A keypoint OpenCV reports at integer (x, y) is the pixel centre (x + 0.5, y + 0.5);
+    ``corrected`` also takes off OpenCV's quarter-pixel upscale shift."""
     img = _photo()
-    cfg = ft.FeatureConfig(max_features=50)
+    cfg = ft.FeatureConfig(max_features=50, sift_upscale=upscale)
     f = ft.extract(img, cfg)
-    kps = cv2.SIFT_create(nfeatures=50, contrastThreshold=cfg.contrast_threshold).detect(
+    kps = cv2.SIFT_create(nfeatures=50, contrastThreshold=cfg.contrast_threshold,
+                          enable_precise_upscale=upscale == "precise").detect(
         cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), None)
     raw = np.array(sorted(k.pt for k in kps))
-    ours = np.array(sorted(map(tuple, f.uv - 0.5)))
+    shift = 0.25 if upscale == "corrected" else 0.0
+    ours = np.array(sorted(map(tuple, f.uv - 0.5 + shift)))
     np.testing.assert_allclose(ours[: len(raw)], raw[: len(ours)], atol=1e-4)
+
+
+def _blobs(seed=0):
+    """Gaussian blobs at known sub-pixel centres (jaxrig pixel coordinates)."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W] + 0.5
+    img = np.full((H, W), 0.5)
+    centres = []
+    for gy in range(20, H - 10, 30):
+        for gx in range(20, W - 10, 30):
+            c = np.array([gx, gy]) + rng.uniform(-3, 3, 2)
+            s, sign = rng.uniform(1.5, 3.0), rng.choice([-1, 1])
+            img += sign * 0.4 * np.exp(-((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (2 * s * s))
+            centres.append(c)
+    return np.clip(img * 255, 0, 255).astype(np.uint8), np.array(centres)
+
+
+@pytest.mark.parametrize("upscale,bias", [("opencv", 0.25), ("corrected", 0.0),
+                                          ("precise", 0.0)])
+def test_sift_keypoint_bias_at_known_blob_centres(upscale, bias):
+    """Keypoints against blobs drawn at known centres: OpenCV's default upscale puts every
+    keypoint a quarter pixel off (a principal-point error to the BA, which holds the
+    principal point at the image centre); ``corrected`` and ``precise`` are unbiased."""
+    img, centres = _blobs()
+    f = ft.extract(img, ft.FeatureConfig(sift_upscale=upscale))
+    d = np.linalg.norm(f.uv[:, None] - centres[None], axis=-1)
+    near = d.min(1) < 1.0
+    assert near.sum() >= 0.8 * len(centres)
+    r = f.uv[near] - centres[d.argmin(1)[near]]
+    np.testing.assert_allclose(r.mean(0), [bias, bias], atol=0.01)
+    assert np.median(np.linalg.norm(r - bias, axis=1)) < 0.05
+
+
+def test_unknown_sift_upscale_is_refused():
+    with pytest.raises(ValueError, match="sift_upscale"):
+        ft.extract(_photo(), ft.FeatureConfig(sift_upscale="exact"))
 
 
 @pytest.mark.parametrize("method", ["sift", "orb"])
