@@ -1,6 +1,7 @@
 """Tests of the joint optimisation step on tiny synthetic Gaussian scenes (48x32)."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -101,11 +102,26 @@ def test_dssim_gradient_matches_autodiff_of_reference_ssim():
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-7)
 
 
-def _grads(st, slot=0, level=1):
-    def f(p):
-        return opt._loss(p, st.alive, st.keyframes, jnp.asarray(slot), level, st.config)[0]
+# Module-level jitted gradients, so that tests with the same shapes share one compile
+# (a fwd+bwd render compile is most of this file's run time; a closure per test would
+# compile again for every test).
+@functools.partial(jax.jit, static_argnums=(4, 5))
+def _loss_grad(params, alive, keyframes, slot, level, config):
+    return jax.grad(lambda p: opt._loss(p, alive, keyframes, slot, level, config)[0])(params)
 
-    return jax.jit(jax.grad(f))(st.params)
+
+def _grads(st, slot=0, level=1):
+    return _loss_grad(st.params, st.alive, st.keyframes, jnp.asarray(slot), level, st.config)
+
+
+@jax.jit
+def _render_pose_grad(gaussians, cams, intrinsics, gt):
+    """d mean photometric loss / d render's left pose delta ``[K, 6]`` (the FD-tested one)."""
+    def via_render(d):
+        res = render_rig(gaussians, jaxlie.SE3(cams), intrinsics, W, H, pose_delta=d)
+        return jnp.mean(opt.photometric_loss(res.rgb, gt))
+
+    return jax.grad(via_render)(jnp.zeros((cams.shape[0], 6)))
 
 
 def test_camera_gradients_reach_cam_from_central_only():
@@ -126,12 +142,7 @@ def test_camera_gradients_reach_cam_from_central_only():
     # cam_from_world, so its gradient equals render's own pose_delta gradient.
     cams = opt.camera_poses(st.params, st.keyframes, 0)
     gt = st.keyframes.images[0].astype(jnp.float32) / 255.0
-
-    def via_render(d):
-        res = render_rig(st.gaussians(), jaxlie.SE3(cams), _intrinsics(), W, H, pose_delta=d)
-        return jnp.mean(opt.photometric_loss(res.rgb, gt))
-
-    ref = np.asarray(jax.jit(jax.grad(via_render))(jnp.zeros((K, 6))))
+    ref = np.asarray(_render_pose_grad(st.gaussians(), cams, _intrinsics(), gt))
     np.testing.assert_allclose(rel[[0, 2]], ref[[0, 2]], rtol=2e-3, atol=1e-6)
 
 
@@ -383,12 +394,7 @@ def test_central_delta_gradient_is_the_adjoint_sum_of_render_pose_gradients():
     gr = np.asarray(_grads(st, slot=1)["central_delta"][1])
     cams = opt.camera_poses(st.params, st.keyframes, 1)
     gt = opt._gt_at_level(st.keyframes, 1, 1)
-
-    def via_render(d):
-        res = render_rig(st.gaussians(), jaxlie.SE3(cams), _intrinsics(), W, H, pose_delta=d)
-        return jnp.mean(opt.photometric_loss(res.rgb, gt))
-
-    per_cam = np.asarray(jax.jit(jax.grad(via_render))(jnp.zeros((K, 6))))
+    per_cam = np.asarray(_render_pose_grad(st.gaussians(), cams, _intrinsics(), gt))
     ref = sum(np.asarray(jaxlie.SE3(r).adjoint()).T @ per_cam[k]
               for k, r in enumerate(st.keyframes.cam_from_central))
     np.testing.assert_allclose(gr, ref, rtol=2e-3, atol=1e-6)
