@@ -77,9 +77,9 @@ started at the ground truth (focal, rig, poses; points triangulated) the joint B
 the focals +0.6 to +1.4 % and lowers its cost (283.5 -> 279.7): the observations'
 minimum is off, not the solver. Its cameras' own tracks alone leave the focal at 1-2.6 %
 std; the cross-camera points fix it, and with them alone the focals sit at +0.8-2.1 %
-(all biased the same way on seeds 0 and 2). A likely cause is the perspective shift of
-blob centres between views rotated 72 degrees apart at the image borders (it grows with
-the blob's scale); weighting observations by keypoint scale is the next thing to try.
+(all biased the same way on seeds 0 and 2). It is not OpenCV's quarter-pixel keypoint
+shift (`jaxrig.features`: corrected keypoints drift the same way) nor a large-blob effect
+(keeping only keypoints up to the median size, 2.7 px, the focals still move +0.4-1.5 %).
 `bootstrap_growing` is the waiting loop: n_init frames, then n_init / 2 more
 per attempt while frames last.
 
