@@ -433,8 +433,7 @@ def run(args):
                                  "lr_pose_rot": args.lr_pose_rot,
                                  "lr_rel_rot": args.lr_rel_rot or args.lr_pose_rot,
                                  "lr_pose_trans": args.lr_pose_trans,
-                                 "lr_rel_trans": args.lr_rel_trans or args.lr_pose_trans,
-                                 "lazy_keyframe_adam": bool(args.lazy_keyframe_adam)})
+                                 "lr_rel_trans": args.lr_rel_trans or args.lr_pose_trans})
 
         def _est_poses(st):
             est = np.stack([np.asarray(opt.camera_poses(st.params, st.keyframes, slot))
@@ -479,7 +478,7 @@ def run(args):
                                                [0, 50, 100]).tolist(),
               lr_pose_rot=args.lr_pose_rot, lr_pose_trans_scene_units=args.lr_pose_trans,
               lr_rel_rot=cfg.lr_rel_rot, lr_rel_trans_scene_units=cfg.lr_rel_trans,
-              lazy_keyframe_adam=cfg.lazy_keyframe_adam, insert_gt_poses=args.insert_gt_poses,
+              insert_gt_poses=args.insert_gt_poses,
               scene_scale=scene_scale)
     _emit(figure="meta", uptime_str=subprocess.run(["uptime"], capture_output=True,
                                                    text=True).stdout.strip(),
@@ -509,9 +508,6 @@ def main():
     ap.add_argument("--insert_gt_poses", type=int, default=0,
                     help="pose figure diagnostic: insert each keyframe's Gaussians from its "
                          "GT cameras (the optimisation still starts from the perturbed poses)")
-    ap.add_argument("--lazy_keyframe_adam", type=int,
-                    default=int(opt.OptimConfig().lazy_keyframe_adam),
-                    help="pose figure: 1 lazy Adam rows for keyframe poses, 0 plain Adam")
     ap.add_argument("--save_poses", default="",
                     help="pose figure: .npz of GT / estimated poses before and after")
     ap.add_argument("--seed", type=int, default=0)

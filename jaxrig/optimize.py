@@ -43,9 +43,7 @@ with ``d_i = normalise(μ_i − stop_gradient(camera centre))``, written as degr
 **Optimiser**: Adam (``eps = 1e-15``) followed by a per-leaf learning rate (the same
 as ``optax.multi_transform`` over groups, in one Adam state so slots can be reset).
 Groups: means, log-scales, quaternions, opacity logits, SH DC, SH rest, central pose
-translation / rotation, relative translation / rotation, exposure. With
-``config.lazy_keyframe_adam`` the per-keyframe rows (central pose delta, exposure) take
-lazy steps: only the batch keyframe's row moves (`_lazy_slot_rows`).
+translation / rotation, relative translation / rotation, exposure.
 
 **Pruning**: every ``prune_every`` steps a Gaussian dies when its opacity is below
 ``prune_min_opacity`` or its screen radius in this step's cameras (in full-resolution
@@ -137,11 +135,6 @@ class OptimConfig:
     lr_exposure: float = 5e-4
     optimize_poses: bool = True
     """False: central poses and relative transforms are fixed (known-pose fit)."""
-    lazy_keyframe_adam: bool = False
-    """True: per-keyframe rows (``central_delta``, ``exposure``) take lazy Adam steps,
-    only the optimised keyframe's row moves and updates its moments (`_lazy_slot_rows`).
-    False (the pipeline's default so far): plain Adam over the whole array, so rows of
-    keyframes not in the batch keep moving on their momentum."""
     exposure: bool = False
     """Optimise the per-keyframe-camera affine exposure."""
     prune_every: int = 0
@@ -255,6 +248,9 @@ def _gaussians(params: dict, alive: Array) -> Gaussians:
         sh=jnp.concatenate([params["sh_dc"], params["sh_rest"]], axis=1),
         alive=alive,
     )
+
+
+_B1, _B2, _EPS = 0.9, 0.999, 1e-15  # make_optimizer's scale_by_adam
 
 
 def _learning_rates(config: OptimConfig, params: dict) -> dict:
@@ -664,41 +660,6 @@ def _loss(params, alive, keyframes, slot, level, config, max_intersections=None,
     return loss, (rgb, gt, res)
 
 
-SLOT_KEYS = ("central_delta", "exposure")
-"""Parameters with one row per keyframe slot (only the batch's row has a gradient)."""
-_B1, _B2, _EPS = 0.9, 0.999, 1e-15  # as make_optimizer's scale_by_adam
-
-
-def _lazy_slot_rows(config, grads, old_state, new_state, updates, slot):
-    """Lazy Adam on the per-keyframe rows (`SLOT_KEYS`): row ``slot`` only.
-
-    A step optimises one keyframe, so every other row of ``central_delta`` has a zero
-    gradient; plain Adam still moves those rows on their momentum (after one gradient a
-    pose coasts ~``10 · 3.2 · lr`` with no feedback) and decays their moments, and its
-    bias correction counts global steps, not the row's own. Here the other rows keep
-    their values and moments (as PyTorch's Adam does for a parameter with no gradient,
-    or optax/TF lazy Adam for sparse rows), and the row's moments start at its first
-    gradient (``m = g, v = g²`` when ``v`` is still the zero of `add_keyframe`), which
-    makes them unbiased averages without a per-row step count: each row's step is at
-    most about ``lr`` per coordinate.
-    """
-    lrs = _learning_rates(config, updates)
-    adam_old, adam_new = old_state[0], new_state[0]
-    mu, nu, upd = dict(adam_new.mu), dict(adam_new.nu), dict(updates)
-    for k in SLOT_KEYS:
-        g = grads[k][slot]
-        m0, v0 = adam_old.mu[k][slot], adam_old.nu[k][slot]
-        first = jnp.all(v0 == 0)
-        m = jnp.where(first, g, _B1 * m0 + (1 - _B1) * g)
-        v = jnp.where(first, g * g, _B2 * v0 + (1 - _B2) * g * g)
-        mu[k] = adam_old.mu[k].at[slot].set(m)
-        nu[k] = adam_old.nu[k].at[slot].set(v)
-        lr = jnp.asarray(lrs[k], jnp.float32)
-        row = -lr * m / (jnp.sqrt(v) + _EPS)
-        upd[k] = jnp.zeros_like(updates[k]).at[slot].set(row)
-    return upd, (adam_new._replace(mu=mu, nu=nu), *new_state[1:])
-
-
 def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
     """One joint Adam step on keyframe ``batch.keyframe`` at LOD ``batch.level``.
 
@@ -722,9 +683,6 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
     grads = jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), grads)
     opt = make_optimizer(config)
     updates, opt_state = opt.update(grads, state.opt_state, state.params)
-    if config.lazy_keyframe_adam:
-        updates, opt_state = _lazy_slot_rows(config, grads, state.opt_state, opt_state,
-                                             updates, slot)
     params = optax.apply_updates(state.params, updates)
 
     alive = state.alive

@@ -352,39 +352,6 @@ def test_capacity_step_visible_compaction_is_exact_and_grows():
                                    rtol=1e-5, atol=1e-7, err_msg=k)
 
 
-def test_lazy_keyframe_rows_move_only_the_batch_keyframe():
-    """Per-keyframe rows (pose delta, exposure) take lazy Adam steps: a step on keyframe
-    0 leaves keyframe 1's row and moments as they were; a row's first step is
-    ``-lr · sign(g)`` and its moments then follow the EMA from ``m = g, v = g²``
-    (NumPy reference of the rule, gradients from `jax.grad` of the loss)."""
-    g = _gaussians(n=250, capacity=CAP)
-    c = dataclasses.replace(STEP_CONFIG, lazy_keyframe_adam=True)
-    st = _state(g, dataclasses.replace(g, means=g.means + 0.02), config=c)
-    lr = np.array([c.lr_pose_trans * c.scene_scale] * 3 + [c.lr_pose_rot] * 3)
-    g1 = np.asarray(_grads(st, slot=1)["central_delta"][1])
-    st1, _ = STEP(st, opt.Batch(jnp.asarray(1, jnp.int32), 1))
-    np.testing.assert_allclose(np.asarray(st1.params["central_delta"][1]), -lr * np.sign(g1),
-                               rtol=1e-5, atol=1e-9)
-    assert np.all(np.asarray(st1.params["central_delta"][0]) == 0)  # not in the batch
-    st2, _ = STEP(st1, opt.Batch(jnp.asarray(0, jnp.int32), 1))
-    for k in opt.SLOT_KEYS:  # keyframe 1 did not coast on its momentum
-        np.testing.assert_array_equal(np.asarray(st2.params[k][1]), np.asarray(st1.params[k][1]))
-        for mom in ("mu", "nu"):
-            np.testing.assert_array_equal(np.asarray(getattr(st2.opt_state[0], mom)[k][1]),
-                                          np.asarray(getattr(st1.opt_state[0], mom)[k][1]))
-    g3 = np.asarray(_grads(st2, slot=1)["central_delta"][1])
-    st3, _ = STEP(st2, opt.Batch(jnp.asarray(1, jnp.int32), 1))
-    m = 0.9 * g1 + 0.1 * g3
-    v = 0.999 * g1**2 + 0.001 * g3**2
-    np.testing.assert_allclose(np.asarray(st3.opt_state[0].mu["central_delta"][1]), m,
-                               rtol=1e-4, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(st3.opt_state[0].nu["central_delta"][1]), v,
-                               rtol=1e-4, atol=1e-16)
-    np.testing.assert_allclose(np.asarray(st3.params["central_delta"][1]),
-                               np.asarray(st2.params["central_delta"][1]) - lr * m / np.sqrt(v),
-                               rtol=1e-4, atol=1e-9)
-
-
 def test_central_delta_gradient_is_the_adjoint_sum_of_render_pose_gradients():
     """``cam_k = rel_k · exp(δ) · C = exp(Ad(rel_k) δ) · rel_k · C``, so the central delta's
     gradient is ``Σ_k Ad(rel_k)ᵀ ∂L/∂ε_k`` with ``ε_k`` render's own (FD-tested) left
