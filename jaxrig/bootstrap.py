@@ -72,12 +72,12 @@ from the ground truth even when started *at* the ground truth, pulled by ~0.1 px
 offsets of cross-camera keypoint matches at the image borders (50-72 degrees of viewpoint
 change between the cameras), while with std <= 0.26 % it stays within 0.3 %. The rotation
 span alone does not separate the cases (front3 seed 2 is fine with 2.5 degrees, seed 1 is
-not with 3.6). The same holds on a ring: helmet5 seed 0 (8 frames, focal std 0.10-0.23 %)
+not with 3.6). The same holds on a ring: helmet5 seed 0 (8 frames, focal std 0.12-0.28 %)
 started at the ground truth (focal, rig, poses; points triangulated) the joint BA moves
-the focals +0.6 to +1.4 % and lowers its cost (283.5 -> 279.7): the observations'
-minimum is off, not the solver. Its cameras' own tracks alone leave the focal at 1-2.6 %
-std; the cross-camera points fix it, and with them alone the focals sit at +0.8-2.1 %
-(all biased the same way on seeds 0 and 2). It is not OpenCV's quarter-pixel keypoint
+the focals +0.7 to +1.7 % and lowers its cost (287.3 -> 281.6): the observations'
+minimum is off, not the solver. Its cameras' own tracks alone leave the focal at
+0.9-2.6 % std; the cross-camera points fix it, and with them alone the focals sit at
++0.5-2.1 % (all biased the same way on seeds 0 and 2). It is not OpenCV's quarter-pixel keypoint
 shift (`jaxrig.features`: corrected keypoints drift the same way) nor a large-blob effect
 (keeping only keypoints up to the median size, 2.7 px, the focals still move +0.4-1.5 %).
 `bootstrap_growing` is the waiting loop: n_init frames, then n_init / 2 more

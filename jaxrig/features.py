@@ -15,6 +15,16 @@ One small interface so a learned extractor can be added later:
   mounted, synchronized cameras from their same-time matches pooled over timesteps and
   verified with one fundamental matrix (for overlaps too thin to pass in one frame).
 
+Match distance (the paper's "pixel-wise feature distance" between two images)::
+
+    d(a, b) = mean_desc_dist(verified matches) + (1 - n_verified / min(n_a, n_b))
+
+where ``mean_desc_dist`` is the mean descriptor distance of the verified matches (SIFT:
+L2 distance between unit descriptors, in [0, 2]; ORB: Hamming distance / 256, in [0, 1])
+and the second term is the fraction of the smaller keypoint set that found no verified
+partner (0 = complete overlap). ``d = inf`` when fewer than ``min_matches`` matches
+survive verification (no usable overlap). Small = similar, overlapping views.
+
 SIFT localisation (``sift_upscale``): OpenCV's SIFT doubles the image before its first
 octave and, by default, reports the keypoints of the doubled image at half their index, so
 every keypoint lands a quarter pixel right of and below its blob (measured on blobs at
