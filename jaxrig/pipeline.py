@@ -1198,9 +1198,8 @@ class Pipeline:
         kf = optim.keyframes
         dargs = self._depth_args(optim, slot, images_u8)
         images, cams = dargs[0], dargs[2]
-        lo, hi = self.depth_range
-        if st.prewarm is not None:
-            st.prewarm.wait(("depth",))
+        hi = self.depth_range[1]
+        self._await_compile(("depth",))
         dres = st.depth(*dargs)
         jax.block_until_ready(dres.depth)
         ms["depth"] = 1e3 * (time.perf_counter() - t0)
@@ -1212,8 +1211,7 @@ class Pipeline:
         g = optim.gaussians()
         k = images.shape[0]
         g = self._ensure_free(g, k * c.insert.max_samples)
-        if st.prewarm is not None:
-            st.prewarm.wait(("insert",))
+        self._await_compile(("insert",))
         g, cnt = st.insert(g, images, cams, kf.intrinsics, renders, dres.depth,
                            dres.confidence, dres.valid)
         n_fill = 0
@@ -1222,8 +1220,7 @@ class Pipeline:
             g = self._ensure_free(g, k * len(range(s_ // 2, self.height, s_))
                                   * len(range(s_ // 2, self.width, s_)))
             sky = jnp.float32(c.depth.sky_factor * hi)
-            if st.prewarm is not None:
-                st.prewarm.wait(("fill",))
+            self._await_compile(("fill",))
             g, nf = st.fill(g, images, cams, kf.intrinsics, alpha, dres.depth, dres.valid, sky)
             n_fill = int(nf)
         optim = opt.set_gaussians(optim, g)
@@ -1260,6 +1257,11 @@ class Pipeline:
                    "visible_capacity": (None if st.train.visible is None else
                                         {str(k): v for k, v in sorted(st.train.visible.items())})}
         return state, ms, metrics
+
+    def _await_compile(self, key) -> None:
+        """Wait for a compile `_prewarm_mapping` queued under ``key`` (none: return)."""
+        if self.steps.prewarm is not None:
+            self.steps.prewarm.wait(key)
 
     def _depth_args(self, optim, slot: int, images_u8) -> tuple:
         """`Steps.depth`'s arguments for keyframe ``slot`` (already in ``optim``) whose
