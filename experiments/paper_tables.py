@@ -3,7 +3,9 @@
     python -m experiments.paper_tables --scenes street:front3,street:helmet5,aerial:drone2 \
         --out DIR [--quick] [--methods full,mono,...] [--pose_source track|gt] [--no_colmap]
 
-For every scene (built-in synthetic ``scene:rig``, generated once into the cache) it
+Every method starts from one pipeline config, ``configs/<--base_config>.py`` (default:
+what ``experiments.reconstruct`` runs; `_base_config`), at the run's frame size. For
+every scene (built-in synthetic ``scene:rig``, generated once into the cache) it
 writes off-trajectory / wide-FOV GT views (`jaxrig.io.synthetic.novel_views`) at the
 held-out timesteps, then runs each method through the same pipeline, one subprocess per
 run (peak memory per run; a crash or timeout costs only that cell; its output in
@@ -69,6 +71,8 @@ _REUSE = flags.DEFINE_string("reuse", "", "records.json of an earlier run: its o
 _JOBS = flags.DEFINE_integer("jobs", 0, "runs at a time (0: 2 with --quick, else 1). A cold "
                              "compile is mostly one thread, so two runs share 2 cores well; "
                              "their times then include that contention")
+_CONFIG = flags.DEFINE_string("base_config", "default", "module under configs/ every method "
+                               "starts from (the pipeline settings of experiments.reconstruct)")
 _WORKER = flags.DEFINE_string("worker", "", "internal: JSON spec of one run")
 _MIN_RUN_S = 45  # a run is not started with less time than this left in the budget
 
@@ -89,12 +93,14 @@ class Settings:
     views: tuple[str, ...] = ()
     lpips_net: str = "alex"
     timeout_s: int = 1800  # <= 0: only the budget left bounds a run
+    config: str = "default"  # configs/<config>.py: the pipeline every method starts from
 
 
 def _settings(quick: bool) -> Settings:
     from jaxrig.io.synthetic.novel_views import DEFAULT_VIEWS
 
-    s = Settings(pose_source=_POSE.value, views=tuple(v.name for v in DEFAULT_VIEWS))
+    s = Settings(pose_source=_POSE.value, views=tuple(v.name for v in DEFAULT_VIEWS),
+                 config=_CONFIG.value)
     if quick:
         # 160x120: the calibration-free bootstrap needs >= 50 SIFT keypoints per camera
         # frame, which 96x72 street views do not give. 24 timesteps = the bootstrap's
@@ -327,6 +333,7 @@ def _worker(spec: dict) -> dict:
     if spec["method"] == "pycolmap":
         return _colmap_record(spec["scene"], spec["path"], Settings(**{
             k: tuple(v) if isinstance(v, list) else v for k, v in st.items()}))
+    base = _base_config(st)
     rs = ev.RunSettings(pose_source=st["pose_source"], test_every=st["test_every"],
                         test_offset=st["test_offset"],
                         iters_per_keyframe=st["iters_per_keyframe"], views=tuple(st["views"]),
@@ -334,17 +341,48 @@ def _worker(spec: dict) -> dict:
     try:
         try:
             return ev.run_method(spec["path"], spec["scene"], spec["method"], rs,
-                                 stream=spec.get("stream", ""))
+                                 stream=spec.get("stream", ""), base=base)
         except ValueError as e:  # a stale / mismatched pose stream: track again
             if "pose stream" not in str(e):
                 raise
             print(f"paper_tables: {e}; tracking again", file=sys.stderr)
-            return ev.run_method(spec["path"], spec["scene"], spec["method"], rs)
+            return ev.run_method(spec["path"], spec["scene"], spec["method"], rs, base=base)
     except Exception as e:  # noqa: BLE001 - one failed cell must not stop the tables
         traceback.print_exc()
         msg = " ".join(str(e).split())[:300] or type(e).__name__
         return {"scene": spec["scene"], "method": spec["method"],
                 "status": f"error: {type(e).__name__}: {msg}"}
+
+
+def _base_config(st: dict):
+    """The `jaxrig.pipeline.PipelineConfig` every method of a run starts from:
+    ``configs/<config>.py`` (default: what ``experiments.reconstruct`` runs), its
+    ablation switches off. Its starting (tile, Gaussian) pair bucket
+    (``optim.max_intersections``) is stated for its own frame size and scales here with
+    the pixel count (the pairs a view needs do; each growth is one more compile of the
+    training step per LOD level, and the quick mode is mostly compiles). The Gaussian and
+    visible-Gaussian buckets do not scale: they follow what is inserted, not the pixels.
+    The bootstrap's focal-determinacy gate (``max_focal_std``, relative) is stated for the
+    config's frame width too and scales with the pixel pitch: the same keypoint noise in
+    pixels leaves a relative focal std ~ 1 / width (street/front3 at 8 frames: 0.23-0.60 %
+    at 160x120 against <= 0.3 % at 320x240), so with the unscaled gate a 160x120 stream
+    never starts tracking before its last bootstrap try."""
+    import importlib
+
+    from experiments import common
+    from jaxrig import optimize as opt
+
+    c = importlib.import_module(f"configs.{st.get('config', 'default')}").get_config()
+    mi = int(c.optim.get("max_intersections", 0))
+    area = (st["width"] * st["height"]) / float(c.data.width * c.data.height)
+    if mi > 0 and area != 1.0:
+        c.optim.max_intersections = opt.intersection_bucket(max(int(mi * area), 1), 1.0)
+    pc = common.pipeline_config(c)
+    gate = pc.bootstrap.max_focal_std
+    if gate is not None and st["width"] != c.data.width:
+        pc = dataclasses.replace(pc, bootstrap=dataclasses.replace(
+            pc.bootstrap, max_focal_std=gate * c.data.width / st["width"]))
+    return pc
 
 
 def _prepare_scene(scene: str, s: Settings, cache_dir: str) -> str:

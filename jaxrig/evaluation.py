@@ -656,12 +656,15 @@ class RunSettings:
     seed: int = 0
 
 
-def _pipeline_config(method: str, s: RunSettings, test_every: int):
+def _pipeline_config(method: str, s: RunSettings, test_every: int, base=None):
+    """``base`` (a `jaxrig.pipeline.PipelineConfig`; None: its defaults) with the run
+    settings and ``method``'s switch applied."""
     from jaxrig import pipeline as pl
 
-    cfg = pl.PipelineConfig(pose_source=s.pose_source, test_every=test_every,
-                            test_offset=s.test_offset, iters_per_keyframe=s.iters_per_keyframe,
-                            seed=s.seed)
+    cfg = dataclasses.replace(base if base is not None else pl.PipelineConfig(),
+                              pose_source=s.pose_source, test_every=test_every,
+                              test_offset=s.test_offset,
+                              iters_per_keyframe=s.iters_per_keyframe, seed=s.seed)
     if method == "no_merging":
         cfg = dataclasses.replace(cfg, insert=dataclasses.replace(cfg.insert, merge=False))
     elif method == "no_scheduling":
@@ -793,9 +796,13 @@ def pose_stream(path: str, mode: str, key: str):
 
 
 def run_method(scene_path: str, scene: str, method: str, s: RunSettings,
-               stream: str = "") -> dict:
+               stream: str = "", base=None) -> dict:
     """Reconstruct ``scene_path`` with ``method`` and score it: one run record (see top).
 
+    ``base``: the `jaxrig.pipeline.PipelineConfig` every method starts from (None: the
+    dataclass defaults; ``experiments/paper_tables.py`` passes the default experiment
+    config, so ``full`` is what ``experiments.reconstruct`` runs); ``s`` then sets the
+    pose source, hold rule, steps per keyframe and seed, and ``method`` its one switch.
     ``method``: ``full``, ``mono``, ``sequential`` or an ablation (`ABLATIONS`);
     ``no_camera_align`` starts every camera at the central camera's pose (identity
     ``cam_from_central``: no alignment, the joint optimisation has to find the rig).
@@ -827,7 +834,7 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings,
 
     if method == "mono":
         p_names, p_gt = (central_name,), read_ground_truth(scene_path, cameras=[central_name])
-        cfg = _pipeline_config(method, s, s.test_every)
+        cfg = _pipeline_config(method, s, s.test_every, base)
         frames = (RigFrame(f.index, f.timestamps[c:c + 1], [f.images[c]], p_names) for f in sc)
         index_of = {(t, c): (t, 0) for t in range(num_t)}
     elif method == "sequential":
@@ -836,13 +843,13 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings,
         fps_ts = np.arange(num_t * k_all, dtype=np.float64) / k_all
         p_gt = SceneGroundTruth(gt.root, {"seq": gt.intrinsics[central_name]}, {"seq": size},
                                 {"seq": TumTrajectory.from_matrices(fps_ts, seq_pose)})
-        cfg = _pipeline_config(method, s, 0)  # holds are by rig timestep: set below
+        cfg = _pipeline_config(method, s, 0, base)  # holds are by rig timestep: set below
         frames = (RigFrame(f.index * k_all + k, f.timestamps[k:k + 1], [f.images[k]], p_names)
                   for f in sc for k in range(k_all))
         index_of = {(t, k): (t * k_all + k, 0) for t in range(num_t) for k in range(k_all)}
     else:
         p_names, p_gt = names, gt
-        cfg = _pipeline_config(method, s, s.test_every)
+        cfg = _pipeline_config(method, s, s.test_every, base)
         frames = iter(sc)
         index_of = {(t, k): (t, k) for t in range(num_t) for k in range(k_all)}
     p = pl.Pipeline(cfg, p_names, [size] * len(p_names), p_gt)

@@ -30,3 +30,33 @@ def test_learning_rates_reach_the_optimiser():
     pc = common.pipeline_config(config)
     assert pc.optim.lr_sh_dc == 0.02
     assert pc.optim.lr_rel_rot == 0.0 and pc.optim.lr_rel_trans == 0.0
+
+
+def test_paper_tables_methods_start_from_the_reconstruct_config():
+    """`experiments.paper_tables` scores what `experiments.reconstruct` runs: the default
+    config's pipeline (learning rates, capacities, non-keyframe steps), only the pair
+    bucket's start scaled with the pixel count and the bootstrap's focal gate with the
+    pixel pitch, and each method's one switch on top."""
+    from experiments import paper_tables as pt
+    from jaxrig import evaluation as ev
+
+    config = importlib.import_module("configs.default").get_config()
+    ref = common.pipeline_config(config)
+    st = dataclasses.asdict(pt.Settings(width=config.data.width, height=config.data.height))
+    assert pt._base_config(st) == ref
+    quarter = pt._base_config(dict(st, width=config.data.width // 2,
+                                   height=config.data.height // 2))
+    assert quarter.optim.max_intersections == config.optim.max_intersections // 4
+    assert quarter.bootstrap.max_focal_std == pytest.approx(2 * ref.bootstrap.max_focal_std)
+    assert quarter == dataclasses.replace(
+        ref, optim=dataclasses.replace(ref.optim,
+                                       max_intersections=config.optim.max_intersections // 4),
+        bootstrap=quarter.bootstrap)
+    assert dataclasses.replace(quarter.bootstrap, max_focal_std=None) == dataclasses.replace(
+        ref.bootstrap, max_focal_std=None)
+    rs = ev.RunSettings(iters_per_keyframe=3, test_every=6, test_offset=3)
+    full = ev._pipeline_config("full", rs, rs.test_every, ref)
+    assert full == dataclasses.replace(ref, iters_per_keyframe=3, test_every=6, test_offset=3)
+    nm = ev._pipeline_config("no_merging", rs, rs.test_every, ref)
+    assert nm == dataclasses.replace(full, insert=dataclasses.replace(ref.insert, merge=False))
+    assert ev._pipeline_config("single_ba", rs, rs.test_every, ref).track.single_ba
