@@ -143,6 +143,7 @@ def pipeline_config(config):
         keyframe_capacity=int(c.optim.keyframe_capacity),
         gaussian_capacity=int(c.optim.gaussian_capacity), seed=int(c.seed),
         bootstrap=BootstrapConfig(n_init=int(c.pose.n_init), seed=int(c.seed)),
+        last_try_focal_factor=float(c.pose.get("last_try_focal_factor", 3.0)) or None,
         track=track,
         depth=pl.DepthSettings(
             prev_keyframes=int(c.depth.prev_keyframes), num_depths=int(c.depth.num_depths),

@@ -151,6 +151,15 @@ class PipelineConfig:
     0: no compaction (all slots every step)."""
     seed: int = 0
     bootstrap: BootstrapConfig = BootstrapConfig()
+    last_try_focal_factor: float | None = 3.0
+    """At the bootstrap's largest window (``3 n_init``) and at the end of the stream, the
+    focal-determinacy gate (``bootstrap.max_focal_std``) relaxes to this multiple of
+    itself (a warning says when the result needed it); a bootstrap beyond even that is
+    not used (live: the window slides and it tries again; at the end of the stream:
+    `StreamEndedDuringBootstrap`, naming the cameras). None: no gate at the last try.
+    Measured on street/helmet5 at 160x120 (24 frames; stds 0.40-3.6 % against a 0.6 %
+    gate): the ungated bootstrap had focal errors of 3-181 % and rotations 5-31 deg off
+    at 0.49 px reprojection RMSE, and the mapped run an ATE of 2.4 m."""
     track: Any = None
     """``jaxrig.tracking.TrackConfig`` (None: its defaults)."""
     depth: DepthSettings = DepthSettings()
@@ -876,6 +885,7 @@ class Pipeline:
         self.keyframe_ms: list[float] = []
         self._pending: list = []  # bootstrap frames
         self.bootstrap_ms = 0.0
+        self.bootstrap_message = ""  # why the last bootstrap try asked for more frames
         self.frame_opt_ms = 0.0  # `iters_per_frame` steps on non-keyframe timesteps
         self.frame_opt_count = 0
         self._train_since_kf = 0
@@ -982,24 +992,33 @@ class Pipeline:
         self._init_state(Rig(names, central, intr, rel))
 
     def _setup_track(self, frames: list, last_try: bool = False) -> bool:
-        """Bootstrap on the buffered frames; False when it needs more frames. With
-        ``last_try`` the focal-length determinacy gate (``max_focal_std``) is off and a
-        bootstrap that passes only without it warns."""
+        """Bootstrap on the buffered frames; False when it needs more frames (the reason
+        in ``bootstrap_message``). With ``last_try`` the focal-length determinacy gate
+        (``max_focal_std``) is ``last_try_focal_factor`` times looser, and a bootstrap
+        that passes only with the looser gate warns."""
         from jaxrig import bootstrap as bs
 
         images = [[f.images[k] for f in frames] for k in range(len(self.names))]
         # the bootstrap reads its first n_init frames: here, the whole (grown) window
         cfg = dataclasses.replace(self.config.bootstrap, n_init=len(frames))
+        gate = getattr(cfg, "max_focal_std", None)
+        if last_try and gate is not None:
+            f = self.config.last_try_focal_factor
+            cfg = dataclasses.replace(cfg, max_focal_std=None if f is None else gate * f)
         res = bs.bootstrap(images, cfg, self.names)
-        if (res.status == bs.Status.NEED_MORE_FRAMES and last_try
-                and getattr(cfg, "max_focal_std", None) is not None):
-            res = bs.bootstrap(images, dataclasses.replace(cfg, max_focal_std=None), self.names)
-            if res.status != bs.Status.NEED_MORE_FRAMES:
-                warnings.warn(f"bootstrap after {len(frames)} timesteps with a focal length "
-                              f"less determined than max_focal_std = {cfg.max_focal_std:g} "
-                              "(too little rotation or overlap so far)", stacklevel=2)
         if res.status == bs.Status.NEED_MORE_FRAMES:
+            self.bootstrap_message = res.message
             return False
+        if last_try and gate is not None:
+            dropped = set(res.diagnostics.get("dropped", ()))
+            loose = [f"{n} {100 * sd:.2f} %" for n, sd in
+                     zip(self.names, res.diagnostics.get("focal_std_rel", ()))
+                     if sd > gate and n not in dropped]
+            if loose:
+                warnings.warn(f"bootstrap after {len(frames)} timesteps with focal lengths "
+                              f"less determined than max_focal_std = {100 * gate:.2f} % "
+                              f"({', '.join(loose)}; too little rotation or overlap so far)",
+                              stacklevel=2)
         st = res.state
         k = len(self.names)
         focal = np.asarray(st.rig.focal, np.float32)
@@ -1344,7 +1363,7 @@ class Pipeline:
 
     def end_of_stream(self) -> list[StepOutput]:
         """Tell the pipeline the stream has ended: a bootstrap still waiting for more
-        frames makes one last try on what it holds (focal gate off, see
+        frames makes one last try on what it holds (focal gate loosened, see
         `_setup_track`) and maps those timesteps. Returns their outputs (``[]`` when
         there is nothing to do). Call before `finish_bootstrap_or_raise`."""
         need = self.config.bootstrap.n_init
@@ -1371,10 +1390,12 @@ class Pipeline:
             raise PipelineError("the stream is empty: no rig timestep was read")
         if not self.bootstrapped:
             need = self.config.bootstrap.n_init
+            why = (f"; its last try: {self.bootstrap_message}" if self.bootstrap_message
+                   else "")
             raise StreamEndedDuringBootstrap(
                 f"the stream ended during the bootstrap after {self._seen} timestep(s); "
                 f"the bootstrap needs at least {need} (bootstrap.n_init) timesteps with "
-                f"camera motion")
+                f"camera motion{why}")
         if self.num_keyframes == 0:
             raise PipelineError(
                 f"no keyframe after {self._seen} timestep(s) (all held out or lost)")

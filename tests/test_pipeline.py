@@ -157,6 +157,36 @@ def test_pipeline_empty_stream_raises():
         pl.run_stream(p, [])
 
 
+def test_last_bootstrap_try_loosens_the_focal_gate_only_so_far(monkeypatch):
+    """Tries at n_init, +n_init/2, ... use ``max_focal_std``; the tries at the largest
+    window and at the end of the stream use ``last_try_focal_factor`` times it; a result
+    beyond that is not used, and the end-of-stream error says why (the bootstrap's own
+    message, naming the camera)."""
+    from jaxrig import bootstrap as bs
+    from jaxrig import pipeline as pl
+    from jaxrig.io.scene import RigFrame
+
+    gates = []
+
+    def fake(images, config, names):
+        gates.append((len(images[0]), config.max_focal_std))
+        return bs.BootstrapResult(bs.Status.NEED_MORE_FRAMES, None, None,
+                                  "focal length of b not determined (std 9.00 %)")
+
+    monkeypatch.setattr(bs, "bootstrap", fake)
+    cfg = pl.PipelineConfig(pose_source="track", prewarm=False, test_every=0,
+                            bootstrap=bs.BootstrapConfig(n_init=4, max_focal_std=0.003))
+    p = pl.Pipeline(cfg, ["a", "b"], [(16, 12)] * 2)
+    img = np.zeros((12, 16, 3), np.uint8)
+    frames = [RigFrame(t, np.full(2, t / 10.0), [img, img], ("a", "b")) for t in range(13)]
+    with pytest.raises(pl.StreamEndedDuringBootstrap, match="b not determined"):
+        pl.run_stream(p, frames)
+    # 12 = 3 n_init: the last window try; it slides to 10 frames, the 13th makes 11 and
+    # the end of the stream tries those
+    assert gates == [(4, 0.003), (6, 0.003), (8, 0.003), (10, 0.003),
+                     (12, pytest.approx(0.009)), (11, pytest.approx(0.009))]
+
+
 def test_fill_uncovered_unprojects_at_block_depth():
     """An uncovered, unmeasured pixel gets a Gaussian on its ray at the depth of its
     block's measured pixels (an analytic case)."""
