@@ -1390,12 +1390,14 @@ class Pipeline:
             raise PipelineError("the stream is empty: no rig timestep was read")
         if not self.bootstrapped:
             need = self.config.bootstrap.n_init
-            why = (f"; its last try: {self.bootstrap_message}" if self.bootstrap_message
-                   else "")
+            if self._seen >= need and self.bootstrap_message:
+                raise StreamEndedDuringBootstrap(
+                    f"the stream ended during the bootstrap after {self._seen} timestep(s): "
+                    f"its last try could not calibrate the rig: {self.bootstrap_message}")
             raise StreamEndedDuringBootstrap(
                 f"the stream ended during the bootstrap after {self._seen} timestep(s); "
                 f"the bootstrap needs at least {need} (bootstrap.n_init) timesteps with "
-                f"camera motion{why}")
+                f"camera motion")
         if self.num_keyframes == 0:
             raise PipelineError(
                 f"no keyframe after {self._seen} timestep(s) (all held out or lost)")

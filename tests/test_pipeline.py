@@ -179,7 +179,8 @@ def test_last_bootstrap_try_loosens_the_focal_gate_only_so_far(monkeypatch):
     p = pl.Pipeline(cfg, ["a", "b"], [(16, 12)] * 2)
     img = np.zeros((12, 16, 3), np.uint8)
     frames = [RigFrame(t, np.full(2, t / 10.0), [img, img], ("a", "b")) for t in range(13)]
-    with pytest.raises(pl.StreamEndedDuringBootstrap, match="b not determined"):
+    with pytest.raises(pl.StreamEndedDuringBootstrap,
+                       match="after 13 timestep.*could not calibrate.*b not determined"):
         pl.run_stream(p, frames)
     # 12 = 3 n_init: the last window try; it slides to 10 frames, the 13th makes 11 and
     # the end of the stream tries those
