@@ -211,7 +211,15 @@ def main(argv):
         import jax
 
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        compile_s = [0.0]
+
+        def on_duration(event: str, seconds: float, **_) -> None:
+            if event == "/jax/core/compile/backend_compile_duration":
+                compile_s[0] += seconds
+
+        jax.monitoring.register_event_duration_secs_listener(on_duration)
         rec = _worker(spec)
+        rec["compile_s"] = round(compile_s[0], 1)
         ru = resource.getrusage(resource.RUSAGE_SELF)
         rec.setdefault("memory_mb", {})["peak_rss"] = round(ru.ru_maxrss / 1024.0, 1)
         rec["cpu_s"] = round(ru.ru_utime + ru.ru_stime, 1)

@@ -13,6 +13,7 @@ optional except ``scene``/``method``/``status``)::
 
     scene      "street:front3"            method  "full" | "mono" | "sequential" | ablation
     status     "ok" or "error: ..."        seconds wall time of the reconstruction (s)
+    compile_s  XLA compile seconds in the run's process (all threads; optional)
     cameras    K                           keyframes  number of keyframes
     test       {"psnr", "ssim", "lpips", "n"}  means over held-out (timestep, camera) views
     novel      {"psnr", "ssim", "lpips", "n"}  means over the off-trajectory / wide-FOV views
@@ -394,6 +395,13 @@ def table_nvs(records: Sequence[Mapping], scenes: Sequence[str],
                 t.notes.append(f"partial: {s} / {m} scored {cov[0]} of {cov[1]} views (the rest "
                                "had no pose: tracking lost)")
         t.rows.append(row)
+    compiled = [f"{s} / {m} {idx[(s, m)]['compile_s']:.0f} s" for m in methods for s in scenes
+                if isinstance((idx.get((s, m)) or {}).get("compile_s"), (int, float))]
+    if compiled:
+        t.notes.append("Time includes JAX compilation, shared by runs of the same shapes "
+                       "through the persistent cache in run order (a later run loads what an "
+                       "earlier one compiled); XLA compile seconds, all threads: "
+                       + ", ".join(compiled))
     t.notes += [f"not available: {x}" for x in _failures(records, scenes, methods)]
     return t
 

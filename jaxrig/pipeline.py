@@ -1012,7 +1012,7 @@ class Pipeline:
         if last_try and gate is not None:
             dropped = set(res.diagnostics.get("dropped", ()))
             loose = [f"{n} {100 * sd:.2f} %" for n, sd in
-                     zip(self.names, res.diagnostics.get("focal_std_rel", ()))
+                     zip(self.names, res.diagnostics.get("focal_std_rel", ()), strict=False)
                      if sd > gate and n not in dropped]
             if loose:
                 warnings.warn(f"bootstrap after {len(frames)} timesteps with focal lengths "

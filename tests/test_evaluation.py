@@ -236,6 +236,10 @@ def test_write_tables_layout_and_values(records, tmp_path):
     assert full.split("|")[2].strip() == "22.00" and "00:01:15.5" in full
     assert "| 19.00 |" in next(line for line in out["table1b_novel_views"].splitlines()
                                if line.startswith("| jaxrig full"))
+    assert "compile" not in out["table1_nvs"]  # no compile_s in these records
+    records[2]["compile_s"] = 41.6
+    assert "compile seconds, all threads: street:front3 / full 42 s" in ev.to_markdown(
+        ev.table_nvs(records, ["street:front3"]))
     # Table 2: pycolmap failing on one scene gives dashes and a note.
     t2 = out["table2_poses"]
     col_row = next(line for line in t2.splitlines() if line.startswith("| COLMAP"))
