@@ -191,6 +191,17 @@ class BootstrapConfig:
         five steps 10 -> 7 (35.7 s of compilation) but the warm bootstrap 16.7 -> 58.8 s
         (the Schur step's dense ``[P, 7K + 6T, 3]`` coupling block and ``[n, n]`` system
         grow with the padded T, and the observation buckets with ``n * capacity / T``).
+      refine_cross_camera: before the joint BA, move every observation of a point in a
+        camera other than its anchor's (its first observation) onto the anchor's image
+        content (`jaxrig.features.refine_to_anchor`: homography ECC of the anchor's patch;
+        `bootstrap` passes the images). Against GT depth it takes the cross-camera offset
+        of helmet5 s0 from a median 0.23 px / radial mean +0.087 px to 0.068 / +0.018 px.
+        Off by default on measurement (`experiments.bootstrap SCENE --n_init 8
+        --max_frames 16`, 320x240, max focal error per scene, off -> on): front3 s0/s1/s2
+        0.49/0.92/0.77 -> 0.27/0.71/1.02 %, helmet5 s0/s2 2.38/0.96 -> 1.70/0.73 %
+        (s1 waits either way), drone2 s0/s1/s2 0.18/0.22/0.05 -> 0.11/0.17/0.17 %: lower on
+        6 of 8, but front3 s2 crosses 1 %, so the offset it removes is not what limits
+        helmet5 s0 (still +0.7..1.7 %), and ~1 s of ECC per 5-camera try.
     """
 
     n_init: int = 8
@@ -219,6 +230,7 @@ class BootstrapConfig:
     target_step: float = 0.1
     seed: int = 0
     frame_capacity: int = 0
+    refine_cross_camera: bool = False
 
 
 class BootstrapState(eqx.Module):
@@ -689,7 +701,8 @@ def bootstrap(
     imgs = [list(cam)[: config.n_init] for cam in images]
     feats = extract_all(imgs, config, nm)
     sizes = [(int(cam[0].shape[1]), int(cam[0].shape[0])) for cam in imgs]
-    res = bootstrap_from_features(feats, sizes, config, nm)
+    res = bootstrap_from_features(feats, sizes, config, nm,
+                                  images=imgs if config.refine_cross_camera else None)
     res.diagnostics["seconds_features"] = time.perf_counter() - t0 - res.diagnostics.get(
         "seconds_solve", 0.0)
     return res
@@ -759,6 +772,7 @@ def bootstrap_from_features(
     image_sizes: Sequence[tuple[int, int]],
     config: BootstrapConfig = BootstrapConfig(),
     names: Sequence[str] | None = None,
+    images: Sequence[Sequence[np.ndarray]] | None = None,
 ) -> BootstrapResult:
     """Bootstrap from precomputed features ``feats[k][t]``.
 
@@ -767,6 +781,8 @@ def bootstrap_from_features(
       image_sizes: ``(width, height)`` per camera.
       config: `BootstrapConfig`.
       names: camera names for messages (default ``cam0..``).
+      images: the images ``images[k][t]`` the features came from; needed only by
+        ``config.refine_cross_camera``.
 
     Returns:
       `BootstrapResult`; ``status`` is `Status.NEED_MORE_FRAMES` when the central camera
@@ -1141,6 +1157,13 @@ def bootstrap_from_features(
     oc = np.concatenate([o[1] for o in rig_obs]).astype(np.int32)
     ot = np.concatenate([o[2] for o in rig_obs]).astype(np.int32)
     ou = np.concatenate([o[3] for o in rig_obs]).astype(np.float32)
+    if config.refine_cross_camera and images is not None:
+        tb = time.perf_counter()
+        gray = {(k, t): ft._to_gray(images[k][t]).astype(np.float32)
+                for k in range(K) for t in range(T)}
+        ou, refined = ft.refine_to_anchor(gray, op, oc, ot, ou)
+        diag["refined_observations"] = int(refined.sum())
+        timing["refine_cross_camera"] = time.perf_counter() - tb
     n = len(op)
     Nb = _cap_bucket(n, T, Tc)
     jit_shapes["rig_ba"] = {"points": Pb, "observations": Nb, "frames": Tc}

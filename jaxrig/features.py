@@ -57,6 +57,7 @@ __all__ = [
     "match",
     "match_distance_matrix",
     "match_pair",
+    "refine_to_anchor",
     "rigid_pair_distance",
     "verify",
 ]
@@ -404,3 +405,101 @@ def match_distance_matrix(
             pairs[(i, j)] = pm
             dist[i, j] = dist[j, i] = pm.distance
     return dist, pairs
+
+
+def refine_to_anchor(
+    gray: dict,
+    point: np.ndarray,
+    cam: np.ndarray,
+    frame: np.ndarray,
+    uv: np.ndarray,
+    radius: int = 8,
+    max_shift_px: float = 1.5,
+    min_corr: float = 0.8,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move each cross-camera observation of a point onto its anchor's image content.
+
+    A point's *anchor* is its first observation. Every later observation in another
+    camera is re-located by aligning the anchor's ``(2 radius + 1)²`` patch into that
+    image with a homography (`cv2.findTransformECC`, ``MOTION_HOMOGRAPHY``), started from
+    the affine that maps the anchor image's 8 nearest co-observed points onto this one's
+    and the observation itself; the refined position is where the warp puts the anchor's
+    keypoint. Observations in the anchor's own camera keep their keypoint (small viewpoint
+    change). Why: between cameras 50-72 degrees apart, SIFT's blob centres are not the
+    same surface point in both views (perspective magnifies one side of a slanted blob);
+    on street/helmet5 seed 0 (320x240, 4 timesteps, 519 cross-camera matches, against
+    GT depth) the offset from the anchor's true correspondence has median 0.23 px and a
+    radial mean of +0.087 px (outwards, growing with the radius: the joint BA reads it
+    as a longer focal); an affine ECC leaves +0.15 px, the homography +0.018 px (median
+    error 0.068 px).
+
+    Args:
+      gray: ``{(cam, frame): [H, W] float32}`` grayscale images.
+      point, cam, frame: ``[n]`` int observation arrays (point id, camera, frame).
+      uv: ``[n, 2]`` keypoint positions (jaxrig pixel coordinates, centres at +0.5).
+      radius: patch half-size in pixels.
+      max_shift_px: a refinement moving farther than this is rejected (kept as is).
+      min_corr: minimum ECC correlation of an accepted refinement.
+
+    Returns:
+      ``(uv_refined [n, 2] float32, refined [n] bool)``.
+    """
+    point = np.asarray(point)
+    n = len(point)
+    out = np.asarray(uv, np.float64).copy()
+    refined = np.zeros(n, bool)
+    anchor: dict[int, int] = {}
+    for i, p in enumerate(point.tolist()):
+        anchor.setdefault(p, i)
+    by_image: dict[tuple[int, int], dict[int, int]] = {}
+    for i in range(n):
+        by_image.setdefault((int(cam[i]), int(frame[i])), {}).setdefault(int(point[i]), i)
+    common_cache: dict = {}
+    r = int(radius)
+    grid = np.arange(2 * r + 1, dtype=np.float32)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-5)
+    for i in range(n):
+        a = anchor[int(point[i])]
+        if int(cam[i]) == int(cam[a]):
+            continue
+        ka, kb = (int(cam[a]), int(frame[a])), (int(cam[i]), int(frame[i]))
+        ga, gb = gray.get(ka), gray.get(kb)
+        if ga is None or gb is None:
+            continue
+        h, w = ga.shape
+        ua, ub = np.asarray(uv[a], np.float64), np.asarray(uv[i], np.float64)
+        if not (r + 1 <= ua[0] <= w - r - 1 and r + 1 <= ua[1] <= h - r - 1):
+            continue
+        key = (ka, kb)
+        if key not in common_cache:
+            da, db = by_image[ka], by_image[kb]
+            both = [p for p in da if p in db]
+            common_cache[key] = (np.asarray([uv[da[p]] for p in both], np.float64).reshape(-1, 2),
+                                 np.asarray([uv[db[p]] for p in both], np.float64).reshape(-1, 2))
+        ca, cb = common_cache[key]
+        lin = np.eye(2)
+        if len(ca) >= 5:  # local affine from the nearest co-observed points (itself excluded)
+            order = np.argsort(np.linalg.norm(ca - ua, axis=1))[1:9]
+            A = np.c_[ca[order] - ua, np.ones(len(order))]
+            sol = np.linalg.lstsq(A, cb[order] - ub, rcond=None)[0]
+            det = float(np.linalg.det(sol[:2]))
+            if np.all(np.isfinite(sol)) and 0.2 < abs(det) < 5.0:
+                lin = sol[:2].T
+        # template pixel (j, i) samples A at ua - 0.5 - r + (j, i) (OpenCV index coordinates)
+        mx, my = np.meshgrid(grid + np.float32(ua[0] - 0.5 - r), grid + np.float32(ua[1] - 0.5 - r))
+        tmpl = cv2.remap(ga, mx, my, cv2.INTER_LINEAR)
+        warp = np.eye(3, dtype=np.float32)
+        warp[:2, :2] = lin
+        warp[:2, 2] = (ub - 0.5) - lin @ np.array([r, r], np.float64)
+        try:
+            corr, warp = cv2.findTransformECC(tmpl, gb, warp, cv2.MOTION_HOMOGRAPHY, crit, None, 1)
+        except cv2.error:  # did not converge / degenerate patch
+            continue
+        q = warp.astype(np.float64) @ np.array([r, r, 1.0])
+        if not np.isfinite(q).all() or abs(q[2]) < 1e-9:
+            continue
+        new = q[:2] / q[2] + 0.5
+        if corr >= min_corr and np.linalg.norm(new - ub) <= max_shift_px:
+            out[i] = new
+            refined[i] = True
+    return out.astype(np.float32), refined

@@ -241,3 +241,25 @@ def test_growing_window_compiles_once():
                                                      res12.diagnostics["jit_shapes"])
     f_err, r_err, c_err = evaluate(res12, gt)
     assert np.all(f_err < 0.01) and np.all(r_err < 0.5) and np.all(c_err < 0.01)
+
+
+@pytest.mark.slow
+def test_refine_cross_camera_reaches_the_joint_ba(monkeypatch):
+    """``refine_cross_camera`` hands the joint BA's observations and the images to
+    `features.refine_to_anchor` and uses what it returns (here: every cross-camera
+    observation moved back onto its exact synthetic position)."""
+    feats, gt = make_rig_tracks(noise=0.0)
+    seen = {}
+
+    def fake(gray, point, cam, frame, uv, **kw):
+        seen.update(n=len(point), cams=set(np.unique(cam).tolist()), images=set(gray))
+        return np.asarray(uv, np.float32), np.asarray(cam) != gt["mid"]
+
+    monkeypatch.setattr(ft, "refine_to_anchor", fake)
+    images = [[np.zeros((H, W), np.uint8)] * 8 for _ in range(3)]
+    cfg = bs.BootstrapConfig(refine_cross_camera=True)
+    res = bs.bootstrap_from_features(feats, [(W, H)] * 3, cfg, images=images)
+    assert res.status == bs.Status.OK, res.message
+    assert seen["cams"] == {0, 1, 2} and seen["images"] == {(k, t) for k in range(3)
+                                                            for t in range(8)}
+    assert 0 < res.diagnostics["refined_observations"] < seen["n"]

@@ -204,3 +204,39 @@ def test_rigid_pair_distance_pools_a_thin_strip_over_timesteps():
     assert ft.rigid_pair_distance(a, far, cfg)[0] == float("inf")
     with pytest.raises(ValueError, match="same timesteps"):
         ft.rigid_pair_distance(a, b[:-1], cfg)
+
+
+def test_refine_to_anchor_recovers_the_homography_correspondence():
+    """A textured plane seen through a strong perspective homography (B = H A): cross-camera
+    observations off by 0.4 px move onto ``H(anchor)`` (the exact correspondence); the
+    anchor camera's own observations and a shift beyond ``max_shift_px`` are left alone."""
+    rng = np.random.default_rng(3)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 2.0)
+    hmat = np.array([[0.8, 0.06, 30.0], [-0.04, 0.9, 12.0], [6e-4, -2e-4, 1.0]])  # index coords
+    img_b = cv2.warpPerspective(tex, hmat, (320, 240), flags=cv2.INTER_LINEAR)
+
+    def h_uv(uv):  # jaxrig coordinates (centres +0.5) through H
+        p = np.c_[uv - 0.5, np.ones(len(uv))] @ hmat.T
+        return p[:, :2] / p[:, 2:] + 0.5
+
+    gx, gy = np.meshgrid(np.linspace(60, 200, 6), np.linspace(50, 170, 5))
+    uv_a = np.c_[gx.ravel(), gy.ravel()] + rng.uniform(-0.5, 0.5, (30, 2))
+    uv_b = h_uv(uv_a) + np.array([0.4, -0.3])  # a systematic cross-camera offset
+    n = len(uv_a)
+    far = 7  # this one is 3 px off: beyond max_shift_px, kept as it is
+    uv_b[far] += 3.0
+    # observations: anchors in camera 0 (frame 0), then camera 1 (frame 0), then one more
+    # observation of point 0 in camera 0 at frame 1 (the anchor's camera: untouched)
+    point = np.r_[np.arange(n), np.arange(n), 0]
+    cam = np.r_[np.zeros(n, int), np.ones(n, int), 0]
+    frame = np.r_[np.zeros(2 * n, int), 1]
+    uv = np.r_[uv_a, uv_b, uv_a[:1] + 0.7].astype(np.float32)
+    gray = {(0, 0): tex, (1, 0): img_b, (0, 1): tex}
+    out, refined = ft.refine_to_anchor(gray, point, cam, frame, uv)
+    assert not refined[:n].any() and not refined[-1] and np.array_equal(out[:n], uv[:n])
+    assert np.array_equal(out[-1], uv[-1])
+    ok = np.arange(n) != far
+    assert refined[n:2 * n][ok].all() and not refined[n + far]
+    err = np.linalg.norm(out[n:2 * n][ok] - h_uv(uv_a)[ok], axis=1)
+    assert err.max() < 0.06, err  # from 0.5 px before
+    assert np.array_equal(out[n + far], uv[n + far])
