@@ -43,9 +43,8 @@ _MAX_FRAMES = flags.DEFINE_integer(
     "n_init, then n_init/2 more per attempt (0: 2 x n_init)")
 _CLOSE_LOOPS = flags.DEFINE_bool("close_loops", False,
                                   "link overlapping non-tree camera pairs before the joint BA")
-_REFINE = flags.DEFINE_bool("refine_cross_camera", False, "re-locate cross-camera "
-                            "observations on their anchor's patch (homography ECC) before "
-                            "the joint BA")
+_REFINE = flags.DEFINE_bool("refine_observations", False, "re-locate observations on "
+                            "their point's anchor patch (homography ECC) before the joint BA")
 _MAX_FOCAL_STD = flags.DEFINE_float("max_focal_std", 0.003,
                                     "relative focal standard deviation that makes it wait "
                                     "(<= 0: never)")
@@ -106,7 +105,7 @@ def main(argv):
                                  sift_upscale=_UPSCALE.value),
                              drop_unconnected=_DROP.value, seed=_SEED.value,
                              close_loops=_CLOSE_LOOPS.value,
-                             refine_cross_camera=_REFINE.value,
+                             refine_observations=_REFINE.value,
                              max_focal_std=_MAX_FOCAL_STD.value if _MAX_FOCAL_STD.value > 0
                              else None)
     t0, c0 = time.perf_counter(), time.process_time()

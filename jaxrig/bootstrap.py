@@ -191,17 +191,21 @@ class BootstrapConfig:
         five steps 10 -> 7 (35.7 s of compilation) but the warm bootstrap 16.7 -> 58.8 s
         (the Schur step's dense ``[P, 7K + 6T, 3]`` coupling block and ``[n, n]`` system
         grow with the padded T, and the observation buckets with ``n * capacity / T``).
-      refine_cross_camera: before the joint BA, move every observation of a point in a
-        camera other than its anchor's (its first observation) onto the anchor's image
-        content (`jaxrig.features.refine_to_anchor`: homography ECC of the anchor's patch;
-        `bootstrap` passes the images). Against GT depth it takes the cross-camera offset
-        of helmet5 s0 from a median 0.23 px / radial mean +0.087 px to 0.068 / +0.018 px.
-        Off by default on measurement (`experiments.bootstrap SCENE --n_init 8
-        --max_frames 16`, 320x240, max focal error per scene, off -> on): front3 s0/s1/s2
-        0.49/0.92/0.77 -> 0.27/0.71/1.02 %, helmet5 s0/s2 2.38/0.96 -> 1.70/0.73 %
-        (s1 waits either way), drone2 s0/s1/s2 0.18/0.22/0.05 -> 0.11/0.17/0.17 %: lower on
-        6 of 8, but front3 s2 crosses 1 %, so the offset it removes is not what limits
-        helmet5 s0 (still +0.7..1.7 %), and ~1 s of ECC per 5-camera try.
+      refine_observations: before the joint BA, move every observation of a point but its
+        anchor (its first observation) onto the anchor's image content
+        (`jaxrig.features.refine_to_anchor`: homography ECC of the anchor's patch;
+        `bootstrap` passes the images; `bootstrap_from_features` needs ``images``).
+        Against GT depth it takes helmet5 s0's cross-camera offset from a median 0.23 px /
+        radial mean +0.087 px to 0.068 / +0.018 px. Measured (`experiments.bootstrap
+        SCENE --n_init 8 --max_frames 16`, 320x240, max focal error per scene, off -> on):
+        front3 s0/s1/s2 0.49/0.92/0.77 -> 0.17/0.21/0.81 %, helmet5 s0/s2 2.38/0.96 ->
+        1.54/0.67 %, drone2 s0/s1/s2 0.18/0.22/0.05 -> 0.10/0.20/0.14 %. Refining only
+        the cross-camera observations did less (helmet5 s0 1.70 %, front3 s2 1.02 %): a
+        side camera's own tracks over 8 frames see its facades from as different angles.
+        Off by default for now: with it, the tracker's clean 160x120 front3 sequence
+        (`tests/test_tracking.py::test_clean_sequence_rig_constraint_exact`) gives cam0
+        weight 0 at timestep 17 (not diagnosed; its bootstrap is better, focal errors
+        1.77/1.10/4.76 -> 1.66/0.73/3.58 %), and helmet5 s0 is still over 1 %.
     """
 
     n_init: int = 8
@@ -230,7 +234,7 @@ class BootstrapConfig:
     target_step: float = 0.1
     seed: int = 0
     frame_capacity: int = 0
-    refine_cross_camera: bool = False
+    refine_observations: bool = False
 
 
 class BootstrapState(eqx.Module):
@@ -702,7 +706,7 @@ def bootstrap(
     feats = extract_all(imgs, config, nm)
     sizes = [(int(cam[0].shape[1]), int(cam[0].shape[0])) for cam in imgs]
     res = bootstrap_from_features(feats, sizes, config, nm,
-                                  images=imgs if config.refine_cross_camera else None)
+                                  images=imgs if config.refine_observations else None)
     res.diagnostics["seconds_features"] = time.perf_counter() - t0 - res.diagnostics.get(
         "seconds_solve", 0.0)
     return res
@@ -781,8 +785,8 @@ def bootstrap_from_features(
       image_sizes: ``(width, height)`` per camera.
       config: `BootstrapConfig`.
       names: camera names for messages (default ``cam0..``).
-      images: the images ``images[k][t]`` the features came from; needed only by
-        ``config.refine_cross_camera``.
+      images: the images ``images[k][t]`` the features came from, for
+        ``config.refine_observations`` (None: observations are not refined).
 
     Returns:
       `BootstrapResult`; ``status`` is `Status.NEED_MORE_FRAMES` when the central camera
@@ -1157,13 +1161,13 @@ def bootstrap_from_features(
     oc = np.concatenate([o[1] for o in rig_obs]).astype(np.int32)
     ot = np.concatenate([o[2] for o in rig_obs]).astype(np.int32)
     ou = np.concatenate([o[3] for o in rig_obs]).astype(np.float32)
-    if config.refine_cross_camera and images is not None:
+    if config.refine_observations and images is not None:
         tb = time.perf_counter()
         gray = {(k, t): ft._to_gray(images[k][t]).astype(np.float32)
                 for k in range(K) for t in range(T)}
         ou, refined = ft.refine_to_anchor(gray, op, oc, ot, ou)
         diag["refined_observations"] = int(refined.sum())
-        timing["refine_cross_camera"] = time.perf_counter() - tb
+        timing["refine_observations"] = time.perf_counter() - tb
     n = len(op)
     Nb = _cap_bucket(n, T, Tc)
     jit_shapes["rig_ba"] = {"points": Pb, "observations": Nb, "frames": Tc}

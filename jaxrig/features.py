@@ -416,22 +416,23 @@ def refine_to_anchor(
     radius: int = 8,
     max_shift_px: float = 1.5,
     min_corr: float = 0.8,
+    cross_camera_only: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Move each cross-camera observation of a point onto its anchor's image content.
+    """Move each observation of a point onto its anchor's image content.
 
-    A point's *anchor* is its first observation. Every later observation in another
-    camera is re-located by aligning the anchor's ``(2 radius + 1)²`` patch into that
-    image with a homography (`cv2.findTransformECC`, ``MOTION_HOMOGRAPHY``), started from
-    the affine that maps the anchor image's 8 nearest co-observed points onto this one's
-    and the observation itself; the refined position is where the warp puts the anchor's
-    keypoint. Observations in the anchor's own camera keep their keypoint (small viewpoint
-    change). Why: between cameras 50-72 degrees apart, SIFT's blob centres are not the
-    same surface point in both views (perspective magnifies one side of a slanted blob);
-    on street/helmet5 seed 0 (320x240, 4 timesteps, 519 cross-camera matches, against
-    GT depth) the offset from the anchor's true correspondence has median 0.23 px and a
-    radial mean of +0.087 px (outwards, growing with the radius: the joint BA reads it
-    as a longer focal); an affine ECC leaves +0.15 px, the homography +0.018 px (median
-    error 0.068 px).
+    A point's *anchor* is its first observation. Every other observation (with
+    ``cross_camera_only``: only those in another camera than the anchor's) is re-located
+    by aligning the anchor's ``(2 radius + 1)²`` patch into that image with a homography
+    (`cv2.findTransformECC`, ``MOTION_HOMOGRAPHY``), started from the affine that maps
+    the anchor image's 8 nearest co-observed points onto this one's and the observation
+    itself; the refined position is where the warp puts the anchor's keypoint. Why: under
+    a large change of viewpoint (cameras 50-72 degrees apart, or a side camera passing a
+    facade) SIFT's blob centres are not the same surface point in both views
+    (perspective magnifies one side of a slanted blob); on street/helmet5 seed 0
+    (320x240, 4 timesteps, 519 cross-camera matches, against GT depth) the offset from
+    the anchor's true correspondence has median 0.23 px and a radial mean of +0.087 px
+    (outwards, growing with the radius: the joint BA reads it as a longer focal); an
+    affine ECC leaves +0.15 px, the homography +0.018 px (median error 0.068 px).
 
     Args:
       gray: ``{(cam, frame): [H, W] float32}`` grayscale images.
@@ -460,7 +461,7 @@ def refine_to_anchor(
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-5)
     for i in range(n):
         a = anchor[int(point[i])]
-        if int(cam[i]) == int(cam[a]):
+        if i == a or (cross_camera_only and int(cam[i]) == int(cam[a])):
             continue
         ka, kb = (int(cam[a]), int(frame[a])), (int(cam[i]), int(frame[i]))
         ga, gb = gray.get(ka), gray.get(kb)

@@ -244,10 +244,9 @@ def test_growing_window_compiles_once():
 
 
 @pytest.mark.slow
-def test_refine_cross_camera_reaches_the_joint_ba(monkeypatch):
-    """``refine_cross_camera`` hands the joint BA's observations and the images to
-    `features.refine_to_anchor` and uses what it returns (here: every cross-camera
-    observation moved back onto its exact synthetic position)."""
+def test_refine_observations_reaches_the_joint_ba(monkeypatch):
+    """``refine_observations`` hands the joint BA's observations and the images to
+    `features.refine_to_anchor` and uses what it returns (here: what it is given)."""
     feats, gt = make_rig_tracks(noise=0.0)
     seen = {}
 
@@ -257,7 +256,7 @@ def test_refine_cross_camera_reaches_the_joint_ba(monkeypatch):
 
     monkeypatch.setattr(ft, "refine_to_anchor", fake)
     images = [[np.zeros((H, W), np.uint8)] * 8 for _ in range(3)]
-    cfg = bs.BootstrapConfig(refine_cross_camera=True)
+    cfg = bs.BootstrapConfig(refine_observations=True)
     res = bs.bootstrap_from_features(feats, [(W, H)] * 3, cfg, images=images)
     assert res.status == bs.Status.OK, res.message
     assert seen["cams"] == {0, 1, 2} and seen["images"] == {(k, t) for k in range(3)

@@ -232,7 +232,7 @@ def test_refine_to_anchor_recovers_the_homography_correspondence():
     frame = np.r_[np.zeros(2 * n, int), 1]
     uv = np.r_[uv_a, uv_b, uv_a[:1] + 0.7].astype(np.float32)
     gray = {(0, 0): tex, (1, 0): img_b, (0, 1): tex}
-    out, refined = ft.refine_to_anchor(gray, point, cam, frame, uv)
+    out, refined = ft.refine_to_anchor(gray, point, cam, frame, uv, cross_camera_only=True)
     assert not refined[:n].any() and not refined[-1] and np.array_equal(out[:n], uv[:n])
     assert np.array_equal(out[-1], uv[-1])
     ok = np.arange(n) != far
@@ -240,3 +240,7 @@ def test_refine_to_anchor_recovers_the_homography_correspondence():
     err = np.linalg.norm(out[n:2 * n][ok] - h_uv(uv_a)[ok], axis=1)
     assert err.max() < 0.06, err  # from 0.5 px before
     assert np.array_equal(out[n + far], uv[n + far])
+    # by default the anchor camera's other observations are refined too
+    out2, refined2 = ft.refine_to_anchor(gray, point, cam, frame, uv)
+    assert refined2[-1] and np.linalg.norm(out2[-1] - uv_a[0]) < 0.06
+    assert np.array_equal(out2[n:2 * n], out[n:2 * n])
