@@ -146,6 +146,9 @@ def test_camera_gradients_reach_cam_from_central_only():
     np.testing.assert_allclose(rel[[0, 2]], ref[[0, 2]], rtol=2e-3, atol=1e-6)
 
 
+# slow: 56 s of a cold CI run (its own sh_degree=1 compiles); the default config and job
+# use sh_degree 0, and the default run is at the 20-minute CI limit
+@pytest.mark.slow
 def test_sh_detached_from_camera_update():
     g = _gaussians(sh_degree=1)
     g_init = dataclasses.replace(g, means=g.means + 0.02, sh=g.sh * 0.8)
