@@ -76,9 +76,6 @@ _CONFIG = flags.DEFINE_string("base_config", "default", "module under configs/ e
 _WORKER = flags.DEFINE_string("worker", "", "internal: JSON spec of one run")
 _MIN_RUN_S = 45  # a run is not started with less time than this left in the budget
 
-#: Methods whose bootstrap is exactly full's (same images, config and seed): when full's
-#: failed, theirs would too, so they are skipped instead of spending the budget on it.
-_SAME_BOOTSTRAP = ("single_ba", "no_camera_align", "no_scheduling", "no_merging")
 _BOOTSTRAP_ERRORS = ("error: StreamEndedDuringBootstrap", "error: BootstrapError")
 
 ALL_METHODS = ("full", "mono", "sequential", "single_ba", "no_camera_align", "no_scheduling",
@@ -288,8 +285,11 @@ def main(argv):
                 continue
             pending.remove(task)
             scene, m = task
+            # single_ba and the SAME_TRACKING ablations bootstrap exactly as full does
+            # (same images, config, seed): when full's failed, theirs would too
             full_status = str(done.get((scene, "full"), {}).get("status", ""))
-            if m in _SAME_BOOTSTRAP and full_status.startswith(_BOOTSTRAP_ERRORS):
+            same_bootstrap = m == "single_ba" or m in ev.SAME_TRACKING
+            if same_bootstrap and full_status.startswith(_BOOTSTRAP_ERRORS):
                 done[task] = {"scene": scene, "method": m, "status": (
                     f"skipped: its bootstrap is full's, which failed ({full_status})")}
                 continue

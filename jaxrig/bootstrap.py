@@ -1234,8 +1234,8 @@ def bootstrap_from_features(
     diag["num_points"] = int(point_cams[:, :Pn].any(0).sum())
     diag["num_observations"] = int(keep.sum())
     diag["seconds_solve"] = time.perf_counter() - t_start
-    weak = [] if fstd is None or config.max_focal_std is None else [
-        k for k in range(K) if k not in tree.dropped and fstd[k] > config.max_focal_std]
+    weak = [] if fstd is None else undetermined_focals(fstd, tree.dropped,
+                                                       config.max_focal_std)
     if weak:
         return BootstrapResult(
             Status.NEED_MORE_FRAMES, None, tree,
@@ -1244,6 +1244,14 @@ def bootstrap_from_features(
             f" > {100 * config.max_focal_std:.2f} %): too little rotation / overlap; wait for "
             "more frames", diag)
     return BootstrapResult(Status.OK, state, tree, "", diag)
+
+
+def undetermined_focals(focal_std, dropped, max_focal_std: float | None) -> list[int]:
+    """Indices of the cameras (not in ``dropped``) whose relative focal standard deviation
+    ``focal_std [K]`` is above ``max_focal_std`` (None: no gate, none)."""
+    if max_focal_std is None:
+        return []
+    return [k for k, sd in enumerate(focal_std) if k not in dropped and sd > max_focal_std]
 
 
 def bootstrap_growing(

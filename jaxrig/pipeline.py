@@ -1010,10 +1010,10 @@ class Pipeline:
             self.bootstrap_message = res.message
             return False
         if last_try and gate is not None:
-            dropped = set(res.diagnostics.get("dropped", ()))
-            loose = [f"{n} {100 * sd:.2f} %" for n, sd in
-                     zip(self.names, res.diagnostics.get("focal_std_rel", ()), strict=False)
-                     if sd > gate and n not in dropped]
+            std = res.diagnostics.get("focal_std_rel", ())
+            dropped = {self.names.index(n) for n in res.diagnostics.get("dropped", ())}
+            loose = [f"{self.names[k]} {100 * std[k]:.2f} %"
+                     for k in bs.undetermined_focals(std, dropped, gate)]
             if loose:
                 warnings.warn(f"bootstrap after {len(frames)} timesteps with focal lengths "
                               f"less determined than max_focal_std = {100 * gate:.2f} % "

@@ -246,19 +246,26 @@ def test_growing_window_compiles_once():
 @pytest.mark.slow
 def test_refine_observations_reaches_the_joint_ba(monkeypatch):
     """``refine_observations`` hands the joint BA's observations and the images to
-    `features.refine_to_anchor` and uses what it returns (here: what it is given)."""
+    `features.refine_to_anchor` and solves with what it returns: a fake that moves every
+    non-central observation 1 px right changes the joint BA's focal lengths against the
+    same run without refinement, and `refine_to_anchor`'s count reaches the diagnostics."""
     feats, gt = make_rig_tracks(noise=0.0)
+    images = [[np.zeros((H, W), np.uint8)] * 8 for _ in range(3)]
+    off = bs.bootstrap_from_features(feats, [(W, H)] * 3, bs.BootstrapConfig(), images=images)
     seen = {}
 
     def fake(gray, point, cam, frame, uv, **kw):
         seen.update(n=len(point), cams=set(np.unique(cam).tolist()), images=set(gray))
-        return np.asarray(uv, np.float32), np.asarray(cam) != gt["mid"]
+        moved = np.asarray(cam) != gt["mid"]
+        return np.asarray(uv, np.float32) + np.where(moved, 1.0, 0.0)[:, None] * [1, 0], moved
 
     monkeypatch.setattr(ft, "refine_to_anchor", fake)
-    images = [[np.zeros((H, W), np.uint8)] * 8 for _ in range(3)]
     cfg = bs.BootstrapConfig(refine_observations=True)
     res = bs.bootstrap_from_features(feats, [(W, H)] * 3, cfg, images=images)
-    assert res.status == bs.Status.OK, res.message
+    assert res.status == off.status == bs.Status.OK, (res.message, off.message)
     assert seen["cams"] == {0, 1, 2} and seen["images"] == {(k, t) for k in range(3)
                                                             for t in range(8)}
     assert 0 < res.diagnostics["refined_observations"] < seen["n"]
+    assert "refined_observations" not in off.diagnostics
+    f_on, f_off = np.asarray(res.state.rig.focal), np.asarray(off.state.rig.focal)
+    assert np.abs(f_on / f_off - 1)[[k for k in range(3) if k != gt["mid"]]].max() > 1e-3
