@@ -1,6 +1,6 @@
 """Tracking peer comparison: jaxrig online tracking vs pycolmap incremental mapping.
 
-    python -m experiments.bench_tracking SCENE [--max_frames 120] [--window 3]
+    python -m experiments.bench_tracking SCENE [--max_frames 120] [--window 3] [--colmap_threads 1]
 
 Both see the same images (all cameras, all timesteps). jaxrig: bootstrap + online
 tracking (`experiments.track.run`). COLMAP (pycolmap): SIFT extraction (one camera model
@@ -31,6 +31,9 @@ from experiments import track  # also defines --max_frames, --single_ba, --seed,
 _WINDOW = flags.DEFINE_integer("window", 3, "COLMAP: timesteps matched across")
 _SKIP_JAXRIG = flags.DEFINE_bool("skip_jaxrig", False, "only run COLMAP")
 _SKIP_COLMAP = flags.DEFINE_bool("skip_colmap", False, "only run jaxrig")
+_COLMAP_THREADS = flags.DEFINE_integer(
+    "colmap_threads", -1, "COLMAP threads for extraction, matching and mapping (-1: all "
+    "cores, the wall-time comparison; 1: reproducible, its ATE is the same on every run)")
 
 
 def _cam_from_world(image) -> np.ndarray:
@@ -40,7 +43,14 @@ def _cam_from_world(image) -> np.ndarray:
     return M
 
 
-def run_colmap(scene: str, names, T: int, window: int) -> dict:
+def run_colmap(scene: str, names, T: int, window: int, threads: int = -1,
+               seed: int = 0) -> dict:
+    """pycolmap on the same images; ``threads`` for all three stages, seeded with ``seed``.
+
+    Threaded, COLMAP's RANSAC and mapping order vary between runs (street/front3 quick in
+    `experiments.paper_tables`: ATE 0.056-2.44 m over five runs); with ``threads=1`` and
+    the seed the result is reproducible.
+    """
     import pycolmap
 
     work = tempfile.mkdtemp(prefix="jaxrig-colmap-")
@@ -58,15 +68,22 @@ def run_colmap(scene: str, names, T: int, window: int) -> dict:
         f.write("\n".join(pairs) + "\n")
     t0 = time.perf_counter()
     c0 = time.process_time()
+    pycolmap.set_random_seed(seed)
     pycolmap.extract_features(db, scene, image_names=image_names,
-                              camera_mode=pycolmap.CameraMode.PER_FOLDER)
+                              camera_mode=pycolmap.CameraMode.PER_FOLDER,
+                              extraction_options=pycolmap.FeatureExtractionOptions(
+                                  num_threads=threads))
     t1 = time.perf_counter()
     pycolmap.match_image_pairs(db, pairing_options=pycolmap.ImportedPairingOptions(
-        match_list_path=os.path.join(work, "pairs.txt")))
+        match_list_path=os.path.join(work, "pairs.txt")),
+        matching_options=pycolmap.FeatureMatchingOptions(num_threads=threads))
     t2 = time.perf_counter()
-    models = pycolmap.incremental_mapping(db, scene, os.path.join(work, "sparse"))
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads, opts.random_seed = threads, seed
+    models = pycolmap.incremental_mapping(db, scene, os.path.join(work, "sparse"), options=opts)
     t3 = time.perf_counter()
-    out = {"method": "pycolmap", "images": len(image_names), "pairs": len(pairs),
+    out = {"method": "pycolmap", "threads": threads, "images": len(image_names),
+           "pairs": len(pairs),
            "wall_s": round(t3 - t0, 2), "cpu_s": round(time.process_time() - c0, 2),
            "load": [round(x, 2) for x in os.getloadavg()], "extract_s": round(t1 - t0, 2),
            "match_s": round(t2 - t1, 2), "map_s": round(t3 - t2, 2), "models": len(models)}
@@ -115,7 +132,8 @@ def main(argv):
                           "wall_s": round(wall, 2), "cpu_s": round(cpu, 2), **ev, **res}),
               flush=True)
     if not _SKIP_COLMAP.value:
-        print(json.dumps(run_colmap(scene, names, T, _WINDOW.value)), flush=True)
+        print(json.dumps(run_colmap(scene, names, T, _WINDOW.value, _COLMAP_THREADS.value,
+                                    flags.FLAGS.seed)), flush=True)
     return 0
 
 
