@@ -26,7 +26,7 @@ import numpy as np
 # imported; an explicit EQX_ON_ERROR in the environment wins.
 os.environ.setdefault("EQX_ON_ERROR", "nan")
 
-CONFIG_IGNORE = ("checkpoint", "export", "data.cache_dir")
+CONFIG_IGNORE = ("checkpoint", "export", "eval", "data.cache_dir")
 """Config keys that do not change the result: a workdir resumes across them."""
 
 
@@ -322,7 +322,9 @@ def run_job(config, workdir: str, log=print) -> dict:
     checkpoint_save(ckpt, pipe, config, int(pipe.state.timestep) + (1 if refined else 0))
     ckpt.close()
     t_ck = time.perf_counter()
-    metrics = write_metrics(workdir, pipe, gt, t_end - t_start, partial=interrupted)
+    eval_cfg = config.get("eval") or {}
+    metrics = write_metrics(workdir, pipe, gt, t_end - t_start, partial=interrupted,
+                            pose_align_steps=int(eval_cfg.get("test_pose_align_steps", 0)))
     t_ev = time.perf_counter()
     metrics["exports"] = export_all(workdir, pipe, config, gt)
     metrics["phase_seconds"] = {"scene": round(scene_s, 2), "stream": round(t_end - t_start, 2),
@@ -378,14 +380,30 @@ def trajectory_metrics(pipe, gt) -> dict:
     return out
 
 
-def write_metrics(workdir: str, pipe, gt, seconds: float, partial: bool = False) -> dict:
-    """Evaluate held-out views + trajectory and write ``metrics.json``."""
-    rows = pipe.evaluate_test() if pipe.test_timesteps else []
+def write_metrics(workdir: str, pipe, gt, seconds: float, partial: bool = False,
+                  pose_align_steps: int = 0) -> dict:
+    """Evaluate held-out views + trajectory and write ``metrics.json``.
+
+    ``pose_align_steps > 0`` adds ``test_psnr_pose_aligned`` / ``test_ssim_pose_aligned``:
+    the held-out views after each timestep's central pose is aligned to its own images
+    with the Gaussians frozen (`jaxrig.heldout`; the pose-free NVS protocol), and the
+    mean size of that alignment. ``test_psnr`` stays the score at the tracked poses.
+    """
+    rows = pipe.evaluate_test(pose_align_steps) if pipe.test_timesteps else []
     n_kf = max(len(pipe.keyframe_ms), 1)
+
+    def mean(key):
+        vals = [r[key] for r in rows if key in r]
+        return float(np.mean(vals)) if vals else None
+
     metrics = {
-        "test_psnr": float(np.mean([r["psnr"] for r in rows])) if rows else None,
-        "test_ssim": float(np.mean([r["ssim"] for r in rows])) if rows else None,
+        "test_psnr": mean("psnr"),
+        "test_ssim": mean("ssim"),
         "test_views": len(rows),
+        "test_psnr_pose_aligned": mean("psnr_pose_aligned"),
+        "test_ssim_pose_aligned": mean("ssim_pose_aligned"),
+        "test_pose_align_deg": mean("pose_align_deg"),
+        "test_pose_align_steps": int(pose_align_steps),
         **trajectory_metrics(pipe, gt),
         "num_gaussians": pipe.num_gaussians,
         "peak_gaussians": int(pipe.state.peak_gaussians),
@@ -421,6 +439,11 @@ def print_final_table(metrics: dict) -> None:
     print(f"gaussians          {metrics['num_gaussians']} (peak {metrics['peak_gaussians']})")
     print(f"test PSNR / SSIM   {f(metrics['test_psnr'], '.2f')} dB / "
           f"{f(metrics['test_ssim'], '.4f')}  ({metrics['test_views']} views)")
+    if metrics.get("test_psnr_pose_aligned") is not None:
+        print(f"  pose-aligned     {f(metrics['test_psnr_pose_aligned'], '.2f')} dB / "
+              f"{f(metrics['test_ssim_pose_aligned'], '.4f')}  (test poses aligned to their "
+              f"images, {metrics['test_pose_align_steps']} steps, mean "
+              f"{f(metrics['test_pose_align_deg'], '.3f')} deg)")
     print(f"central ATE        {f(metrics.get('ate_rmse'), '.4f')} m = "
           f"{f(metrics.get('ate_percent'), '.3f')} % of {f(metrics.get('path_length'), '.1f')} m")
     print(f"ms per keyframe    {f(metrics['ms_per_keyframe'], '.0f')} (warm median "

@@ -9,6 +9,7 @@ from jaxrig import camera as camera
 from jaxrig import checkpoint as checkpoint
 from jaxrig import depth as depth
 from jaxrig import features as features
+from jaxrig import heldout as heldout
 from jaxrig import metrics as metrics
 from jaxrig import optimize as optimize
 from jaxrig import pipeline as pipeline

@@ -441,6 +441,7 @@ def evaluate_views(
     state: ReconState,
     frames: Sequence[tuple[Sequence[np.ndarray], Array]],
     render_fn: Callable | None = None,
+    pose_refiner: Callable | None = None,
 ) -> list[dict]:
     """Per-view PSNR/SSIM of held-out frames, rendered from the current model.
 
@@ -449,11 +450,15 @@ def evaluate_views(
       frames: ``(images, central_from_world)`` pairs: K uint8 images ``[H, W, 3]`` and
         the central pose ``[7]`` (wxyz_xyz) of that timestep; camera k is rendered at
         ``cam_from_central_k · central_from_world`` with the optimised relative
-        transforms. Held-out poses are not optimised here.
+        transforms. Held-out poses are not optimised (see ``pose_refiner``).
       render_fn: a jitted `render_views` (``render_fn(g, poses, intr)``); default jits one.
+      pose_refiner: optional `jaxrig.heldout.HeldOutPoseRefiner`: each frame is also
+        scored after its central pose is aligned to its own K images (Gaussians frozen).
 
     Returns:
-      One dict per (frame, camera): ``frame``, ``camera``, ``psnr``, ``ssim``.
+      One dict per (frame, camera): ``frame``, ``camera``, ``psnr``, ``ssim``; with a
+      ``pose_refiner`` also ``psnr_pose_aligned``, ``ssim_pose_aligned`` and the
+      alignment's size, ``pose_align_deg`` / ``pose_align_m`` (scene units).
     """
     kf = state.optim.keyframes
     w, h = kf.image_size
@@ -461,14 +466,23 @@ def evaluate_views(
         render_fn = jax.jit(functools.partial(render_views, width=w, height=h))
     rel = _current_rel(state.optim)
     out = []
+    g = state.gaussians()
     for fi, (images, central) in enumerate(frames):
-        poses = _compose(rel, jnp.asarray(central, jnp.float32))
-        rgb = np.asarray(render_fn(state.gaussians(), poses, kf.intrinsics))
-        for k, img in enumerate(images):
-            gt = np.asarray(img, np.float32) / 255.0
-            out.append({"frame": fi, "camera": k,
-                        "psnr": float(psnr_fn(jnp.asarray(rgb[k]), jnp.asarray(gt))),
-                        "ssim": float(ssim_fn(jnp.asarray(rgb[k]), jnp.asarray(gt)))})
+        central = jnp.asarray(central, jnp.float32)
+        gts = [jnp.asarray(np.asarray(img, np.float32) / 255.0) for img in images]
+        rgb = np.asarray(render_fn(g, _compose(rel, central), kf.intrinsics))
+        rows = [{"frame": fi, "camera": k, "psnr": float(psnr_fn(jnp.asarray(rgb[k]), gt)),
+                 "ssim": float(ssim_fn(jnp.asarray(rgb[k]), gt))} for k, gt in enumerate(gts)]
+        if pose_refiner is not None:
+            aligned, _, _ = pose_refiner(g, central, rel, kf.intrinsics, jnp.stack(gts))
+            change = (jaxlie.SE3(aligned) @ jaxlie.SE3(central).inverse()).log()
+            rgb = np.asarray(render_fn(g, _compose(rel, aligned), kf.intrinsics))
+            for k, (row, gt) in enumerate(zip(rows, gts, strict=True)):
+                row.update(psnr_pose_aligned=float(psnr_fn(jnp.asarray(rgb[k]), gt)),
+                           ssim_pose_aligned=float(ssim_fn(jnp.asarray(rgb[k]), gt)),
+                           pose_align_deg=float(jnp.degrees(jnp.linalg.norm(change[3:]))),
+                           pose_align_m=float(jnp.linalg.norm(change[:3])))
+        out.extend(rows)
     return out
 
 
@@ -1445,14 +1459,26 @@ class Pipeline:
         central = self.central_poses()[t]
         return np.asarray(_compose(_current_rel(self.state.optim), jnp.asarray(central)))
 
-    def evaluate_test(self) -> list[dict]:
-        """`evaluate_views` on the held-out timesteps seen so far."""
+    def evaluate_test(self, pose_align_steps: int = 0) -> list[dict]:
+        """`evaluate_views` on the held-out timesteps seen so far.
+
+        ``pose_align_steps > 0``: each row also holds the metrics after the timestep's
+        central pose is aligned to its own images (`jaxrig.heldout`), that many steps.
+        """
         frames, ts = [], []
         for t in self.test_timesteps:
             if t in self.test_images and t in self.trajectory:
                 frames.append((self.test_images[t], np.asarray(self.trajectory[t], np.float32)))
                 ts.append(t)
-        rows = evaluate_views(self.state, frames, lambda g, p, i: self.steps.views(g, p, i))
+        refiner = None
+        if pose_align_steps > 0:
+            from jaxrig.heldout import HeldOutPoseRefiner
+
+            w, h = self.state.optim.keyframes.image_size
+            refiner = HeldOutPoseRefiner(w, h, pose_align_steps,
+                                         background=jnp.asarray(self.config.optim.background))
+        rows = evaluate_views(self.state, frames, lambda g, p, i: self.steps.views(g, p, i),
+                              pose_refiner=refiner)
         for r in rows:
             r["timestep"] = ts[r["frame"]]
         return rows

@@ -41,7 +41,8 @@ def cache(tmp_path_factory):
 @pytest.fixture(scope="module")
 def tiny_run(cache, tmp_path_factory):
     wd = tmp_path_factory.mktemp("wd")
-    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={wd}")
+    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={wd}",
+                "--config.eval.test_pose_align_steps=5")
     assert proc.returncode == 0, proc.stderr[-4000:]
     return wd, proc
 
@@ -61,6 +62,12 @@ def test_tiny_end_to_end_outputs(tiny_run):
                                   "scheduling"}
     assert m["num_gaussians"] > 0 and m["peak_gaussians"] >= m["num_gaussians"]
     assert np.isfinite(m["test_psnr"]) and 0 < m["test_ssim"] <= 1
+    # held-out views also scored after aligning each test pose to its images (5 steps):
+    # from oracle poses the alignment is small and cannot cost much
+    assert m["test_pose_align_steps"] == 5 and m["test_pose_align_deg"] < 1.0
+    assert m["test_psnr_pose_aligned"] > m["test_psnr"] - 0.5
+    assert all("psnr_pose_aligned" in r for r in m["per_view"])
+    assert "pose-aligned" in proc.stdout
     # oracle poses (refined photometrically): the central trajectory stays on the truth
     assert m["path_length"] > 0 and m["ate_percent"] < 0.5
     # no recompilation per keyframe: one compile per LOD level of the training step

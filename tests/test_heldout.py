@@ -1,0 +1,59 @@
+"""Held-out pose alignment (`jaxrig.heldout`): recovers a known rig pose from rendered images."""
+
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+
+from jaxrig.gaussians import Gaussians
+from jaxrig.heldout import HeldOutPoseRefiner
+from jaxrig.render import render
+
+W, H = 48, 32
+
+
+def _scene(n=400, capacity=2048, seed=0):
+    """Textured blobs 4-8 m in front of the central camera (a smooth, well-posed target),
+    in a capacity with dead slots (the refiner then renders only the visible ones)."""
+    rng = np.random.default_rng(seed)
+    means = np.zeros((capacity, 3), np.float32)
+    means[:n] = np.stack([rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), rng.uniform(4, 8, n)],
+                         -1)
+    g = Gaussians.empty(capacity, 0)
+    sh = np.zeros(g.sh.shape, np.float32)
+    sh[:n, 0] = rng.uniform(-1.5, 1.5, (n, 3))
+    return Gaussians(means=jnp.asarray(means),
+                     log_scales=jnp.full((capacity, 3), np.log(0.25), jnp.float32),
+                     quats=g.quats, opacity_logits=jnp.full((capacity,), 1.0, jnp.float32),
+                     sh=jnp.asarray(sh), alive=jnp.asarray(np.arange(capacity) < n))
+
+
+def _se3(yaw_deg=0.0, t=(0.0, 0.0, 0.0)):
+    return jaxlie.SE3.from_rotation_and_translation(
+        jaxlie.SO3.from_y_radians(np.radians(yaw_deg)), jnp.asarray(t, jnp.float32))
+
+
+def test_alignment_recovers_a_perturbed_rig_pose():
+    g = _scene()
+    rel = jnp.stack([_se3(15.0, (0.1, 0, 0)).wxyz_xyz, _se3().wxyz_xyz,
+                     _se3(-15.0, (-0.1, 0, 0)).wxyz_xyz])
+    intr = jnp.tile(jnp.array([[40.0, 40.0, W / 2, H / 2]], jnp.float32), (3, 1))
+    true = _se3(2.0, (0.05, -0.02, 0.1))
+    # Targets rendered independently, one camera at a time with `render`.
+    one = jax.jit(lambda pose, k: jnp.clip(render(g, jaxlie.SE3(pose), k, W, H).rgb, 0, 1))
+    targets = jnp.stack([one((jaxlie.SE3(r) @ true).wxyz_xyz, intr[k])
+                         for k, r in enumerate(rel)])
+    noise = jaxlie.SE3.exp(jnp.array([0.03, -0.02, 0.02, 0.004, -0.006, 0.003], jnp.float32))
+    start = (noise @ true).wxyz_xyz
+
+    def err(pose):
+        d = (jaxlie.SE3(pose) @ true.inverse()).log()
+        return float(np.degrees(np.linalg.norm(d[3:]))), float(np.linalg.norm(d[:3]))
+
+    rot0, trans0 = err(start)
+    refiner = HeldOutPoseRefiner(W, H, steps=80, lr=3e-3)
+    aligned, l1_before, l1_after = refiner(g, start, rel, intr, targets)
+    assert refiner.visible < g.capacity  # the compacted render (visible Gaussians only)
+    rot1, trans1 = err(aligned)
+    assert float(l1_after) < 0.5 * float(l1_before)
+    assert rot1 < 0.25 * rot0 and trans1 < 0.25 * trans0, (rot0, rot1, trans0, trans1)
