@@ -262,6 +262,7 @@ def test_camera_std_equals_dense_covariance():
     np.testing.assert_allclose(np.asarray(std), ref, rtol=0.05, atol=1e-7)
 
 
+@pytest.mark.slow  # 18-22 s cold; the bootstrap tests run the padded mini BA end to end
 def test_padded_frames_are_held_fixed_and_change_nothing():
     # Capacity padding of the frame axis (poses with no observations, num_frames < T): the
     # padding's normal block is empty, so it must be frozen (identity block), not solved;

@@ -41,8 +41,7 @@ def cache(tmp_path_factory):
 @pytest.fixture(scope="module")
 def tiny_run(cache, tmp_path_factory):
     wd = tmp_path_factory.mktemp("wd")
-    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={wd}",
-                "--config.eval.test_pose_align_steps=5")
+    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={wd}")
     assert proc.returncode == 0, proc.stderr[-4000:]
     return wd, proc
 
@@ -62,12 +61,7 @@ def test_tiny_end_to_end_outputs(tiny_run):
                                   "scheduling"}
     assert m["num_gaussians"] > 0 and m["peak_gaussians"] >= m["num_gaussians"]
     assert np.isfinite(m["test_psnr"]) and 0 < m["test_ssim"] <= 1
-    # held-out views also scored after aligning each test pose to its images (5 steps):
-    # from oracle poses the alignment is small and cannot cost much
-    assert m["test_pose_align_steps"] == 5 and m["test_pose_align_deg"] < 1.0
-    assert m["test_psnr_pose_aligned"] > m["test_psnr"] - 0.5
-    assert all("psnr_pose_aligned" in r for r in m["per_view"])
-    assert "pose-aligned" in proc.stdout
+    assert m["test_pose_align_steps"] == 0 and m["test_psnr_pose_aligned"] is None
     # oracle poses (refined photometrically): the central trajectory stays on the truth
     assert m["path_length"] > 0 and m["ate_percent"] < 0.5
     # no recompilation per keyframe: one compile per LOD level of the training step
@@ -356,6 +350,22 @@ def test_prewarm_compiles_ahead_and_the_call_reuses_it():
     pre.submit("c", lambda: 1 / 0)  # a failing prewarm only means the call compiles
     pre.close()
     assert pre.pending() == 0 and "c" not in pre.compiled
+
+
+@pytest.mark.slow
+def test_held_out_pose_alignment_reaches_metrics_and_the_table(cache, tmp_path):
+    """``eval.test_pose_align_steps``: held-out views also scored after aligning each test
+    pose to its images (`jaxrig.heldout`; its own test checks the alignment itself)."""
+    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={tmp_path / 'w'}",
+                "--config.eval.test_pose_align_steps=5", "--config.export.video=False",
+                "--config.export.colmap=False")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    m = json.loads((tmp_path / "w" / "metrics.json").read_text())
+    # from oracle poses the alignment is small and cannot cost much
+    assert m["test_pose_align_steps"] == 5 and m["test_pose_align_deg"] < 1.0
+    assert m["test_psnr_pose_aligned"] > m["test_psnr"] - 0.5
+    assert all("psnr_pose_aligned" in r for r in m["per_view"])
+    assert "pose-aligned" in proc.stdout
 
 
 def test_iters_per_frame_optimises_on_non_keyframe_training_timesteps(cache, tmp_path):
