@@ -45,13 +45,11 @@ def _cam_from_world(image) -> np.ndarray:
 
 def run_colmap(scene: str, names, T: int, window: int, threads: int = -1,
                seed: int = 0) -> dict:
-    """pycolmap on the same images; ``threads`` for all three stages, seeded with ``seed``.
-
-    Threaded, COLMAP's RANSAC and mapping order vary between runs (street/front3 quick in
-    `experiments.paper_tables`: ATE 0.056-2.44 m over five runs); with ``threads=1`` and
-    the seed the result is reproducible.
-    """
+    """pycolmap on the same images (`experiments.common.colmap_options`: ``threads`` for
+    all three stages, seeded; with ``threads=1`` the result is reproducible)."""
     import pycolmap
+
+    from experiments.common import colmap_options
 
     work = tempfile.mkdtemp(prefix="jaxrig-colmap-")
     db = os.path.join(work, "db.db")
@@ -68,19 +66,16 @@ def run_colmap(scene: str, names, T: int, window: int, threads: int = -1,
         f.write("\n".join(pairs) + "\n")
     t0 = time.perf_counter()
     c0 = time.process_time()
-    pycolmap.set_random_seed(seed)
+    opts = colmap_options(threads, seed)
     pycolmap.extract_features(db, scene, image_names=image_names,
                               camera_mode=pycolmap.CameraMode.PER_FOLDER,
-                              extraction_options=pycolmap.FeatureExtractionOptions(
-                                  num_threads=threads))
+                              extraction_options=opts["extraction"])
     t1 = time.perf_counter()
     pycolmap.match_image_pairs(db, pairing_options=pycolmap.ImportedPairingOptions(
-        match_list_path=os.path.join(work, "pairs.txt")),
-        matching_options=pycolmap.FeatureMatchingOptions(num_threads=threads))
+        match_list_path=os.path.join(work, "pairs.txt")), matching_options=opts["matching"])
     t2 = time.perf_counter()
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads, opts.random_seed = threads, seed
-    models = pycolmap.incremental_mapping(db, scene, os.path.join(work, "sparse"), options=opts)
+    models = pycolmap.incremental_mapping(db, scene, os.path.join(work, "sparse"),
+                                          options=opts["mapping"])
     t3 = time.perf_counter()
     out = {"method": "pycolmap", "threads": threads, "images": len(image_names),
            "pairs": len(pairs),

@@ -39,6 +39,27 @@ def setup_jax() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+def colmap_options(threads: int, seed: int) -> dict:
+    """pycolmap options for extraction, matching and incremental mapping, all with
+    ``threads`` (-1: all cores) and seeded (`pycolmap.set_random_seed` is called here).
+
+    Threaded, COLMAP's RANSAC and mapping order vary between runs (street/front3 quick in
+    `experiments.paper_tables`: ATE 0.056-2.44 m over five runs of the same images); with
+    one thread and the seed the model is the same on every run.
+
+    Returns ``{"extraction": ..., "matching": ..., "mapping": ...}``, to pass as
+    ``extraction_options``, ``matching_options`` and ``options``.
+    """
+    import pycolmap
+
+    pycolmap.set_random_seed(seed)
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.num_threads, mapping.random_seed = threads, seed
+    return {"extraction": pycolmap.FeatureExtractionOptions(num_threads=threads),
+            "matching": pycolmap.FeatureMatchingOptions(num_threads=threads),
+            "mapping": mapping}
+
+
 def config_dict(config) -> dict:
     """The resolved config as a JSON-able dict."""
     return json.loads(config.to_json_best_effort(sort_keys=True))

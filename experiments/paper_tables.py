@@ -423,6 +423,7 @@ def _prepare_scene(scene: str, s: Settings, cache_dir: str) -> str:
 def _colmap_record(scene: str, path: str, s: Settings) -> dict:
     """pycolmap incremental SfM on all images of all cameras (one camera model per folder);
     the central camera's poses scored like the pipeline's (Table 2)."""
+    from experiments import common
     from jaxrig import evaluation as ev
     from jaxrig.io import open_scene, read_ground_truth
 
@@ -441,21 +442,17 @@ def _colmap_record(scene: str, path: str, s: Settings) -> dict:
     with tempfile.TemporaryDirectory(prefix="jaxrig-colmap-") as work:
         db = os.path.join(work, "database.db")
         try:
-            pycolmap.extract_features(db, path, image_names=files,
-                                      camera_mode=pycolmap.CameraMode.PER_FOLDER,
-                                      extraction_options=pycolmap.FeatureExtractionOptions(
-                                          num_threads=1))
             # one thread and a fixed seed for extraction, matching and mapping: threaded,
             # the same images gave a different model every run (street/front3 quick: ATE
             # 0.056, 2.44, 0.059, 0.069, 0.086 m); single-threaded three runs agree
             # exactly and take 8-9 s instead of 10-15
-            pycolmap.set_random_seed(s.seed)
-            pycolmap.match_exhaustive(db, matching_options=pycolmap.FeatureMatchingOptions(
-                num_threads=1))
-            opts = pycolmap.IncrementalPipelineOptions()
-            opts.num_threads, opts.random_seed = 1, s.seed
+            opts = common.colmap_options(1, s.seed)
+            pycolmap.extract_features(db, path, image_names=files,
+                                      camera_mode=pycolmap.CameraMode.PER_FOLDER,
+                                      extraction_options=opts["extraction"])
+            pycolmap.match_exhaustive(db, matching_options=opts["matching"])
             models = pycolmap.incremental_mapping(db, path, os.path.join(work, "sparse"),
-                                                  options=opts)
+                                                  options=opts["mapping"])
         except Exception as e:  # noqa: BLE001 - report, never abort the tables
             return {**base, "status": f"error: {type(e).__name__}: {e}"}
         seconds = time.perf_counter() - start

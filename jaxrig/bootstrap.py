@@ -202,10 +202,15 @@ class BootstrapConfig:
         1.54/0.67 %, drone2 s0/s1/s2 0.18/0.22/0.05 -> 0.10/0.20/0.14 %. Refining only
         the cross-camera observations did less (helmet5 s0 1.70 %, front3 s2 1.02 %): a
         side camera's own tracks over 8 frames see its facades from as different angles.
-        Off by default for now: with it, the tracker's clean 160x120 front3 sequence
-        (`tests/test_tracking.py::test_clean_sequence_rig_constraint_exact`) gives cam0
-        weight 0 at timestep 17 (not diagnosed; its bootstrap is better, focal errors
-        1.77/1.10/4.76 -> 1.66/0.73/3.58 %), and helmet5 s0 is still over 1 %.
+        Off by default for now, for two reasons. First, it breaks three tracking tests
+        (`tests/test_tracking.py`: the clean sequence, the missing frame and the lost
+        timestep), though their bootstrap is better (focal errors 1.77/1.10/4.76 ->
+        1.66/0.73/3.58 %). The tracker matches raw SIFT keypoints against points fitted to
+        refined positions: the point-to-keypoint error over the bootstrap frames is
+        0.148 -> 0.284 px median, the first tracked errors 0.30 -> 0.57 px, and that tips
+        decisions that sit on a threshold (the summed-inlier keyframe rule by 0.4 of an
+        inlier). The fix to build: re-fit the points to the raw observations, cameras
+        fixed, after the joint BA. Second, helmet5 s0 is still over 1 %.
     """
 
     n_init: int = 8

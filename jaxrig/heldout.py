@@ -29,6 +29,7 @@ import optax
 from jax import Array
 
 from jaxrig.gaussians import Gaussians
+from jaxrig.render import render_rig
 
 __all__ = ["HeldOutPoseRefiner", "refine_central_pose"]
 
@@ -69,15 +70,13 @@ def refine_central_pose(
     Returns:
       ``(central_from_world [7], l1_before [], l1_after [])``.
     """
-    rel = jaxlie.SE3(cam_from_central)
+    from jaxrig.pipeline import _compose  # cam_from_central_k · central (pipeline imports us)
+
     start = jaxlie.SE3(central_from_world)
     bg = None if background is None else jnp.asarray(background, jnp.float32)
 
     def l1(delta):
-        from jaxrig.render import render_rig
-
-        central = jaxlie.SE3.exp(delta) @ start
-        poses = jax.vmap(lambda r: (jaxlie.SE3(r) @ central).wxyz_xyz)(rel.wxyz_xyz)
+        poses = _compose(cam_from_central, (jaxlie.SE3.exp(delta) @ start).wxyz_xyz)
         res = render_rig(gaussians, jaxlie.SE3(poses), intrinsics, width, height, bg,
                          max_intersections=max_intersections, max_visible=max_visible)
         return jnp.mean(jnp.abs(jnp.clip(res.rgb, 0.0, 1.0) - targets))
@@ -111,7 +110,7 @@ class HeldOutPoseRefiner:
     def __init__(self, width: int, height: int, steps: int, lr: float = 2e-3,
                  background: Array | None = None, minimum: int = 4096, headroom: float = 1.5):
         from jaxrig import optimize as opt
-        from jaxrig.pipeline import view_intersections
+        from jaxrig.pipeline import _compose, view_intersections
         from jaxrig.render import project_gaussians, visible_bucket
 
         self.width, self.height, self.steps = int(width), int(height), int(steps)
@@ -127,6 +126,7 @@ class HeldOutPoseRefiner:
             return pairs, seen
 
         self._count = jax.jit(count)
+        self._compose = jax.jit(_compose)
         self._refine = jax.jit(functools.partial(
             refine_central_pose, width=self.width, height=self.height, steps=self.steps,
             lr=float(lr), background=background),
@@ -134,10 +134,9 @@ class HeldOutPoseRefiner:
 
     def __call__(self, gaussians: Gaussians, central_from_world: Array, cam_from_central: Array,
                  intrinsics: Array, targets: Array) -> tuple[Array, Array, Array]:
-        central = jaxlie.SE3(jnp.asarray(central_from_world, jnp.float32))
-        poses = jax.vmap(lambda r: (jaxlie.SE3(r) @ central).wxyz_xyz)(
-            jnp.asarray(cam_from_central, jnp.float32))
-        pairs, seen = self._count(gaussians, poses, intrinsics)
+        central = jnp.asarray(central_from_world, jnp.float32)
+        rel = jnp.asarray(cam_from_central, jnp.float32)
+        pairs, seen = self._count(gaussians, self._compose(rel, central), intrinsics)
         need, see = int(jnp.max(pairs)), int(jnp.max(seen))
         with self._lock:
             if need * self.headroom > self.capacity:
@@ -146,7 +145,6 @@ class HeldOutPoseRefiner:
                 self.visible = self._visible_bucket(see, self.headroom)
             cap = self.capacity
             vis = self.visible if self.visible < gaussians.capacity else None
-        return self._refine(gaussians, central.wxyz_xyz, jnp.asarray(cam_from_central,
-                                                                    jnp.float32),
-                            intrinsics, jnp.asarray(targets, jnp.float32), max_intersections=cap,
+        return self._refine(gaussians, central, rel, intrinsics,
+                            jnp.asarray(targets, jnp.float32), max_intersections=cap,
                             max_visible=vis)
