@@ -36,7 +36,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
-import functools
 import math
 import os
 import time
@@ -908,7 +907,7 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings,
     intr_est = np.asarray(p.state.optim.keyframes.intrinsics, np.float64)
     k_model = intr_est.shape[0]
     w, h = size
-    render = jax.jit(functools.partial(pl.render_views, width=w, height=h))
+    render = pl.ViewRenderer(w, h)  # exact, tight pair / visible capacities
     score = make_image_metrics(s.lpips_net)
     g = p.state.gaussians()
 

@@ -20,7 +20,6 @@ poses ``[7]`` are jaxlie ``wxyz_xyz``.
 from __future__ import annotations
 
 import functools
-import threading
 
 import jax
 import jax.numpy as jnp
@@ -109,23 +108,11 @@ class HeldOutPoseRefiner:
 
     def __init__(self, width: int, height: int, steps: int, lr: float = 2e-3,
                  background: Array | None = None, minimum: int = 4096, headroom: float = 1.5):
-        from jaxrig import optimize as opt
-        from jaxrig.pipeline import _compose, view_intersections
-        from jaxrig.render import project_gaussians, visible_bucket
+        from jaxrig.pipeline import ViewBuckets, _compose
 
         self.width, self.height, self.steps = int(width), int(height), int(steps)
-        self.capacity, self.headroom = int(minimum), float(headroom)
-        self.visible = 0
-        self._bucket, self._visible_bucket = opt.intersection_bucket, visible_bucket
-        self._lock = threading.Lock()
-
-        def count(g, poses, intr):
-            pairs = view_intersections(g, poses, intr, self.width, self.height)
-            seen = jax.vmap(lambda p, i: jnp.sum(project_gaussians(
-                g, jaxlie.SE3(p), i, self.width, self.height)[2]))(poses, intr)
-            return pairs, seen
-
-        self._count = jax.jit(count)
+        # Counted at the initial pose; the margin covers the pose's small motion.
+        self.buckets = ViewBuckets(width, height, minimum, headroom, margin=headroom)
         self._compose = jax.jit(_compose)
         self._refine = jax.jit(functools.partial(
             refine_central_pose, width=self.width, height=self.height, steps=self.steps,
@@ -136,15 +123,7 @@ class HeldOutPoseRefiner:
                  intrinsics: Array, targets: Array) -> tuple[Array, Array, Array]:
         central = jnp.asarray(central_from_world, jnp.float32)
         rel = jnp.asarray(cam_from_central, jnp.float32)
-        pairs, seen = self._count(gaussians, self._compose(rel, central), intrinsics)
-        need, see = int(jnp.max(pairs)), int(jnp.max(seen))
-        with self._lock:
-            if need * self.headroom > self.capacity:
-                self.capacity = self._bucket(need, self.headroom)
-            if see * self.headroom > self.visible:
-                self.visible = self._visible_bucket(see, self.headroom)
-            cap = self.capacity
-            vis = self.visible if self.visible < gaussians.capacity else None
+        cap, vis = self.buckets(gaussians, self._compose(rel, central), intrinsics)
         return self._refine(gaussians, central, rel, intrinsics,
                             jnp.asarray(targets, jnp.float32), max_intersections=cap,
                             max_visible=vis)

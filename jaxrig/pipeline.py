@@ -71,10 +71,12 @@ __all__ = [
     "keyframe_depth",
     "ExactKeyframeRender",
     "ExactTrain",
+    "ViewBuckets",
     "ViewRenderer",
     "initial_capacities",
     "make_steps",
     "render_views",
+    "view_counts",
     "view_intersections",
 ]
 
@@ -377,11 +379,14 @@ def render_views(
     height: int,
     background: Array | None = None,
     max_intersections: int | None = None,
+    max_visible: int | None = None,
 ) -> Array:
     """Render ``V`` views: ``cam_from_world [V, 7]`` (wxyz_xyz), ``intrinsics [V, 4]`` →
     ``rgb [V, H, W, 3]`` clipped to [0, 1]. ``max_intersections``: static (tile,
     Gaussian) capacity per view (None: the renderer's default, ``16 N`` — slow for large
-    capacities; `ViewRenderer` picks a tight exact one).
+    capacities); ``max_visible``: static visible-Gaussian capacity per view
+    (`jaxrig.render.render_rig`; None: all N slots). `ViewRenderer` picks tight exact
+    ones.
 
     The views are composited as one pool of work (`jaxrig.render.render_rig`, as the
     training renders), not a ``vmap`` of `jaxrig.render.render`, whose batched
@@ -390,48 +395,137 @@ def render_views(
 
     bg = None if background is None else jnp.asarray(background, jnp.float32)
     res = render_rig(gaussians, jaxlie.SE3(cam_from_world), intrinsics, width, height, bg,
-                     max_intersections=max_intersections)
+                     max_intersections=max_intersections, max_visible=max_visible)
     return jnp.clip(res.rgb, 0.0, 1.0)
+
+
+def _render_views_counted(gaussians, cam_from_world, intrinsics, width, height, background=None,
+                          max_intersections=None, max_visible=None):
+    """`render_views` plus ``(overflow, pairs, visible)``: whether any pair or visible
+    Gaussian was dropped, and the most pairs / visible Gaussians one view needs."""
+    from jaxrig.render import render_rig
+
+    bg = None if background is None else jnp.asarray(background, jnp.float32)
+    res = render_rig(gaussians, jaxlie.SE3(cam_from_world), intrinsics, width, height, bg,
+                     max_intersections=max_intersections, max_visible=max_visible)
+    over = jnp.sum(res.overflow) + jnp.sum(res.visible_overflow)
+    return (jnp.clip(res.rgb, 0.0, 1.0), over, jnp.max(res.num_intersections),
+            jnp.max(res.num_visible))
 
 
 def view_intersections(gaussians: Gaussians, cam_from_world: Array, intrinsics: Array,
                        width: int, height: int) -> Array:
     """``[V]`` int32: (tile, Gaussian) pairs an exact render of each view needs."""
-    from jaxrig.render import count_intersections
+    return view_counts(gaussians, cam_from_world, intrinsics, width, height)[0]
 
-    return jax.vmap(lambda p, i: count_intersections(gaussians, jaxlie.SE3(p), i, width,
-                                                     height))(cam_from_world, intrinsics)
+
+def view_counts(gaussians: Gaussians, cam_from_world: Array, intrinsics: Array,
+                width: int, height: int) -> tuple[Array, Array]:
+    """``(pairs [V], visible [V])`` int32 of ``V`` views (``cam_from_world [V, 7]``,
+    ``intrinsics [V, 4]``): the (tile, Gaussian) pairs and the visible Gaussians an
+    exact render of each view needs (one projection per view, no sort)."""
+    from jaxrig import tiles
+    from jaxrig.render import project_gaussians
+
+    def one(p, i):
+        params, radii, visible, _ = project_gaussians(gaussians, jaxlie.SE3(p), i, width,
+                                                      height)
+        ts = 8  # `jaxrig.render.render`'s default tile size, as `count_intersections`
+        x0, x1, y0, y1 = tiles.tile_rects(ts, -(-width // ts), -(-height // ts),
+                                          params[:, :2], radii, visible)
+        return (jnp.sum((x1 - x0) * (y1 - y0)).astype(jnp.int32),
+                jnp.sum(visible).astype(jnp.int32))
+
+    return jax.vmap(one)(cam_from_world, intrinsics)
+
+
+class ViewBuckets:
+    """Tight exact capacities for renders of given views: a host callable
+    ``(gaussians, cam_from_world [V, 7], intrinsics [V, 4]) -> (max_intersections,
+    max_visible)`` for `render_views` / `jaxrig.render.render_rig`.
+
+    Each call counts what the views need (`view_counts`, projection only) and returns
+    the smallest power-of-two buckets ``>= headroom ×`` those counts (pairs never below
+    ``minimum``; ``visible_headroom`` for the visible count, default ``headroom``), never
+    shrinking, so no render is ever truncated and the number of
+    compilations stays at a handful per Gaussian capacity. A bucket grows once a count
+    reaches ``1 / margin`` of it (``margin`` 1: only when the count exceeds it, for
+    renders at exactly the counted poses; > 1 for callers whose poses move after the
+    count, e.g. `jaxrig.heldout.HeldOutPoseRefiner`). ``max_visible`` is None while
+    the bucket is not smaller than the Gaussian capacity (no compaction). Thread-safe.
+    """
+
+    def __init__(self, width: int, height: int, minimum: int = 4096, headroom: float = 1.5,
+                 margin: float = 1.0, visible_headroom: float | None = None):
+        self.width, self.height = int(width), int(height)
+        self.capacity = int(minimum)
+        self.visible = 0
+        self.headroom, self.margin = float(headroom), float(margin)
+        self.visible_headroom = self.headroom if visible_headroom is None else float(
+            visible_headroom)
+        self._lock = threading.Lock()
+        self._count = jax.jit(functools.partial(view_counts, width=self.width,
+                                                height=self.height))
+
+    def __call__(self, gaussians: Gaussians, cam_from_world: Array,
+                 intrinsics: Array) -> tuple[int, int | None]:
+        pairs, seen = self._count(gaussians, cam_from_world, intrinsics)
+        return self.update(int(jnp.max(pairs)), int(jnp.max(seen)), gaussians.capacity)
+
+    def update(self, pairs: int, visible: int, num_slots: int) -> tuple[int, int | None]:
+        """Grow the buckets for views that need ``pairs`` / ``visible`` (e.g. the counts a
+        render reported) among ``num_slots`` Gaussian slots; returns them as `__call__`."""
+        from jaxrig.render import visible_bucket
+
+        with self._lock:  # callers may render from several threads (`export_video`)
+            if pairs * self.margin > self.capacity:
+                self.capacity = opt.intersection_bucket(pairs, self.headroom)
+            if visible * self.margin > self.visible:
+                self.visible = visible_bucket(visible, self.visible_headroom)
+            vis = self.visible if self.visible < num_slots else None
+            return self.capacity, vis
 
 
 class ViewRenderer:
-    """Exact `render_views` with a tight pair capacity (host callable, jitted inside).
-
-    Each call counts the pairs the views need (`view_intersections`, projection only)
-    and renders with the smallest power-of-two bucket ``>= headroom ×`` that count, never
-    below ``minimum`` and never shrinking, so nothing is ever truncated and the number
-    of compilations stays at a handful per Gaussian capacity.
+    """Exact `render_views` with tight pair and visible-Gaussian capacities (`ViewBuckets`;
+    host callable, jitted inside):
     ``__call__(gaussians, cam_from_world [V, 7], intrinsics [V, 4]) -> rgb [V, H, W, 3]``.
+
+    Only the Gaussians a view sees are sorted and binned. The first call counts what the
+    views need; later calls render with the current buckets and, when the render reports
+    a dropped pair or visible Gaussian, grow them and render again (so every image is
+    exact and no count pass precedes each render). Default run, 90k Gaussians in a 131k
+    capacity: 588 -> ~400 ms per 3-camera timestep, identical images.
     """
 
     def __init__(self, width: int, height: int, background: Array | None = None,
                  minimum: int = 4096, headroom: float = 1.5):
         self.width, self.height = int(width), int(height)
-        self.capacity = int(minimum)
-        self.headroom = float(headroom)
-        self._lock = threading.Lock()
-        self._count = jax.jit(functools.partial(view_intersections, width=self.width,
-                                                height=self.height))
-        self._render = jax.jit(functools.partial(render_views, width=self.width,
+        # The visible bucket only needs room for the next views (renders are at the counted
+        # poses): 1.25 keeps a forward camera's ~44k of 131k slots in a 64k bucket.
+        self.buckets = ViewBuckets(width, height, minimum, headroom, visible_headroom=1.25)
+        self._counted = False
+        self._render = jax.jit(functools.partial(_render_views_counted, width=self.width,
                                                  height=self.height, background=background),
-                               static_argnames="max_intersections")
+                               static_argnames=("max_intersections", "max_visible"))
+
+    @property
+    def capacity(self) -> int:
+        """The current (tile, Gaussian) pair bucket."""
+        return self.buckets.capacity
 
     def __call__(self, gaussians: Gaussians, cam_from_world: Array, intrinsics: Array) -> Array:
-        need = int(jnp.max(self._count(gaussians, cam_from_world, intrinsics)))
-        with self._lock:  # callers may render from several threads (`export_video`)
-            if need > self.capacity:
-                self.capacity = opt.intersection_bucket(need, self.headroom)
-            cap = self.capacity
-        return self._render(gaussians, cam_from_world, intrinsics, max_intersections=cap)
+        if not self._counted:
+            cap, vis = self.buckets(gaussians, cam_from_world, intrinsics)
+            self._counted = True
+        else:
+            cap, vis = self.buckets.update(0, 0, gaussians.capacity)
+        while True:
+            rgb, over, pairs, seen = self._render(gaussians, cam_from_world, intrinsics,
+                                                  max_intersections=cap, max_visible=vis)
+            if int(over) == 0:
+                return rgb
+            cap, vis = self.buckets.update(int(pairs), int(seen), gaussians.capacity)
 
     def _cache_size(self) -> int:
         return int(self._render._cache_size())

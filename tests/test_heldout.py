@@ -1,4 +1,5 @@
-"""Held-out pose alignment (`jaxrig.heldout`): recovers a known rig pose from rendered images."""
+"""Held-out pose alignment (`jaxrig.heldout`) and the exact evaluation renders it shares its
+capacity rule with (`jaxrig.pipeline.ViewRenderer`)."""
 
 import jax
 import jax.numpy as jnp
@@ -53,7 +54,32 @@ def test_alignment_recovers_a_perturbed_rig_pose():
     rot0, trans0 = err(start)
     refiner = HeldOutPoseRefiner(W, H, steps=80, lr=3e-3)
     aligned, l1_before, l1_after = refiner(g, start, rel, intr, targets)
-    assert refiner.visible < g.capacity  # the compacted render (visible Gaussians only)
+    assert refiner.buckets.visible < g.capacity  # the compacted render (visible Gaussians only)
     rot1, trans1 = err(aligned)
     assert float(l1_after) < 0.5 * float(l1_before)
     assert rot1 < 0.25 * rot0 and trans1 < 0.25 * trans0, (rot0, rot1, trans0, trans1)
+
+
+def test_view_renderer_compacts_to_the_visible_gaussians_and_matches_render():
+    """`ViewRenderer` (the evaluation / export renders) sorts and bins only what each view
+    sees, and its images equal independent single-camera `render` calls."""
+    from jaxrig.pipeline import ViewRenderer
+
+    g = _scene()
+    poses = jnp.stack([_se3(15.0, (0.1, 0, 0)).wxyz_xyz, _se3().wxyz_xyz,
+                       _se3(170.0).wxyz_xyz])  # the last one looks away: sees nothing
+    intr = jnp.tile(jnp.array([[40.0, 40.0, W / 2, H / 2]], jnp.float32), (3, 1))
+    vr = ViewRenderer(W, H, minimum=1024)
+    one = jax.jit(lambda g, pose, k: jnp.clip(render(g, jaxlie.SE3(pose), k, W, H).rgb, 0, 1))
+    rgb = np.asarray(vr(g, poses, intr))
+    assert 0 < vr.buckets.visible < g.capacity
+    for k in range(3):
+        np.testing.assert_allclose(rgb[k], np.asarray(one(g, poses[k], intr[k])), atol=2e-5)
+    assert rgb[2].max() == 0.0
+    # More Gaussians than the buckets hold: the render reports the drop, grows and redoes.
+    before = (vr.buckets.capacity, vr.buckets.visible)
+    g2 = _scene(n=1800, seed=1)
+    rgb2 = np.asarray(vr(g2, poses, intr))
+    assert vr.buckets.visible > before[1]
+    for k in range(2):
+        np.testing.assert_allclose(rgb2[k], np.asarray(one(g2, poses[k], intr[k])), atol=2e-5)
