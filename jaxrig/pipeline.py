@@ -452,11 +452,14 @@ class ViewBuckets:
     reaches ``1 / margin`` of it (``margin`` 1: only when the count exceeds it, for
     renders at exactly the counted poses; > 1 for callers whose poses move after the
     count, e.g. `jaxrig.heldout.HeldOutPoseRefiner`). ``max_visible`` is None while
-    the bucket is not smaller than the Gaussian capacity (no compaction). Thread-safe.
+    the bucket is not smaller than the Gaussian capacity, or with ``compact=False`` (no
+    compaction). Thread-safe.
     """
 
     def __init__(self, width: int, height: int, minimum: int = 4096, headroom: float = 1.5,
-                 margin: float = 1.0, visible_headroom: float | None = None):
+                 margin: float = 1.0, visible_headroom: float | None = None,
+                 compact: bool = True):
+        self.compact = bool(compact)
         self.width, self.height = int(width), int(height)
         self.capacity = int(minimum)
         self.visible = 0
@@ -482,28 +485,37 @@ class ViewBuckets:
                 self.capacity = opt.intersection_bucket(pairs, self.headroom)
             if visible * self.margin > self.visible:
                 self.visible = visible_bucket(visible, self.visible_headroom)
-            vis = self.visible if self.visible < num_slots else None
+            vis = self.visible if self.compact and self.visible < num_slots else None
             return self.capacity, vis
 
 
 class ViewRenderer:
-    """Exact `render_views` with tight pair and visible-Gaussian capacities (`ViewBuckets`;
-    host callable, jitted inside):
-    ``__call__(gaussians, cam_from_world [V, 7], intrinsics [V, 4]) -> rgb [V, H, W, 3]``.
+    """Exact `render_views` with tight capacities (`ViewBuckets`; host callable, jitted
+    inside): ``__call__(gaussians, cam_from_world [V, 7], intrinsics [V, 4]) -> rgb [V, H,
+    W, 3]``.
 
-    Only the Gaussians a view sees are sorted and binned. The first call counts what the
-    views need; later calls render with the current buckets and, when the render reports
-    a dropped pair or visible Gaussian, grow them and render again (so every image is
-    exact and no count pass precedes each render). Default run, 90k Gaussians in a 131k
-    capacity: 588 -> ~400 ms per 3-camera timestep, identical images.
+    The first call counts what the views need; later calls render with the current
+    buckets and, when the render reports a dropped pair (or visible Gaussian), grow them
+    and render again, so every image is exact and no count pass precedes each render
+    (default run's final model, a 3-camera timestep, 12 interleaved repeats: 651 -> 566
+    ms median against counting before every render).
+
+    ``compact``: also compact each view's visible Gaussians (`jaxrig.render.render_rig`'s
+    ``max_visible``) — only they are sorted and binned (same timestep, same pair bucket:
+    628 -> 538 ms). Off by default: by the end of the default run the forward camera
+    sees 77k of the 131k slots, so the final evaluation and exports render uncompacted
+    anyway, while the visible buckets of the partial (per-checkpoint) evaluations cost
+    two more ~8 s compiles on a cold run. Worth it for many renders of a model much
+    smaller than its capacity.
     """
 
     def __init__(self, width: int, height: int, background: Array | None = None,
-                 minimum: int = 4096, headroom: float = 1.5):
+                 minimum: int = 4096, headroom: float = 1.5, compact: bool = False):
         self.width, self.height = int(width), int(height)
         # The visible bucket only needs room for the next views (renders are at the counted
         # poses): 1.25 keeps a forward camera's ~44k of 131k slots in a 64k bucket.
-        self.buckets = ViewBuckets(width, height, minimum, headroom, visible_headroom=1.25)
+        self.buckets = ViewBuckets(width, height, minimum, headroom, visible_headroom=1.25,
+                                   compact=compact)
         self._counted = False
         self._render = jax.jit(functools.partial(_render_views_counted, width=self.width,
                                                  height=self.height, background=background),

@@ -61,15 +61,16 @@ def test_alignment_recovers_a_perturbed_rig_pose():
 
 
 def test_view_renderer_compacts_to_the_visible_gaussians_and_matches_render():
-    """`ViewRenderer` (the evaluation / export renders) sorts and bins only what each view
-    sees, and its images equal independent single-camera `render` calls."""
+    """`ViewRenderer` with ``compact`` sorts and bins only what each view sees, and its
+    images equal independent single-camera `render` calls, also when a render must grow
+    its buckets and redo."""
     from jaxrig.pipeline import ViewRenderer
 
     g = _scene()
     poses = jnp.stack([_se3(15.0, (0.1, 0, 0)).wxyz_xyz, _se3().wxyz_xyz,
                        _se3(170.0).wxyz_xyz])  # the last one looks away: sees nothing
     intr = jnp.tile(jnp.array([[40.0, 40.0, W / 2, H / 2]], jnp.float32), (3, 1))
-    vr = ViewRenderer(W, H, minimum=1024)
+    vr = ViewRenderer(W, H, minimum=1024, compact=True)
     one = jax.jit(lambda g, pose, k: jnp.clip(render(g, jaxlie.SE3(pose), k, W, H).rgb, 0, 1))
     rgb = np.asarray(vr(g, poses, intr))
     assert 0 < vr.buckets.visible < g.capacity
