@@ -11,7 +11,8 @@ cameras through the fixed ``cam_from_central``), so the K images constrain one r
 motion and the scene cannot be fitted to the test image.
 
 `refine_central_pose` is the pure, jit-able step; `HeldOutPoseRefiner` sizes its exact
-(tile, Gaussian) capacity per call, as `jaxrig.pipeline.ViewRenderer` does.
+(tile, Gaussian) and visible-Gaussian capacities per call with `jaxrig.pipeline.ViewBuckets`,
+the rule `jaxrig.pipeline.ViewRenderer` uses.
 
 Frames: OpenCV camera axes; ``cam_from_world_k = cam_from_central_k · central_from_world``;
 poses ``[7]`` are jaxlie ``wxyz_xyz``.
@@ -96,7 +97,7 @@ def refine_central_pose(
 
 
 class HeldOutPoseRefiner:
-    """`refine_central_pose` with a tight exact pair capacity (host callable, jitted inside).
+    """`refine_central_pose` with tight exact capacities (host callable, jitted inside).
 
     ``__call__(gaussians, central [7], cam_from_central [K, 7], intrinsics [K, 4],
     targets [K, H, W, 3]) -> (central [7], l1_before, l1_after)``. The pair capacity is

@@ -391,12 +391,8 @@ def render_views(
     The views are composited as one pool of work (`jaxrig.render.render_rig`, as the
     training renders), not a ``vmap`` of `jaxrig.render.render`, whose batched
     compositing loops run every view for the longest view's trip count."""
-    from jaxrig.render import render_rig
-
-    bg = None if background is None else jnp.asarray(background, jnp.float32)
-    res = render_rig(gaussians, jaxlie.SE3(cam_from_world), intrinsics, width, height, bg,
-                     max_intersections=max_intersections, max_visible=max_visible)
-    return jnp.clip(res.rgb, 0.0, 1.0)
+    return _render_views_counted(gaussians, cam_from_world, intrinsics, width, height,
+                                 background, max_intersections, max_visible)[0]
 
 
 def _render_views_counted(gaussians, cam_from_world, intrinsics, width, height, background=None,
