@@ -395,11 +395,19 @@ def pnp_ransac(
     e, z = _project(R, t, f, points, uvc)
     inl = valid & (z > 0) & (e < threshold_px)
     T = jaxlie.SE3.from_rotation_and_translation(jaxlie.SO3.from_matrix(R), t)
-    for _ in range(lo_rounds):
+
+    def lo_round(_, carry):  # local optimisation: refine on the inliers, re-select them
+        pose, f, inl, _, _ = carry
+        T = jaxlie.SE3(pose)
         T, f = refine_pose_focal(T.rotation().as_matrix(), T.translation(), f, points, uvc,
                                  inl.astype(points.dtype), iters=refine_iters)
         e, z = _project(T.rotation().as_matrix(), T.translation(), f, points, uvc)
-        inl = valid & (z > 0) & (e < threshold_px)
+        return T.wxyz_xyz, f, valid & (z > 0) & (e < threshold_px), e, z
+
+    # One loop body, not lo_rounds unrolled copies of the refinement: it dominates the
+    # compile of the whole RANSAC (jacfwd + LM solve per round).
+    pose, f, inl, e, z = jax.lax.fori_loop(0, lo_rounds, lo_round, (T.wxyz_xyz, f, inl, e, z))
+    T = jaxlie.SE3(pose)
     cnt = jnp.sum(inl)
     rmse = jnp.sqrt(jnp.sum(jnp.where(inl, e**2, 0.0)) / jnp.maximum(cnt, 1))
     ok = (cnt >= min_inliers) & jnp.isfinite(cost[b]) & jnp.isfinite(f)
