@@ -907,7 +907,7 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings,
     intr_est = np.asarray(p.state.optim.keyframes.intrinsics, np.float64)
     k_model = intr_est.shape[0]
     w, h = size
-    render = pl.ViewRenderer(w, h)  # exact, tight pair / visible capacities
+    render = pl.ViewRenderer(w, h)  # exact, with a tight (tile, Gaussian) capacity
     score = make_image_metrics(s.lpips_net)
     g = p.state.gaussians()
 
