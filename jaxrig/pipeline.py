@@ -420,19 +420,11 @@ def view_counts(gaussians: Gaussians, cam_from_world: Array, intrinsics: Array,
     """``(pairs [V], visible [V])`` int32 of ``V`` views (``cam_from_world [V, 7]``,
     ``intrinsics [V, 4]``): the (tile, Gaussian) pairs and the visible Gaussians an
     exact render of each view needs (one projection per view, no sort)."""
-    from jaxrig import tiles
-    from jaxrig.render import project_gaussians
+    from jaxrig.render import count_intersections
 
-    def one(p, i):
-        params, radii, visible, _ = project_gaussians(gaussians, jaxlie.SE3(p), i, width,
-                                                      height)
-        ts = 8  # `jaxrig.render.render`'s default tile size, as `count_intersections`
-        x0, x1, y0, y1 = tiles.tile_rects(ts, -(-width // ts), -(-height // ts),
-                                          params[:, :2], radii, visible)
-        return (jnp.sum((x1 - x0) * (y1 - y0)).astype(jnp.int32),
-                jnp.sum(visible).astype(jnp.int32))
-
-    return jax.vmap(one)(cam_from_world, intrinsics)
+    return jax.vmap(lambda p, i: count_intersections(gaussians, jaxlie.SE3(p), i, width, height,
+                                                     with_visible=True))(cam_from_world,
+                                                                         intrinsics)
 
 
 class ViewBuckets:
@@ -470,6 +462,10 @@ class ViewBuckets:
                  intrinsics: Array) -> tuple[int, int | None]:
         pairs, seen = self._count(gaussians, cam_from_world, intrinsics)
         return self.update(int(jnp.max(pairs)), int(jnp.max(seen)), gaussians.capacity)
+
+    def current(self, num_slots: int) -> tuple[int, int | None]:
+        """The buckets as they stand, for ``num_slots`` Gaussian slots (as `__call__`)."""
+        return self.update(0, 0, num_slots)
 
     def update(self, pairs: int, visible: int, num_slots: int) -> tuple[int, int | None]:
         """Grow the buckets for views that need ``pairs`` / ``visible`` (e.g. the counts a
@@ -527,7 +523,7 @@ class ViewRenderer:
             cap, vis = self.buckets(gaussians, cam_from_world, intrinsics)
             self._counted = True
         else:
-            cap, vis = self.buckets.update(0, 0, gaussians.capacity)
+            cap, vis = self.buckets.current(gaussians.capacity)
         while True:
             rgb, over, pairs, seen = self._render(gaussians, cam_from_world, intrinsics,
                                                   max_intersections=cap, max_visible=vis)

@@ -349,11 +349,14 @@ def count_intersections(
     antialiased: bool = False,
     tile_size: int = 8,
     per_tile: bool = False,
-) -> Array:
+    with_visible: bool = False,
+):
     """(tile, Gaussian) pairs an exact `render` of this view needs (cheap: no sort).
 
     Use it to pick the static ``max_intersections`` capacity (e.g. a power-of-two
-    bucket). Returns ``[]`` int32, or ``[tiles_y, tiles_x]`` counts with ``per_tile``.
+    bucket). Returns ``[]`` int32, or ``[tiles_y, tiles_x]`` counts with ``per_tile``;
+    with ``with_visible`` the pair ``(that, visible [] int32)``, the Gaussians that pass
+    every cull (the ``max_visible`` an exact `render_rig` needs), from the same projection.
     """
     cam_from_world, intrinsics = _check_inputs(cam_from_world, intrinsics, width, height)
     params, radii, visible, _ = project_gaussians(
@@ -362,8 +365,10 @@ def count_intersections(
     tx, ty = -(-width // tile_size), -(-height // tile_size)
     x0, x1, y0, y1 = tiles.tile_rects(tile_size, tx, ty, params[:, :2], radii, visible)
     if per_tile:
-        return tiles.tile_counts(tx, ty, x0, x1, y0, y1)
-    return jnp.sum((x1 - x0) * (y1 - y0)).astype(jnp.int32)
+        pairs = tiles.tile_counts(tx, ty, x0, x1, y0, y1)
+    else:
+        pairs = jnp.sum((x1 - x0) * (y1 - y0)).astype(jnp.int32)
+    return (pairs, jnp.sum(visible).astype(jnp.int32)) if with_visible else pairs
 
 
 def _raster_config(

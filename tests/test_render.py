@@ -16,7 +16,7 @@ from reference_render import reference_render
 
 from jaxrig import tiles
 from jaxrig.gaussians import Gaussians
-from jaxrig.render import _render_cfg, render, render_rig
+from jaxrig.render import _render_cfg, count_intersections, render, render_rig
 
 W, H = 40, 30
 N = 32
@@ -267,6 +267,17 @@ def test_capacity_overflow_is_reported():
     out2 = fn2(g)
     assert int(out2.overflow) == 0 and int(out2.truncated_pixels) == 0
     np.testing.assert_allclose(np.asarray(out2.rgb), np.asarray(exact.rgb), atol=1e-6)
+
+
+def test_count_intersections_equals_what_render_needs():
+    """The cheap count (projection only) equals the pairs and visible Gaussians the full
+    render binned, per tile size."""
+    g = CASES["huge_tiny"]
+    exact = _render_jit(g, POSE, INTR, BG)
+    pairs, seen = jax.jit(lambda g: count_intersections(
+        g, POSE, INTR, W, H, tile_size=SIZES["tile_size"], with_visible=True))(g)
+    assert int(pairs) == int(exact.num_intersections)
+    assert int(seen) == int(exact.num_visible) == int(np.sum(exact.visible))
 
 
 def test_bad_input():
