@@ -196,7 +196,8 @@ def pose_errors(est, gt, central, rel_est, rel_gt):
     reconstruction's gauge (a common rigid / similarity offset the photometric loss
     cannot see) removed. Each: mean rotation angle (deg) and camera-centre distance
     (cm) over all T x K cameras. ``rpe``: consecutive central keyframes' relative
-    motion error (gauge-free). ``rel``: non-central cameras' cam_from_central
+    motion error (gauge-free): mean, and RMSE (``*_rmse``, the convention of
+    `jaxrig.metrics` and evo). ``rel``: non-central cameras' cam_from_central
     (``rel_est`` / ``rel_gt [K, 7]``) rotation angle and centre distance."""
     e, g = _wfc(est), _wfc(gt)
     out = {}
@@ -214,8 +215,10 @@ def pose_errors(est, gt, central, rel_est, rel_gt):
     de = np.linalg.inv(ec[:-1]) @ ec[1:]
     dg = np.linalg.inv(gc[:-1]) @ gc[1:]
     err = np.linalg.inv(dg) @ de
+    trans_rmse, rot_rmse = jm.rpe(gc, ec) if len(ec) > 1 else (0.0, 0.0)
     out["rpe"] = {"rot_deg": float(np.mean(jm.rotation_angle_deg(err[:, :3, :3]))),
-                  "trans_cm": float(100 * np.mean(np.linalg.norm(err[:, :3, 3], axis=-1)))}
+                  "trans_cm": float(100 * np.mean(np.linalg.norm(err[:, :3, 3], axis=-1))),
+                  "rot_deg_rmse": rot_rmse, "trans_cm_rmse": 100 * trans_rmse}
     nc = [k for k in range(e.shape[1]) if k != central]
     re, rg = _wfc(np.asarray(rel_est)[nc]), _wfc(np.asarray(rel_gt)[nc])
     out["rel"] = {
