@@ -517,7 +517,12 @@ def main():
     ap.add_argument("--scheduling", default="both", choices=("both", "on", "off"),
                     help="on_the_fly figure: which scheduler settings to run")
     ap.add_argument("--figures", default="timing,onthefly,ceiling,pose")
-    run(ap.parse_args())
+    args = ap.parse_args()
+    gt = os.path.join(args.scene_dir, "gt", "rig.json")
+    if not os.path.isfile(gt):  # one clear line, not a traceback
+        ap.exit(2, f"error: {gt} not found: --scene_dir must be a scene written by "
+                   f"`python -m experiments.make_scene --frames >= {args.frames} --out DIR`\n")
+    run(args)
 
 
 if __name__ == "__main__":
