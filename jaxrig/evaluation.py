@@ -907,7 +907,8 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings,
     intr_est = np.asarray(p.state.optim.keyframes.intrinsics, np.float64)
     k_model = intr_est.shape[0]
     w, h = size
-    render = pl.ViewRenderer(w, h)  # exact, with a tight (tile, Gaussian) capacity
+    # exact, with a tight (tile, Gaussian) capacity; antialiased as the model was trained
+    render = pl.ViewRenderer(w, h, antialiased=p.state.optim.config.antialiased)
     score = make_image_metrics(s.lpips_net)
     g = p.state.gaussians()
 

@@ -48,6 +48,7 @@ def refine_central_pose(
     background: Array | None = None,
     max_intersections: int | None = None,
     max_visible: int | None = None,
+    antialiased: bool = False,
 ) -> tuple[Array, Array, Array]:
     """Align one timestep's central pose to its K images, the Gaussians held fixed.
 
@@ -66,6 +67,7 @@ def refine_central_pose(
       max_intersections: static (tile, Gaussian) capacity per camera.
       max_visible: static visible-Gaussian capacity per camera (`jaxrig.render.render_rig`;
         None: all slots).
+      antialiased: as the model was trained (`OptimConfig.antialiased`).
 
     Returns:
       ``(central_from_world [7], l1_before [], l1_after [])``.
@@ -78,7 +80,8 @@ def refine_central_pose(
     def l1(delta):
         poses = _compose(cam_from_central, (jaxlie.SE3.exp(delta) @ start).wxyz_xyz)
         res = render_rig(gaussians, jaxlie.SE3(poses), intrinsics, width, height, bg,
-                         max_intersections=max_intersections, max_visible=max_visible)
+                         max_intersections=max_intersections, max_visible=max_visible,
+                         antialiased=antialiased)
         return jnp.mean(jnp.abs(jnp.clip(res.rgb, 0.0, 1.0) - targets))
 
     tx = optax.adam(optax.exponential_decay(lr, max(int(steps), 1), 0.1))
@@ -108,7 +111,8 @@ class HeldOutPoseRefiner:
     """
 
     def __init__(self, width: int, height: int, steps: int, lr: float = 2e-3,
-                 background: Array | None = None, minimum: int = 4096, headroom: float = 1.5):
+                 background: Array | None = None, minimum: int = 4096, headroom: float = 1.5,
+                 antialiased: bool = False):
         from jaxrig.pipeline import ViewBuckets, _compose
 
         self.width, self.height, self.steps = int(width), int(height), int(steps)
@@ -117,7 +121,7 @@ class HeldOutPoseRefiner:
         self._compose = jax.jit(_compose)
         self._refine = jax.jit(functools.partial(
             refine_central_pose, width=self.width, height=self.height, steps=self.steps,
-            lr=float(lr), background=background),
+            lr=float(lr), background=background, antialiased=bool(antialiased)),
             static_argnames=("max_intersections", "max_visible"))
 
     def __call__(self, gaussians: Gaussians, central_from_world: Array, cam_from_central: Array,

@@ -380,30 +380,32 @@ def render_views(
     background: Array | None = None,
     max_intersections: int | None = None,
     max_visible: int | None = None,
+    antialiased: bool = False,
 ) -> Array:
     """Render ``V`` views: ``cam_from_world [V, 7]`` (wxyz_xyz), ``intrinsics [V, 4]`` →
     ``rgb [V, H, W, 3]`` clipped to [0, 1]. ``max_intersections``: static (tile,
     Gaussian) capacity per view (None: the renderer's default, ``16 N`` — slow for large
     capacities); ``max_visible``: static visible-Gaussian capacity per view
     (`jaxrig.render.render_rig`; None: all N slots). `ViewRenderer` picks tight exact
-    ones.
+    ones. ``antialiased``: as the model was trained (`OptimConfig.antialiased`).
 
     The views are composited as one pool of work (`jaxrig.render.render_rig`, as the
     training renders), not a ``vmap`` of `jaxrig.render.render`, whose batched
     compositing loops run every view for the longest view's trip count."""
     return _render_views_counted(gaussians, cam_from_world, intrinsics, width, height,
-                                 background, max_intersections, max_visible)[0]
+                                 background, max_intersections, max_visible, antialiased)[0]
 
 
 def _render_views_counted(gaussians, cam_from_world, intrinsics, width, height, background=None,
-                          max_intersections=None, max_visible=None):
+                          max_intersections=None, max_visible=None, antialiased=False):
     """`render_views` plus ``(overflow, pairs, visible)``: whether any pair or visible
     Gaussian was dropped, and the most pairs / visible Gaussians one view needs."""
     from jaxrig.render import render_rig
 
     bg = None if background is None else jnp.asarray(background, jnp.float32)
     res = render_rig(gaussians, jaxlie.SE3(cam_from_world), intrinsics, width, height, bg,
-                     max_intersections=max_intersections, max_visible=max_visible)
+                     max_intersections=max_intersections, max_visible=max_visible,
+                     antialiased=antialiased)
     over = jnp.sum(res.overflow) + jnp.sum(res.visible_overflow)
     return (jnp.clip(res.rgb, 0.0, 1.0), over, jnp.max(res.num_intersections),
             jnp.max(res.num_visible))
@@ -502,15 +504,19 @@ class ViewRenderer:
     """
 
     def __init__(self, width: int, height: int, background: Array | None = None,
-                 minimum: int = 4096, headroom: float = 1.5, compact: bool = False):
+                 minimum: int = 4096, headroom: float = 1.5, compact: bool = False,
+                 antialiased: bool = False):
         self.width, self.height = int(width), int(height)
         # The visible bucket only needs room for the next views (renders are at the counted
         # poses): 1.25 keeps a forward camera's ~44k of 131k slots in a 64k bucket.
         self.buckets = ViewBuckets(width, height, minimum, headroom, visible_headroom=1.25,
                                    compact=compact)
         self._counted = False
+        # Counts are of the plain projection: Mip-Splatting's compensation only lowers
+        # opacities, so they bound what an antialiased render needs (exact either way).
         self._render = jax.jit(functools.partial(_render_views_counted, width=self.width,
-                                                 height=self.height, background=background),
+                                                 height=self.height, background=background,
+                                                 antialiased=bool(antialiased)),
                                static_argnames=("max_intersections", "max_visible"))
 
     @property
@@ -909,7 +915,7 @@ def make_steps(config: PipelineConfig, width: int, height: int) -> Steps:
         sched_add=jax.jit(s.add),
         gt_x=jax.jit(lambda imgs: sch.gt_spectral_pyramid(imgs, factors)),
         views=ViewRenderer(width, height, background=jnp.asarray(ocfg.background),
-                           minimum=caps.get(full, 4096)),
+                           minimum=caps.get(full, 4096), antialiased=ocfg.antialiased),
         prewarm=pre,
     )
 
@@ -1574,7 +1580,8 @@ class Pipeline:
 
             w, h = self.state.optim.keyframes.image_size
             refiner = HeldOutPoseRefiner(w, h, pose_align_steps,
-                                         background=jnp.asarray(self.config.optim.background))
+                                         background=jnp.asarray(self.config.optim.background),
+                                         antialiased=self.config.optim.antialiased)
         rows = evaluate_views(self.state, frames, lambda g, p, i: self.steps.views(g, p, i),
                               pose_refiner=refiner)
         for r in rows:

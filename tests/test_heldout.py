@@ -84,3 +84,21 @@ def test_view_renderer_compacts_to_the_visible_gaussians_and_matches_render():
     assert vr.buckets.visible > before[1]
     for k in range(2):
         np.testing.assert_allclose(rgb2[k], np.asarray(one(g2, poses[k], intr[k])), atol=2e-5)
+
+
+def test_view_renderer_renders_antialiased_models_as_trained():
+    """A model trained with ``OptimConfig.antialiased`` is evaluated and exported with the
+    same Mip-Splatting compensation: `ViewRenderer(antialiased=True)` equals single-camera
+    ``render(..., antialiased=True)`` (and differs from the plain render)."""
+    from jaxrig.pipeline import ViewRenderer
+
+    g = _scene()
+    poses = jnp.stack([_se3(15.0, (0.1, 0, 0)).wxyz_xyz, _se3().wxyz_xyz])
+    intr = jnp.tile(jnp.array([[40.0, 40.0, W / 2, H / 2]], jnp.float32), (2, 1))
+    rgb = np.asarray(ViewRenderer(W, H, minimum=1024, antialiased=True)(g, poses, intr))
+    one = jax.jit(lambda g, pose, k: jnp.clip(
+        render(g, jaxlie.SE3(pose), k, W, H, antialiased=True).rgb, 0, 1))
+    plain = jax.jit(lambda g, pose, k: jnp.clip(render(g, jaxlie.SE3(pose), k, W, H).rgb, 0, 1))
+    for k in range(2):
+        np.testing.assert_allclose(rgb[k], np.asarray(one(g, poses[k], intr[k])), atol=2e-5)
+    assert np.abs(rgb[1] - np.asarray(plain(g, poses[1], intr[1]))).max() > 1e-3
