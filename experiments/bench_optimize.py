@@ -215,7 +215,8 @@ def pose_errors(est, gt, central, rel_est, rel_gt):
     de = np.linalg.inv(ec[:-1]) @ ec[1:]
     dg = np.linalg.inv(gc[:-1]) @ gc[1:]
     err = np.linalg.inv(dg) @ de
-    trans_rmse, rot_rmse = jm.rpe(gc, ec) if len(ec) > 1 else (0.0, 0.0)
+    # one keyframe has no relative motion: NaN, as the means of no pairs above
+    trans_rmse, rot_rmse = jm.rpe(gc, ec) if len(ec) > 1 else (float("nan"),) * 2
     out["rpe"] = {"rot_deg": float(np.mean(jm.rotation_angle_deg(err[:, :3, :3]))),
                   "trans_cm": float(100 * np.mean(np.linalg.norm(err[:, :3, 3], axis=-1))),
                   "rot_deg_rmse": rot_rmse, "trans_cm_rmse": 100 * trans_rmse}
