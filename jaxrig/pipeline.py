@@ -1615,7 +1615,31 @@ class Pipeline:
                 "gaussians": self.state.gaussian_capacity,
                 "keyframes": self.state.keyframe_capacity,
                 "sh_degree": self.state.gaussians().sh_degree},
+            "buckets": self._bucket_state(),
         }
+
+    def _bucket_state(self) -> dict:
+        """The training step's per-level (tile, Gaussian) pair and visible buckets."""
+        tr = self.steps.train
+        return {"pairs": {str(k): int(v) for k, v in sorted(tr.capacities.items())},
+                "visible": None if tr.visible is None else {
+                    str(k): int(v) for k, v in sorted(tr.visible.items())}}
+
+    def _load_buckets(self, buckets: dict | None) -> None:
+        """Grow the training buckets to those saved (they only ever grow): a resumed run
+        then steps with the buckets the uninterrupted run had, rather than re-growing
+        from the config's start (redone steps, compiles of buckets it has outgrown,
+        and XLA reductions of a different length). The dicts are updated in place, as
+        the keyframe render shares the pair buckets."""
+        if not buckets:
+            return
+        tr = self.steps.train
+        for saved, live in ((buckets.get("pairs"), tr.capacities),
+                            (buckets.get("visible"), tr.visible)):
+            if saved is None or live is None:
+                continue
+            for k, v in saved.items():
+                live[int(k)] = max(live.get(int(k), 0), int(v))
 
     def load_host_state(self, host: dict) -> None:
         self.trajectory = {int(t): v for t, v in host["trajectory"].items()}
@@ -1631,6 +1655,7 @@ class Pipeline:
         self.bootstrap_ms = float(host.get("bootstrap_ms", 0.0))
         self.frame_opt_ms = float(host.get("frame_opt_ms", 0.0))
         self.frame_opt_count = int(host.get("frame_opt_count", 0))
+        self._load_buckets(host.get("buckets"))
         r = host["rig"]
         self.rig = Rig(tuple(r["names"]), int(r["central"]), np.asarray(r["intrinsics"],
                        np.float32), np.asarray(r["cam_from_central"], np.float32), r["tree"])

@@ -100,6 +100,40 @@ def test_tiny_exports_load_in_independent_readers(tiny_run):
     assert len(frames) == 4 and frames[0].shape[1] >= 3 * 64 - 2
 
 
+def test_training_buckets_are_checkpointed(tiny_run, cache):
+    """The per-level training buckets travel in the checkpoint's host state, and a
+    restoring pipeline grows its own to them (never shrinks them)."""
+    import configs.tiny as tiny
+    from experiments.common import _scene_and_gt, pipeline_config
+    from jaxrig import pipeline as pl
+    from jaxrig.checkpoint import Checkpointer
+
+    wd, _ = tiny_run
+    host = Checkpointer(str(wd / "checkpoints")).restore_meta()["host"]
+    saved = host["buckets"]
+    log = [json.loads(x) for x in (wd / "log.jsonl").read_text().splitlines()]
+    assert saved["pairs"] == log[-1]["pair_capacity"] and saved["pairs"]
+    assert saved["visible"] == log[-1]["visible_capacity"]
+
+    config = tiny.get_config()
+    config.data.cache_dir = str(cache)
+    _, _, scene, gt = _scene_and_gt(config)
+    pipe = pl.Pipeline(pipeline_config(config), scene.names, scene.image_sizes, gt)
+    try:
+        train = pipe.steps.train
+        assert train.capacities == {}  # tiny sizes every level from a first count
+        lvl = int(next(iter(saved["pairs"])))
+        bigger = 2 * saved["pairs"][str(lvl)]
+        train.capacities[lvl] = bigger
+        pipe.load_host_state(host)
+        want = {int(k): v for k, v in saved["pairs"].items()} | {lvl: bigger}
+        assert train.capacities == want
+        assert pipe.steps.render_kf.capacities is train.capacities  # shared, in place
+        assert train.visible == {int(k): v for k, v in saved["visible"].items()}
+    finally:
+        pipe.close()
+
+
 def test_render_from_exports_matches_the_job_renders(tiny_run, tmp_path):
     """`experiments.render` re-renders the held-out views from the PLY, TUM and rig.json
     alone (no checkpoint) and gets the job's own renders back (8-bit rounding only)."""
@@ -267,6 +301,14 @@ def test_interrupt_and_resume_equals_uninterrupted(cache, tmp_path):
     pa = [r["psnr"] for r in ma["per_view"]]
     pb = [r["psnr"] for r in mb["per_view"]]
     np.testing.assert_allclose(pa, pb, atol=0.05)
+    # The training buckets are checkpointed: after the resume every keyframe trains with
+    # the buckets the uninterrupted run had (tiny sizes them from a first count, so a
+    # resumed run that re-sized them would count the model as it was at the resume).
+    def buckets(d):
+        rows = [json.loads(x) for x in (d / "log.jsonl").read_text().splitlines()]
+        return [(r["timestep"], r["pair_capacity"], r["visible_capacity"]) for r in rows]
+
+    assert buckets(ref) == buckets(wd)
     for k in range(3):
         ta = np.loadtxt(ref / "trajectory" / f"cam{k}.txt")
         tb = np.loadtxt(wd / "trajectory" / f"cam{k}.txt")
