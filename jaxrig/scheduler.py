@@ -47,11 +47,22 @@ starts at ``initial_r`` (default: the largest ``r`` in the buffer, at least
 On the default run (street/front3, 60 timesteps, 415 steps) a converged keyframe has
 ``r ≈ 1.3`` and the least trained ones 1.7–2.3, so ``∝ r`` is nearly uniform; sharper
 weights did not help: held-out PSNR 25.41 / 25.29 / 25.29 / 24.43 / 23.99 dB for
-power 0 (uniform draws, the LOD test kept) / 0.5 / 1 / 4 / 8. What the scheduler buys
-there is the LOD schedule, not the draws.
+power 0 (uniform draws, the LOD test kept) / 0.5 / 1 / 4 / 8. Drawing the newest
+keyframe with probability 0.2 on top (the on-the-fly peer's rule) gave 25.19 against
+25.66 dB: steps moved to the newest keyframes cost the older views more than they gain.
 
 ``scheduling=False`` is the ablation: uniform sampling over valid keyframes and a fixed
 LOD schedule (one level finer after every ``steps_per_level`` steps of that keyframe).
+Measured on the default scene with oracle poses (``configs/default_gt.py``, 53
+keyframes, 530 steps), held-out PSNR with / without scheduling: 26.25 / 26.45 dB
+(``seed=0``) and 26.39 / 26.82 dB (``seed=1``); SSIM 0.765 / 0.761 and 0.771 / 0.770.
+So here the scheduler does not beat its ablation. Why: the LOD test passes at a
+keyframe's first step at every level (``r′`` is 1.2–1.6 < τ_f from the start, because
+a new keyframe's render comes from a model that already covers most of its view; the
+final state of the tracked default run has its newest keyframes at full resolution
+after 2–3 steps), so a keyframe gets one step per coarse level against the fixed
+schedule's ``steps_per_level``, and the draws ``∝ r`` are nearly uniform with a mild
+lean towards new keyframes, which the figures above say does not pay either.
 
 Nothing is jitted here; ``update`` and ``sample`` are cheap enough to jit on their own.
 """
