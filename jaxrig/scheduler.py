@@ -56,13 +56,19 @@ LOD schedule (one level finer after every ``steps_per_level`` steps of that keyf
 Measured on the default scene with oracle poses (``configs/default_gt.py``, 53
 keyframes, 530 steps), held-out PSNR with / without scheduling: 26.25 / 26.45 dB
 (``seed=0``) and 26.39 / 26.82 dB (``seed=1``); SSIM 0.765 / 0.761 and 0.771 / 0.770.
-So here the scheduler does not beat its ablation. Why: the LOD test passes at a
+On the tracked default run (``configs/default.py``, 30 keyframes, 415 steps): 25.66 /
+25.68 dB, SSIM 0.744 / 0.736. So here the scheduler does not beat its ablation in PSNR
+(it is ahead in SSIM by 0.001–0.008). Why: the LOD test passes at a
 keyframe's first step at every level (``r′`` is 1.2–1.6 < τ_f from the start, because
 a new keyframe's render comes from a model that already covers most of its view; the
 final state of the tracked default run has its newest keyframes at full resolution
 after 2–3 steps), so a keyframe gets one step per coarse level against the fixed
 schedule's ``steps_per_level``, and the draws ``∝ r`` are nearly uniform with a mild
-lean towards new keyframes, which the figures above say does not pay either.
+lean towards new keyframes, which the figures above say does not pay either. Holding
+the LOD test back to at least 3 steps per level (the fixed schedule's count, draws
+still ``∝ r``) gave 25.62 dB on the tracked run: the extra coarse steps are not what
+the ablation gains either. The on / off differences (0.02–0.43 dB) are of the size of
+the spread between seeds of one arm (0.15 dB on, 0.36 dB off).
 
 Nothing is jitted here; ``update`` and ``sample`` are cheap enough to jit on their own.
 """
