@@ -1381,6 +1381,7 @@ class Pipeline:
             kf_timestep=state.kf_timestep.at[slot].set(int(frame.index)),
             num_keyframes=jnp.asarray(slot + 1, jnp.int32),
             peak_gaussians=jnp.maximum(state.peak_gaussians, alive).astype(jnp.int32))
+        buckets = self._bucket_state()
         metrics = {"gaussians": alive, "inserted": inserted, "filled": n_fill,
                    "merged": int(jnp.sum(cnt.merged)),
                    "depth_valid": round(float(jnp.mean(dres.valid)), 4),
@@ -1390,9 +1391,8 @@ class Pipeline:
                    "level_last": levels[-1] if levels else None,
                    # (tile, Gaussian) buckets per LOD level after this keyframe: a change
                    # is one more compile of the training step
-                   "pair_capacity": {str(k): v for k, v in sorted(st.train.capacities.items())},
-                   "visible_capacity": (None if st.train.visible is None else
-                                        {str(k): v for k, v in sorted(st.train.visible.items())})}
+                   "pair_capacity": buckets["pairs"],
+                   "visible_capacity": buckets["visible"]}
         return state, ms, metrics
 
     def _await_compile(self, key) -> None:
