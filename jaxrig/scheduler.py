@@ -68,7 +68,11 @@ lean towards new keyframes, which the figures above say does not pay either. Hol
 the LOD test back to at least 3 steps per level (the fixed schedule's count, draws
 still ``∝ r``) gave 25.62 dB on the tracked run: the extra coarse steps are not what
 the ablation gains either. The on / off differences (0.02–0.43 dB) are of the size of
-the spread between seeds of one arm (0.15 dB on, 0.36 dB off).
+the spread between seeds of one arm (0.15 dB on, 0.36 dB off). Band-limited X (one
+tracked run each, not kept): without the DC term 25.64 dB (r barely moves); only
+frequencies above 0.25 cycles / pixel 25.67 dB, SSIM 0.742 (r 1.7–3.9, and the LOD
+test then holds the newest keyframes at level 1), so a more selective test does not
+pay here either.
 
 Nothing is jitted here; ``update`` and ``sample`` are cheap enough to jit on their own.
 """
