@@ -125,6 +125,8 @@ def test_training_buckets_are_checkpointed(tiny_run, cache):
         lvl = int(next(iter(saved["pairs"])))
         bigger = 2 * saved["pairs"][str(lvl)]
         train.capacities[lvl] = bigger
+        for k in train.visible:  # below anything saved: the load must grow them
+            train.visible[k] = 1
         pipe.load_host_state(host)
         want = {int(k): v for k, v in saved["pairs"].items()} | {lvl: bigger}
         assert train.capacities == want
@@ -301,9 +303,9 @@ def test_interrupt_and_resume_equals_uninterrupted(cache, tmp_path):
     pa = [r["psnr"] for r in ma["per_view"]]
     pb = [r["psnr"] for r in mb["per_view"]]
     np.testing.assert_allclose(pa, pb, atol=0.05)
-    # The training buckets are checkpointed: after the resume every keyframe trains with
-    # the buckets the uninterrupted run had (tiny sizes them from a first count, so a
-    # resumed run that re-sized them would count the model as it was at the resume).
+    # Every keyframe trains with the buckets the uninterrupted run had. (On tiny this held
+    # even before the buckets were checkpointed — re-counting at the resume gave the same
+    # buckets — so `test_training_buckets_are_checkpointed` is the check of the load.)
     def buckets(d):
         rows = [json.loads(x) for x in (d / "log.jsonl").read_text().splitlines()]
         return [(r["timestep"], r["pair_capacity"], r["visible_capacity"]) for r in rows]
