@@ -57,7 +57,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.depth.num_fine = 9
     config.depth.min_depth = 1.0  # "gt" mode sweep range (metres); "track": from points
     config.depth.max_depth = 200.0
-    config.depth.fill_stride = 6  # strided fill of uncovered, unmeasured pixels (0: off)
+    config.depth.fill_stride = 6  # strided fill of the pixels the render leaves uncovered (0: off)
+    # The fill covers measured pixels too (at their sweep depth), not only the unmeasured
+    # ones: LoG insertion skips weak texture (`jaxrig.pipeline.DepthSettings.fill_measured`).
+    config.depth.fill_measured = True
 
     config.insert = ml_collections.ConfigDict()
     config.insert.max_samples = 2048  # per camera and keyframe

@@ -169,7 +169,8 @@ def pipeline_config(config):
         depth=pl.DepthSettings(
             prev_keyframes=int(c.depth.prev_keyframes), num_depths=int(c.depth.num_depths),
             num_fine=int(c.depth.num_fine), min_depth=float(c.depth.min_depth),
-            max_depth=float(c.depth.max_depth), fill_stride=int(c.depth.fill_stride)),
+            max_depth=float(c.depth.max_depth), fill_stride=int(c.depth.fill_stride),
+            fill_measured=bool(c.depth.get("fill_measured", True))),
         insert=sampling.InsertConfig(max_samples=int(c.insert.max_samples),
                                      tau_a=float(c.insert.tau_a), tau_d=float(c.insert.tau_d),
                                      merge=not ab.no_merging),

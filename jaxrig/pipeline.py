@@ -116,11 +116,21 @@ class DepthSettings:
     widen: float = 2.0
     fill_stride: int = 6
     """Fill: one Gaussian per ``fill_stride``-th pixel that the render leaves uncovered
-    (alpha < 0.5) and the sweep could not measure (0 = off). Depth: the harmonic mean
-    of the sweep's depths in the surrounding 8×8 block, else 32×32 block, else
-    ``sky_factor × max_depth`` (sky)."""
+    (alpha < 0.5) (0 = off). Depth: the sweep's own where it measured the pixel (see
+    ``fill_measured``), else the harmonic mean of the sweep's depths in the surrounding
+    8×8 block, else 32×32 block, else ``sky_factor × max_depth`` (sky)."""
     sky_factor: float = 1.5
     fill_opacity: float = 0.5
+    fill_measured: bool = True
+    """Fill uncovered pixels that the sweep measured too (at their measured depth), not
+    only the unmeasured ones. LoG insertion (Eq. 4) only samples where ``P_a > τ_a``:
+    on the street scene at 320×240 that is 2–3 % of the pixels, so weakly textured
+    surfaces with a good stereo depth (pavement, brick, facades; ``P`` of 0.05–0.2) got
+    no Gaussian at all and were covered by Gaussians grown from their edges. Held-out
+    PSNR / SSIM, unmeasured only -> this (street/front3, 60 timesteps, one 2-core AMD EPYC
+    machine): default run 25.87 / 0.745 -> 26.16 / 0.759; ``data.scene_seed=1`` 24.52 /
+    0.694 -> 24.98 / 0.713; ``configs/default_gt.py`` (oracle poses) 26.23 / 0.766 ->
+    26.77 / 0.783; ~4 % more Gaussians. False: only the unmeasured pixels, as before."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -310,13 +320,15 @@ def fill_uncovered(
     sky_depth: Array,
     settings: DepthSettings = DepthSettings(),
 ) -> tuple[Gaussians, Array]:
-    """Strided fill of pixels the model leaves uncovered and the sweep could not measure.
+    """Strided fill of the pixels the model leaves uncovered.
 
     Flat regions (road, walls) and the sky have no texture for LoG insertion nor for
-    stereo; without Gaussians there they render as background. One isotropic Gaussian
-    per ``settings.fill_stride``-th pixel with ``alpha < 0.5`` and no valid depth, at the
-    depth of its surroundings (see `DepthSettings.fill_stride`), DC colour from the
-    image, scale ``z · stride / (2 f)``, opacity ``settings.fill_opacity``.
+    stereo, and weakly textured ones (``P_a ≤ τ_a``) none for LoG insertion; without
+    Gaussians there they render as background. One isotropic Gaussian per
+    ``settings.fill_stride``-th pixel with ``alpha < 0.5``, at the sweep's depth where it
+    is valid and else at the depth of its surroundings (see `DepthSettings.fill_stride`;
+    ``settings.fill_measured=False``: unmeasured pixels only), DC colour from the image,
+    scale ``z · stride / (2 f)``, opacity ``settings.fill_opacity``.
 
     Args:
       gaussians: capacity-padded model with at least ``K · (H/s) · (W/s)`` dead slots
@@ -339,8 +351,13 @@ def fill_uncovered(
         d8, h8 = _block_inv_depth(depth[i], depth_valid[i], 8)
         d32, h32 = _block_inv_depth(depth[i], depth_valid[i], 32)
         z_map = jnp.where(h8, d8, jnp.where(h32, d32, sky_depth))
+        measured = depth_valid[i][yy, xx]
         z = z_map[yy, xx]
-        ok = (alpha[i][yy, xx] < 0.5) & ~depth_valid[i][yy, xx] & jnp.isfinite(z) & (z > 0)
+        if settings.fill_measured:
+            z = jnp.where(measured, depth[i][yy, xx], z)
+        ok = (alpha[i][yy, xx] < 0.5) & jnp.isfinite(z) & (z > 0)
+        if not settings.fill_measured:
+            ok &= ~measured
         fx, fy, cx, cy = intrinsics[i, 0], intrinsics[i, 1], intrinsics[i, 2], intrinsics[i, 3]
         u, v = xx.astype(jnp.float32) + 0.5, yy.astype(jnp.float32) + 0.5
         pc = jnp.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], -1)

@@ -240,7 +240,7 @@ def test_fill_uncovered_unprojects_at_block_depth():
     img = jnp.full((1, h, w, 3), 0.25)
     intr = jnp.array([[10.0, 10.0, 8.0, 8.0]])
     cfw = jnp.eye(4)[None].at[0, 2, 3].set(1.0)  # camera 1 m behind the world origin
-    s = pl.DepthSettings(fill_stride=4)
+    s = pl.DepthSettings(fill_stride=4, fill_measured=False)
     g, n = pl.fill_uncovered(Gaussians.empty(64), img, cfw, intr, alpha, depth, valid,
                              jnp.float32(100.0), s)
     alive = np.asarray(g.alive)
@@ -253,6 +253,45 @@ def test_fill_uncovered_unprojects_at_block_depth():
     assert set(np.round(x_pix).astype(int)) <= {6, 10, 14}
     np.testing.assert_allclose(np.asarray(g.sh)[alive][:, 0], (0.25 - 0.5) / 0.28209479177387814,
                                rtol=1e-5)
+
+
+def test_fill_uncovered_fills_measured_pixels_at_their_own_depth():
+    """With ``fill_measured`` (the default) an uncovered pixel the sweep measured gets a
+    Gaussian at its measured depth (not its block's), unmeasured ones at the block depth,
+    and covered pixels none (an analytic case)."""
+    import jax.numpy as jnp
+
+    from jaxrig import pipeline as pl
+    from jaxrig.gaussians import Gaussians
+
+    h, w = 16, 16
+    # measured: the left columns, at 5 m except the grid pixel (x, y) = (2, 6) at 3 m
+    depth = jnp.full((1, h, w), 5.0).at[0, 6, 2].set(3.0)
+    valid = jnp.zeros((1, h, w), bool).at[0, :, :4].set(True)
+    alpha = jnp.zeros((1, h, w)).at[0, 14, :].set(0.9)  # grid row y = 14 is covered
+    img = jnp.full((1, h, w, 3), 0.25)
+    intr = jnp.array([[10.0, 10.0, 8.0, 8.0]])
+    cfw = jnp.eye(4)[None]
+    g, n = pl.fill_uncovered(Gaussians.empty(64), img, cfw, intr, alpha, depth, valid,
+                             jnp.float32(100.0), pl.DepthSettings(fill_stride=4))
+    alive = np.asarray(g.alive)
+    means = np.asarray(g.means)[alive]
+    # grid (2, 6, 10, 14)^2 minus the covered row y = 14 -> 12, the measured column included
+    assert int(n) == 12 and alive.sum() == 12
+    u = means[:, 0] / means[:, 2] * 10.0 + 8.0 - 0.5
+    v = means[:, 1] / means[:, 2] * 10.0 + 8.0 - 0.5
+    pix = {(int(round(a)), int(round(b))): z for a, b, z in zip(u, v, means[:, 2], strict=True)}
+    assert set(pix) == {(x, y) for x in (2, 6, 10, 14) for y in (2, 6, 10)}
+    np.testing.assert_allclose(pix[(2, 6)], 3.0, rtol=1e-5)  # its own depth
+    np.testing.assert_allclose(pix[(2, 2)], 5.0, rtol=1e-5)
+    # the unmeasured pixels: their 8x8 block's harmonic mean (blocks x < 8: 5 m, with
+    # the 3 m pixel in block (0, 0); blocks x >= 8 have no measured pixel: the 32x32
+    # block's mean)
+    blk = 1.0 / np.mean(1.0 / np.where(np.arange(8)[None, :] == 2,
+                                       np.where(np.arange(8)[:, None] == 6, 3.0, 5.0), 5.0)
+                        [:, :4])
+    np.testing.assert_allclose(pix[(6, 2)], blk, rtol=1e-5)
+    np.testing.assert_allclose(pix[(6, 10)], 5.0, rtol=1e-5)
 
 
 @pytest.mark.slow
