@@ -6,7 +6,14 @@ Reads ``DIR/point_cloud.ply`` (`jaxrig.io.ply.read_ply`), ``DIR/rig.json`` (intr
 image size, held-out timesteps) and ``DIR/trajectory/<cam>.txt`` (TUM, world_from_cam),
 renders every held-out view to ``OUT/{t:06d}_{cam}.png`` (and with ``--video`` a
 fly-through ``OUT/flythrough.mp4``), and prints one JSON line: views rendered and, when
-the job's own ``DIR/renders`` exist, the largest pixel difference against them.
+the job's own ``DIR/renders`` exist, the largest 8-bit difference against them and the
+fraction of pixels that differ by more than 1.
+
+The PLY round trip is exact (the same poses give bit-identical renders,
+``tests/test_ply.py``); the poses are not: TUM stores ``world_from_cam`` as text, and
+the job's float32 ``cam_from_world`` comes back within about 1e-6, and the rasterizer is
+not continuous everywhere (a Gaussian's 3σ footprint crossing a tile edge jumps by up to
+``e^-4.5 ≈ 1.1 %`` of its opacity), so a few pixels may differ by a few levels.
 """
 
 import json
@@ -60,7 +67,7 @@ def main(argv):
         return (np.asarray(fn(g, jnp.stack(poses), intr)) * 255).round().astype(np.uint8)
 
     os.makedirs(out, exist_ok=True)
-    n, diff = 0, 0
+    n, diff, over, total = 0, 0, 0, 0
     for t in rig.get("test_timesteps", []):
         rgb = views(t)
         for k, name in enumerate(names):
@@ -68,7 +75,9 @@ def main(argv):
             ref = os.path.join(wd, "renders", f"{t:06d}_{name}.png")
             if os.path.isfile(ref):
                 r = imageio.imread(ref)[:, :w]
-                diff = max(diff, int(np.abs(r.astype(int) - rgb[k]).max()))
+                d = np.abs(r.astype(int) - rgb[k]).max(-1)
+                diff = max(diff, int(d.max()))
+                over, total = over + int((d > 1).sum()), total + d.size
             n += 1
     if _VIDEO.value:
         with imageio.get_writer(os.path.join(out, "flythrough.mp4"), fps=10, codec="libx264",
@@ -77,6 +86,7 @@ def main(argv):
                 img = np.concatenate(list(views(t)), axis=1)
                 wr.append_data(img[: img.shape[0] // 2 * 2, : img.shape[1] // 2 * 2])
     print(json.dumps({"views": n, "out": out, "max_abs_diff_vs_job_renders": diff,
+                      "frac_pixels_over_1_vs_job_renders": over / max(total, 1),
                       "gaussians": int(np.asarray(g.alive).sum())}))
 
 
