@@ -584,10 +584,23 @@ def _single_pose_jit(T, focal, principal, points, uv, mask, w, **kw):
 
 
 @functools.partial(jax.jit, static_argnames=("num_hypotheses", "threshold_px"))
-def _pnp_jit(key, points, uv, valid, principal, num_hypotheses, threshold_px):
-    return ransac.pnp_ransac_batched(key, points, uv, valid, principal,
-                                     num_hypotheses=num_hypotheses, threshold_px=threshold_px,
-                                     min_inliers=12)
+def _pnp_jit(key, points, uv, valid, principal, focal, num_hypotheses, threshold_px):
+    """Relocalisation PnP of the K cameras ``[K, N, ...]`` at their known focals ``[K]``.
+
+    The focal is known after the bootstrap, so each hypothesis is a 4-point sample solved
+    by P3P at that focal (`ransac.p4p_focal_grid` with a one-value grid): planar-safe and
+    4 points, where the unknown-focal 6-point DLT degenerates on road and facade points
+    and needs all 6 from the ~30 % of correct global matches (street/front3 160×120, a
+    bad prediction after a blackout: 35–46 matches per camera, 1 DLT inlier in each).
+    """
+    keys = jax.random.split(key, points.shape[0])
+
+    def one(k, p, q, v, f):
+        return ransac.pnp_ransac(k, p, q, v, principal, num_hypotheses=num_hypotheses,
+                                 threshold_px=threshold_px, min_inliers=12,
+                                 focal_grid=f[None])
+
+    return jax.vmap(one)(keys, points, uv, valid, focal)
 
 
 # ----------------------------------------------------------------------------- host state
@@ -1381,6 +1394,7 @@ def _relocalise(state, feats, weight, config, key):
     if len(sizes) > 1:
         return None
     res = _pnp_jit(key, jnp.asarray(pts), jnp.asarray(uv), jnp.asarray(mask), principal,
+                   jnp.asarray(state.focal, jnp.float32),
                    num_hypotheses=config.pnp_hypotheses, threshold_px=config.pnp_threshold_px)
     ninl = np.asarray(res.num_inliers)
     okb = np.asarray(res.ok)
