@@ -10,9 +10,9 @@ the job's own ``DIR/renders`` exist, the largest 8-bit difference against them a
 fraction of pixels that differ by more than 1.
 
 The PLY round trip is exact (the same poses give bit-identical renders,
-``tests/test_ply.py``); the poses are not: TUM stores ``world_from_cam`` as text, and
-the job's float32 ``cam_from_world`` comes back within about 1e-6, and the rasterizer is
-not continuous everywhere (a Gaussian's 3σ footprint crossing a tile edge jumps by up to
+``tests/test_ply.py``). The poses are not: TUM stores ``world_from_cam`` as text, and the
+job's float32 ``cam_from_world`` comes back within about 1e-6. The rasterizer is not
+continuous everywhere (e.g. a Gaussian's 3σ footprint crossing a tile edge jumps by up to
 ``e^-4.5 ≈ 1.1 %`` of its opacity), so a few pixels may differ by a few levels.
 """
 

@@ -590,8 +590,10 @@ def _pnp_jit(key, points, uv, valid, principal, focal, num_hypotheses, threshold
     The focal is known after the bootstrap, so each hypothesis is a 4-point sample solved
     by P3P at that focal (`ransac.p4p_focal_grid` with a one-value grid): planar-safe and
     4 points, where the unknown-focal 6-point DLT degenerates on road and facade points
-    and needs all 6 from the ~30 % of correct global matches (street/front3 160×120, a
-    bad prediction after a blackout: 35–46 matches per camera, 1 DLT inlier in each).
+    and needs all 6 from the about one third of correct global matches (street/front3
+    160×120, a bad prediction after a blackout: 35–46 matches per camera, 1 DLT inlier in
+    each; P3P: 16 / 22 / 12). The RANSAC's local optimisation still refines the focal of
+    the winner; only the pose is used, as the start of the rig solve.
     """
     keys = jax.random.split(key, points.shape[0])
 
