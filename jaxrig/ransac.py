@@ -420,6 +420,7 @@ def pnp_ransac_batched(
     uv: Array,
     valid: Array,
     principal: Array,
+    focal_grid: Array | None = None,
     **kwargs,
 ) -> PnPResult:
     """`pnp_ransac` vmapped over independent problems.
@@ -427,11 +428,16 @@ def pnp_ransac_batched(
     Args:
       key: one PRNG key (split per problem).
       points: ``[B, N, 3]``; uv: ``[B, N, 2]``; valid: ``[B, N]``; principal: ``[2]``.
+      focal_grid: ``None``, ``[G]`` shared by every problem, or ``[B, G]`` one grid per
+        problem (e.g. ``[B, 1]``: each camera at its known focal).
       kwargs: static settings of `pnp_ransac`.
 
     Returns:
       `PnPResult` with batch ``[B]``.
     """
     keys = jax.random.split(key, points.shape[0])
-    fn = lambda k, p, q, v: pnp_ransac(k, p, q, v, principal, **kwargs)
+    if focal_grid is not None and jnp.ndim(focal_grid) == 2:
+        fn = lambda k, p, q, v, f: pnp_ransac(k, p, q, v, principal, focal_grid=f, **kwargs)
+        return jax.vmap(fn)(keys, points, uv, valid, focal_grid)
+    fn = lambda k, p, q, v: pnp_ransac(k, p, q, v, principal, focal_grid=focal_grid, **kwargs)
     return jax.vmap(fn)(keys, points, uv, valid)

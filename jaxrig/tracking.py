@@ -595,14 +595,9 @@ def _pnp_jit(key, points, uv, valid, principal, focal, num_hypotheses, threshold
     each; P3P: 16 / 22 / 12). The RANSAC's local optimisation still refines the focal of
     the winner; only the pose is used, as the start of the rig solve.
     """
-    keys = jax.random.split(key, points.shape[0])
-
-    def one(k, p, q, v, f):
-        return ransac.pnp_ransac(k, p, q, v, principal, num_hypotheses=num_hypotheses,
-                                 threshold_px=threshold_px, min_inliers=12,
-                                 focal_grid=f[None])
-
-    return jax.vmap(one)(keys, points, uv, valid, focal)
+    return ransac.pnp_ransac_batched(key, points, uv, valid, principal,
+                                     focal_grid=focal[:, None], num_hypotheses=num_hypotheses,
+                                     threshold_px=threshold_px, min_inliers=12)
 
 
 # ----------------------------------------------------------------------------- host state

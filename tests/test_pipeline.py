@@ -294,9 +294,7 @@ def test_fill_uncovered_fills_measured_pixels_at_their_own_depth():
     # the unmeasured pixels: their 8x8 block's harmonic mean (blocks x < 8: 5 m, with
     # the 3 m pixel in block (0, 0); blocks x >= 8 have no measured pixel: the 32x32
     # block's mean)
-    blk = 1.0 / np.mean(1.0 / np.where(np.arange(8)[None, :] == 2,
-                                       np.where(np.arange(8)[:, None] == 6, 3.0, 5.0), 5.0)
-                        [:, :4])
+    blk = 1.0 / np.mean(1.0 / np.asarray(depth)[0, :8, :4])
     np.testing.assert_allclose(pix[(6, 2)], blk, rtol=1e-5)
     np.testing.assert_allclose(pix[(6, 10)], 5.0, rtol=1e-5)
 
