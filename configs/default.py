@@ -130,6 +130,13 @@ def get_config() -> ml_collections.ConfigDict:
     config.eval = ml_collections.ConfigDict()
     config.eval.test_pose_align_steps = 0
 
+    # How the job runs, not what it computes (a workdir resumes across these).
+    config.runtime = ml_collections.ConfigDict()
+    # Drop JAX's compiled executables when this process's memory mappings pass this
+    # fraction of vm.max_map_count (`jaxrig.jit_memory`): XLA:CPU maps each compiled
+    # kernel, and a run past the limit dies in a compile. 0: never.
+    config.runtime.jit_map_fraction = 0.5
+
     config.export = ml_collections.ConfigDict()
     config.export.ply = True
     config.export.colmap = True

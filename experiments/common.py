@@ -26,7 +26,7 @@ import numpy as np
 # imported; an explicit EQX_ON_ERROR in the environment wins.
 os.environ.setdefault("EQX_ON_ERROR", "nan")
 
-CONFIG_IGNORE = ("checkpoint", "export", "eval", "data.cache_dir")
+CONFIG_IGNORE = ("checkpoint", "export", "eval", "data.cache_dir", "runtime")
 """Config keys that do not change the result: a workdir resumes across them."""
 
 
@@ -183,6 +183,7 @@ def pipeline_config(config):
         max_visible=int(c.optim.get("max_visible", 0)),
         iters_per_frame=int(c.optim.get("iters_per_frame", 0)),
         prewarm=bool(c.optim.get("prewarm", True)),
+        jit_map_fraction=float((c.get("runtime") or {}).get("jit_map_fraction", 0.5)),
     )
 
 
@@ -267,6 +268,7 @@ def run_job(config, workdir: str, log=print) -> dict:
     Rerunning on a workdir with a checkpoint resumes from it (after checking the
     config). KeyboardInterrupt: checkpoint + exports of what exists, then re-raised.
     """
+    from jaxrig import jit_memory
     from jaxrig import pipeline as pl
     from jaxrig.checkpoint import Checkpointer, CheckpointWriteError
 
@@ -356,6 +358,8 @@ def run_job(config, workdir: str, log=print) -> dict:
     pre = pipe.steps.prewarm
     if pre is not None:
         metrics["prewarmed"] = {"compiles": len(pre.compiled), "seconds": round(pre.seconds, 1)}
+    metrics["jit_maps"] = {"peak": pipe.jit_maps_peak, "limit": jit_memory.map_limit(),
+                           "cache_clears": pipe.jit_cache_clears}
     metrics.update(scene=path, generated=generated, resumed=resumed, interrupted=interrupted,
                    compiles=pipe.steps.compiles(), cameras=list(scene.names),
                    image_sizes=[list(s) for s in scene.image_sizes],

@@ -49,8 +49,8 @@ import numpy as np
 from jax import Array
 
 from jaxrig import depth as depth_mod
+from jaxrig import jit_memory, sampling
 from jaxrig import optimize as opt
-from jaxrig import sampling
 from jaxrig import scheduler as sch
 from jaxrig.bootstrap import BootstrapConfig
 from jaxrig.gaussians import Gaussians
@@ -190,6 +190,12 @@ class PipelineConfig:
     """Offline refinement steps after the stream (0 = pure on-the-fly)."""
     sh_degree: int = 0
     """Spherical-harmonic degree of the Gaussians' colours (0..3)."""
+    jit_map_fraction: float = 0.5
+    """Before a timestep, drop JAX's compiled executables (`jaxrig.jit_memory.relieve`)
+    when this process's memory mappings exceed this fraction of ``vm.max_map_count``:
+    XLA:CPU maps each compiled kernel, and a long run that outgrows the limit dies in a
+    compile. The executables still needed are loaded again (same binaries, same
+    results). 0: never."""
 
 
 # ---------------------------------------------------------------------------- state
@@ -692,6 +698,13 @@ class Prewarm:
             with self._lock:
                 self._thread = None
 
+    def reset(self) -> None:
+        """`close`, then forget every job, so that any key can be submitted again (after
+        `jax.clear_caches` has dropped the executables the done ones left)."""
+        self.close()
+        with self._lock:
+            self._jobs.clear()
+
     def _run(self) -> None:
         while True:
             item = self._q.get()
@@ -881,17 +894,28 @@ class Steps:
     views: Callable
     prewarm: Prewarm | None = None
     """The background compiler shared by ``train`` and ``render_kf`` (None: off)."""
+    cleared: dict = dataclasses.field(default_factory=dict)
+    """Compiled variants per step dropped by `jax.clear_caches` (`jaxrig.jit_memory`)."""
 
     def compiles(self) -> dict:
-        """Number of compiled variants per step (``_cache_size`` of each jit)."""
+        """Number of compiled (or cache-loaded) variants per step: ``_cache_size`` of each
+        jit, plus those dropped earlier by a cache clear."""
         out = {}
         for f in dataclasses.fields(self):
-            if f.name == "prewarm":
+            if f.name in ("prewarm", "cleared"):
                 continue
             fn = getattr(self, f.name)
             size = getattr(fn, "_cache_size", None)
-            out[f.name] = int(size()) if callable(size) else -1
+            out[f.name] = int(size()) + self.cleared.get(f.name, 0) if callable(size) else -1
         return out
+
+    def before_cache_clear(self) -> None:
+        """Stop the background compiler and count what the clear will drop."""
+        if self.prewarm is not None:
+            self.prewarm.reset()
+        for name, n in self.compiles().items():
+            if n >= 0:
+                self.cleared[name] = n
 
 
 def make_steps(config: PipelineConfig, width: int, height: int) -> Steps:
@@ -1023,6 +1047,8 @@ class Pipeline:
         self.bootstrap_message = ""  # why the last bootstrap try asked for more frames
         self.frame_opt_ms = 0.0  # `iters_per_frame` steps on non-keyframe timesteps
         self.frame_opt_count = 0
+        self.jit_maps_peak = 0  # largest memory-mapping count seen (`jit_memory`)
+        self.jit_cache_clears: list[dict] = []
         self._train_since_kf = 0
         self._seen = 0
         self._mapping_prewarmed = False  # `_prewarm_mapping` queued its compiles
@@ -1194,6 +1220,7 @@ class Pipeline:
         """Consume one `RigFrame`; returns what happened to each timestep it released
         (several at once when the bootstrap completes)."""
         t = int(frame.index)
+        self._relieve_jit_memory(t)
         self._seen += 1
         self.timestamps[t] = [float(x) for x in frame.timestamps]
         if self.is_test(t):
@@ -1226,6 +1253,25 @@ class Pipeline:
                 outs.append(self._map_timestep(f, bootstrap=self.config.pose_source == "track"))
             return outs
         return [self._map_timestep(frame)]
+
+    def _relieve_jit_memory(self, t: int) -> None:
+        """Between timesteps (no jitted call in flight): `jit_memory.relieve`, recorded
+        in ``jit_cache_clears``; ``jit_maps_peak`` keeps the largest count seen."""
+        count = jit_memory.map_count()
+        if count is None:
+            return
+        self.jit_maps_peak = max(self.jit_maps_peak, count)
+        info = jit_memory.relieve(self.config.jit_map_fraction, count=count,
+                                  before_clear=self.steps.before_cache_clear)
+        if info is not None:
+            info["timestep"] = t
+            self.jit_cache_clears.append(info)
+            warnings.warn(
+                f"timestep {t}: {info['maps_before']} memory mappings, over "
+                f"{self.config.jit_map_fraction:g} of vm.max_map_count={info['limit']}: "
+                f"dropped JAX's compiled executables ({info['maps_after']} mappings now); "
+                "those still needed load again from the compilation cache",
+                RuntimeWarning, stacklevel=2)
 
     def _pose(self, frame, bootstrap: bool):
         """``(pose [7] or None, is_keyframe, tracker ms, new tracking state)``; no side
@@ -1266,7 +1312,7 @@ class Pipeline:
             state, kf_ms, metrics = self._keyframe(self.state, frame, pose)
             ms.update(kf_ms)
             row = {"timestep": t, "keyframe": int(state.num_keyframes) - 1, **metrics,
-                   "ms": round(sum(ms.values()), 1),
+                   "jit_maps": jit_memory.map_count(), "ms": round(sum(ms.values()), 1),
                    **{f"ms_{k}": round(v, 1) for k, v in ms.items()}}
             if track_ms:
                 row["track_ms"] = {k: round(float(v), 2) for k, v in track_ms.items()}

@@ -67,6 +67,9 @@ def test_tiny_end_to_end_outputs(tiny_run):
     # no recompilation per keyframe: one compile per LOD level of the training step
     assert 1 <= m["compiles"]["train"] <= 2 and m["compiles"]["depth"] == 1
     assert (wd / "config.json").is_file()
+    # the valve did not fire (a few thousand mappings, far under half of the limit)
+    assert m["jit_maps"]["cache_clears"] == []
+    assert m["jit_maps"]["peak"] > 0 or not sys.platform.startswith("linux")
     log = [json.loads(x) for x in (wd / "log.jsonl").read_text().splitlines()]
     assert [r["timestep"] for r in log] == [0, 1, 3]
     assert all("ms_optimization" in r and "gaussians" in r for r in log)
@@ -438,6 +441,34 @@ def test_prewarm_compiles_ahead_and_the_call_reuses_it():
     pre.submit("c", lambda: 1 / 0)  # a failing prewarm only means the call compiles
     pre.close()
     assert pre.pending() == 0 and "c" not in pre.compiled
+    pre.reset()  # after a cache clear: every key can be submitted (and run) again
+    pre.submit("a", lambda: f.lower(x).compile())
+    deadline = time.time() + 120
+    while pre.pending() and time.time() < deadline:
+        time.sleep(0.05)
+    assert pre.compiled.count("a") == 2
+    pre.close()
+
+
+@pytest.mark.slow
+def test_jit_cache_clears_leave_the_result_unchanged(tiny_run, cache, tmp_path):
+    """``runtime.jit_map_fraction`` tiny: JAX's executables are dropped before every
+    timestep (`jaxrig.jit_memory`) and load or compile again; the exports are identical
+    to the run that never clears, and each clear is warned about and recorded."""
+    wd0, _ = tiny_run
+    wd = tmp_path / "wd"
+    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={wd}",
+                "--config.runtime.jit_map_fraction=1e-9")
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    m = json.loads((wd / "metrics.json").read_text())
+    clears = m["jit_maps"]["cache_clears"]
+    assert [c["timestep"] for c in clears] == [0, 1, 2, 3]
+    assert all(c["maps_after"] <= c["maps_before"] for c in clears)
+    assert proc.stderr.count("dropped JAX's compiled executables") == 4
+    assert (wd / "point_cloud.ply").read_bytes() == (wd0 / "point_cloud.ply").read_bytes()
+    for cam in sorted(os.listdir(wd0 / "trajectory")):
+        assert (wd / "trajectory" / cam).read_text() == (wd0 / "trajectory" / cam).read_text()
+    assert m["test_psnr"] == json.loads((wd0 / "metrics.json").read_text())["test_psnr"]
 
 
 @pytest.mark.slow
