@@ -350,7 +350,8 @@ def run_job(config, workdir: str, log=print) -> dict:
     metrics = write_metrics(workdir, pipe, gt, t_end - t_start, partial=interrupted,
                             pose_align_steps=int(eval_cfg.get("test_pose_align_steps", 0)))
     t_ev = time.perf_counter()
-    metrics["exports"] = export_all(workdir, pipe, config, gt)
+    metrics["export_seconds"] = {}
+    metrics["exports"] = export_all(workdir, pipe, config, gt, metrics["export_seconds"])
     metrics["phase_seconds"] = {"scene": round(scene_s, 2), "stream": round(t_end - t_start, 2),
                                 "checkpoint": round(t_ck - t_end, 2),
                                 "evaluation": round(t_ev - t_ck, 2),
@@ -495,8 +496,11 @@ def print_final_table(metrics: dict) -> None:
 # ------------------------------------------------------------------------- exports
 
 
-def export_all(workdir: str, pipe, config, gt=None) -> dict:
-    """point_cloud.ply, colmap/, trajectory/<cam>.txt, rig.json, renders/, flythrough.mp4."""
+def export_all(workdir: str, pipe, config, gt=None, seconds: dict | None = None) -> dict:
+    """point_cloud.ply, colmap/, trajectory/<cam>.txt, rig.json, renders/, flythrough.mp4.
+
+    Returns what each export wrote (counts); ``seconds``, if given, receives each
+    export's wall time."""
     import jax.numpy as jnp
     import jaxlie
 
@@ -505,10 +509,19 @@ def export_all(workdir: str, pipe, config, gt=None) -> dict:
     from jaxrig.io.tum import TumTrajectory, write_tum
 
     out = {}
+    seconds = {} if seconds is None else seconds
+    clock = [time.perf_counter()]
+
+    def lap(name):
+        now = time.perf_counter()
+        seconds[name] = round(now - clock[0], 2)
+        clock[0] = now
+
     ex = config.export
     g = pipe.state.gaussians()
     if ex.ply:
         out["point_cloud.ply"] = write_ply(os.path.join(workdir, "point_cloud.ply"), g)
+        lap("point_cloud.ply")
     cam_poses = pipe.camera_poses()  # {t: [K, 7]}
     ts = sorted(cam_poses)
     mats = {t: np.stack([np.asarray(jaxlie.SE3(jnp.asarray(p)).as_matrix(), np.float64)
@@ -537,6 +550,7 @@ def export_all(workdir: str, pipe, config, gt=None) -> dict:
     }
     with open(os.path.join(workdir, "rig.json"), "w") as f:
         json.dump(rig, f, indent=2)
+    lap("trajectory+rig.json")
     if ex.colmap:
         from jaxrig.io.colmap import export_colmap
 
@@ -555,11 +569,14 @@ def export_all(workdir: str, pipe, config, gt=None) -> dict:
             kf_ts, np.stack([np.asarray(jaxlie.SE3(jnp.asarray(cpos[t])).as_matrix())
                              for t in kf_ts]),
             np.asarray(g.means)[idx], colors)
+        lap("colmap")
     if ex.renders:
         out["renders"] = export_renders(os.path.join(workdir, "renders"), pipe)
+        lap("renders")
     if ex.video:
         out["flythrough.mp4"] = export_video(os.path.join(workdir, "flythrough.mp4"), pipe,
                                              int(ex.video_fps))
+        lap("flythrough.mp4")
     return out
 
 
