@@ -597,18 +597,21 @@ def export_renders(out_dir: str, pipe) -> int:
 
     g = pipe.state.gaussians()
     ts = [t for t in pipe.test_timesteps if t in pipe.test_images]
+    done = pipe.test_renders()  # the final evaluation's renders of this same state
 
     def render(t):
+        if t in done:
+            return done[t]
         poses = _compose(rel, jnp.asarray(pipe.trajectory[t], jnp.float32))
-        return np.asarray(pipe.steps.views(g, poses, pipe.state.optim.keyframes.intrinsics))
+        rgb = pipe.steps.views(g, poses, pipe.state.optim.keyframes.intrinsics)
+        return (np.asarray(rgb) * 255).round().astype(np.uint8)
 
     n = 0
     with concurrent.futures.ThreadPoolExecutor(2) as pool:  # as `export_video`
         renders = list(pool.map(render, ts))
     for t, rgb in zip(ts, renders, strict=True):
         for k, name in enumerate(pipe.names):
-            img = np.concatenate([(rgb[k] * 255).round().astype(np.uint8),
-                                  pipe.test_images[t][k]], axis=1)
+            img = np.concatenate([rgb[k], pipe.test_images[t][k]], axis=1)
             imageio.imwrite(os.path.join(out_dir, f"{t:06d}_{name}.png"), img)
             n += 1
     return n

@@ -564,11 +564,20 @@ class ViewRenderer:
         return int(self._render._cache_size())
 
 
+@jax.jit
+@jax.vmap
+def _view_metrics(rgb: Array, gt: Array) -> tuple[Array, Array]:
+    """PSNR and SSIM of K renders ``[K, H, W, 3]`` against their ground truths, jitted
+    (eager SSIM costs ~8x as much: about 5 s per evaluation of the default run)."""
+    return psnr_fn(rgb, gt), ssim_fn(rgb, gt)
+
+
 def evaluate_views(
     state: ReconState,
     frames: Sequence[tuple[Sequence[np.ndarray], Array]],
     render_fn: Callable | None = None,
     pose_refiner: Callable | None = None,
+    renders: list | None = None,
 ) -> list[dict]:
     """Per-view PSNR/SSIM of held-out frames, rendered from the current model.
 
@@ -581,6 +590,8 @@ def evaluate_views(
       render_fn: a jitted `render_views` (``render_fn(g, poses, intr)``); default jits one.
       pose_refiner: optional `jaxrig.heldout.HeldOutPoseRefiner`: each frame is also
         scored after its central pose is aligned to its own K images (Gaussians frozen).
+      renders: optional list; each frame's K renders at the given pose are appended to
+        it (uint8 ``[K, H, W, 3]``, ``round(255 rgb)``).
 
     Returns:
       One dict per (frame, camera): ``frame``, ``camera``, ``psnr``, ``ssim``; with a
@@ -596,17 +607,19 @@ def evaluate_views(
     g = state.gaussians()
     for fi, (images, central) in enumerate(frames):
         central = jnp.asarray(central, jnp.float32)
-        gts = [jnp.asarray(np.asarray(img, np.float32) / 255.0) for img in images]
-        rgb = np.asarray(render_fn(g, _compose(rel, central), kf.intrinsics))
-        rows = [{"frame": fi, "camera": k, "psnr": float(psnr_fn(jnp.asarray(rgb[k]), gt)),
-                 "ssim": float(ssim_fn(jnp.asarray(rgb[k]), gt))} for k, gt in enumerate(gts)]
+        gts = jnp.asarray(np.stack([np.asarray(img, np.float32) for img in images]) / 255.0)
+        rgb = render_fn(g, _compose(rel, central), kf.intrinsics)
+        p_, s_ = _view_metrics(rgb, gts)
+        if renders is not None:
+            renders.append((np.asarray(rgb) * 255).round().astype(np.uint8))
+        rows = [{"frame": fi, "camera": k, "psnr": float(p_[k]), "ssim": float(s_[k])}
+                for k in range(gts.shape[0])]
         if pose_refiner is not None:
-            aligned, _, _ = pose_refiner(g, central, rel, kf.intrinsics, jnp.stack(gts))
+            aligned, _, _ = pose_refiner(g, central, rel, kf.intrinsics, gts)
             change = (jaxlie.SE3(aligned) @ jaxlie.SE3(central).inverse()).log()
-            rgb = np.asarray(render_fn(g, _compose(rel, aligned), kf.intrinsics))
-            for k, (row, gt) in enumerate(zip(rows, gts, strict=True)):
-                row.update(psnr_pose_aligned=float(psnr_fn(jnp.asarray(rgb[k]), gt)),
-                           ssim_pose_aligned=float(ssim_fn(jnp.asarray(rgb[k]), gt)),
+            p_, s_ = _view_metrics(render_fn(g, _compose(rel, aligned), kf.intrinsics), gts)
+            for k, row in enumerate(rows):
+                row.update(psnr_pose_aligned=float(p_[k]), ssim_pose_aligned=float(s_[k]),
                            pose_align_deg=float(jnp.degrees(jnp.linalg.norm(change[3:]))),
                            pose_align_m=float(jnp.linalg.norm(change[:3])))
         out.extend(rows)
@@ -1047,6 +1060,7 @@ class Pipeline:
         self.bootstrap_message = ""  # why the last bootstrap try asked for more frames
         self.frame_opt_ms = 0.0  # `iters_per_frame` steps on non-keyframe timesteps
         self.frame_opt_count = 0
+        self._test_renders: tuple = (None, {})  # (state, renders) of `evaluate_test`
         self.jit_maps_peak = 0  # largest memory-mapping count seen (`jit_memory`)
         self.jit_cache_clears: list[dict] = []
         self._train_since_kf = 0
@@ -1645,11 +1659,19 @@ class Pipeline:
             refiner = HeldOutPoseRefiner(w, h, pose_align_steps,
                                          background=jnp.asarray(self.config.optim.background),
                                          antialiased=self.config.optim.antialiased)
+        renders: list = []
         rows = evaluate_views(self.state, frames, lambda g, p, i: self.steps.views(g, p, i),
-                              pose_refiner=refiner)
+                              pose_refiner=refiner, renders=renders)
         for r in rows:
             r["timestep"] = ts[r["frame"]]
+        self._test_renders = (self.state, dict(zip(ts, renders, strict=True)))
         return rows
+
+    def test_renders(self) -> dict[int, np.ndarray]:
+        """``{t: uint8 [K, H, W, 3]}``: the held-out renders of the last `evaluate_test`,
+        if the state has not changed since (else empty)."""
+        state, renders = self._test_renders
+        return renders if state is self.state else {}
 
     # ------------------------------------------------------------------ host state
 

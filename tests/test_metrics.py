@@ -257,3 +257,20 @@ def test_psnr_vs_numpy():
     want255 = 10 * np.log10(255.0**2 / np.mean((255 * a[0] - 255 * b[0]) ** 2))
     got255 = metrics.psnr(jnp.asarray(255 * a[0]), jnp.asarray(255 * b[0]), data_range=255.0)
     np.testing.assert_allclose(float(got255), want255, rtol=1e-5)
+
+
+def test_pipeline_view_metrics_equal_skimage_and_numpy_per_view():
+    """`jaxrig.pipeline._view_metrics` (jitted, vmapped over a timestep's K views) gives
+    each view's scikit-image SSIM and NumPy PSNR."""
+    from jaxrig.pipeline import _view_metrics
+
+    rng = np.random.default_rng(7)
+    gt = rng.uniform(0, 1, (3, 24, 32, 3)).astype(np.float32)
+    rgb = np.clip(gt + rng.normal(0, 0.1, gt.shape), 0, 1).astype(np.float32)
+    p, s = _view_metrics(jnp.asarray(rgb), jnp.asarray(gt))
+    for k in range(3):
+        mse = np.mean((rgb[k].astype(np.float64) - gt[k]) ** 2)
+        np.testing.assert_allclose(p[k], 10 * np.log10(1 / mse), rtol=1e-5)
+        want = structural_similarity(rgb[k], gt[k], channel_axis=-1, gaussian_weights=True,
+                                     sigma=1.5, use_sample_covariance=False, data_range=1.0)
+        np.testing.assert_allclose(s[k], want, atol=1e-4)
