@@ -1062,6 +1062,7 @@ class Pipeline:
         self.frame_opt_count = 0
         self._test_renders: tuple = (None, {})  # (state, renders) of `evaluate_test`
         self.jit_maps_peak = 0  # largest memory-mapping count seen (`jit_memory`)
+        self.jit_maps_now: int | None = None  # at the current timestep's start (pre-clear)
         self.jit_cache_clears: list[dict] = []
         self._train_since_kf = 0
         self._seen = 0
@@ -1271,7 +1272,7 @@ class Pipeline:
     def _relieve_jit_memory(self, t: int) -> None:
         """Between timesteps (no jitted call in flight): `jit_memory.relieve`, recorded
         in ``jit_cache_clears``; ``jit_maps_peak`` keeps the largest count seen."""
-        count = jit_memory.map_count()
+        count = self.jit_maps_now = jit_memory.map_count()  # 2.7 ms at 3k mappings
         if count is None:
             return
         self.jit_maps_peak = max(self.jit_maps_peak, count)
@@ -1326,7 +1327,7 @@ class Pipeline:
             state, kf_ms, metrics = self._keyframe(self.state, frame, pose)
             ms.update(kf_ms)
             row = {"timestep": t, "keyframe": int(state.num_keyframes) - 1, **metrics,
-                   "jit_maps": jit_memory.map_count(), "ms": round(sum(ms.values()), 1),
+                   "jit_maps": self.jit_maps_now, "ms": round(sum(ms.values()), 1),
                    **{f"ms_{k}": round(v, 1) for k, v in ms.items()}}
             if track_ms:
                 row["track_ms"] = {k: round(float(v), 2) for k, v in track_ms.items()}
