@@ -1235,6 +1235,7 @@ class Pipeline:
         """Consume one `RigFrame`; returns what happened to each timestep it released
         (several at once when the bootstrap completes)."""
         t = int(frame.index)
+        self._test_renders = (None, {})  # the state moves on: release the held-out renders
         self._relieve_jit_memory(t)
         self._seen += 1
         self.timestamps[t] = [float(x) for x in frame.timestamps]
