@@ -33,8 +33,12 @@ def test_map_count_and_limit_read_proc():
 
 def test_relieve_does_nothing_under_the_budget_or_when_off():
     called = []
-    assert jit_memory.relieve(0.5, count=10, limit=100, before_clear=lambda: called.append(1)) is None
-    assert jit_memory.relieve(0.0, count=99, limit=100, before_clear=lambda: called.append(1)) is None
+
+    def stop():
+        called.append(1)
+
+    assert jit_memory.relieve(0.5, count=10, limit=100, before_clear=stop) is None
+    assert jit_memory.relieve(0.0, count=99, limit=100, before_clear=stop) is None
     assert called == []
 
 
