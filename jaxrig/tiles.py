@@ -218,6 +218,46 @@ def _tile_reaches(cfg: RasterConfig, tile: Array, mxy: Array, conic: Array, opac
     return smin <= thresh * (1 + 1e-3) + 1e-3
 
 
+def depth_order(depths: Array, visible: Array) -> Array:
+    """``[N]`` int32: the visible entries by increasing ``depths`` (ties by index), then
+    every other entry by index — ``argsort(where(visible, depths, inf), stable=True)``
+    for visible entries of positive finite depth (a projection's, in front of its near
+    plane); a visible entry of any other depth goes with the invisible ones.
+
+    An LSD radix sort of single-operand int32 sorts: positive float32 depths keep their
+    order as int32 bit patterns, and those minus the nearest visible one's fit in 31
+    bits. Each pass sorts the keys ``digit << b | position`` (``b = bits(N - 1)``, a
+    ``31 - b``-bit digit, the position in the previous pass's order breaking ties), and
+    only as many passes run as the deepest key needs (two for depths within a factor
+    ``2^(2^(2(31-b)-23))`` of each other: 2^32 at N = 2^17). XLA:CPU sorts a
+    single int32 operand ~6x faster than the (key, index) pair of a stable argsort
+    (131072 entries: 4.6 vs 30 ms).
+    """
+    n = depths.shape[0]
+    ib = max((n - 1).bit_length(), 1)
+    db = 31 - ib
+    if db < 8:  # > 2^23 entries: digits too narrow to pay off
+        return jnp.argsort(jnp.where(visible, depths, jnp.inf), stable=True).astype(jnp.int32)
+    ok = visible & jnp.isfinite(depths) & (depths > 0)
+    bits = lax.bitcast_convert_type(jnp.where(ok, depths, 1.0).astype(jnp.float32), jnp.int32)
+    rel = bits - jnp.min(jnp.where(ok, bits, _INT32_MAX))
+    deepest = jnp.max(jnp.where(ok, rel, -1))
+    key = jnp.where(ok, rel, deepest + 1)  # the rest: after every visible entry, by index
+    iota = jnp.arange(n, dtype=jnp.int32)
+
+    def more(carry):
+        p, _ = carry
+        return (p * db < 31) & (lax.shift_right_logical(deepest + 1, jnp.minimum(p * db, 30)) > 0)
+
+    def radix_pass(carry):
+        p, order = carry
+        digit = lax.shift_right_logical(key[order], p * db) & ((1 << db) - 1)
+        packed = lax.sort((digit << ib) | iota)
+        return p + 1, order[packed & ((1 << ib) - 1)]
+
+    return lax.while_loop(more, radix_pass, (jnp.int32(0), iota))[1]
+
+
 def bin_gaussians(
     cfg: RasterConfig,
     means2d: Array,
@@ -243,7 +283,7 @@ def bin_gaussians(
     ts, tx, ty, nt = cfg.tile, cfg.tiles_x, cfg.tiles_y, cfg.num_tiles
     m_cap, c, u_cap = cfg.max_intersections, cfg.chunk, cfg.max_units
 
-    order = jnp.argsort(jnp.where(visible, depths, jnp.inf), stable=True).astype(jnp.int32)
+    order = depth_order(depths, visible)
     x0, x1, y0, y1 = tile_rects(cfg.tile, tx, ty, means2d[order], radii[order], visible[order])
     w = x1 - x0
     cnt = w * (y1 - y0)
@@ -457,7 +497,11 @@ def _work(cfg: RasterConfig, binning: Binning, need: Array) -> _Work:
     u = binning.unit_tile.shape[0]
     nb = u // b
     cnt = jnp.where(need, binning.unit_count, -1)
-    perm = jnp.argsort(-cnt, stable=True).astype(jnp.int32)
+    ib = max((u - 1).bit_length(), 1)
+    if (c + 1).bit_length() + ib <= 31:  # = argsort(-cnt, stable=True), one int32 sort
+        perm = lax.sort(((c - cnt) << ib) | jnp.arange(u, dtype=jnp.int32)) & ((1 << ib) - 1)
+    else:
+        perm = jnp.argsort(-cnt, stable=True).astype(jnp.int32)
     return _Work(
         perm=perm,
         n=jnp.sum(need).astype(jnp.int32),

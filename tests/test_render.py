@@ -547,3 +547,31 @@ def test_max_visible_gradients_match_finite_differences(group):
               - float(lj(dict(params, **{group: params[group] - eps * d})))) / (2 * eps)
     an = float(np.sum(grad[group] * d))
     assert abs(fd - an) <= 2e-4 * max(1.0, abs(fd)), (group, fd, an)
+
+
+@pytest.mark.parametrize("n", [1, 7, 4096, 1 << 17])
+def test_depth_order_equals_a_stable_argsort(n):
+    """`tiles.depth_order` (radix passes of single int32 sorts) puts the visible entries in
+    exactly the order of NumPy's stable argsort of their depths, ties by index, and every
+    other entry after them by index — for depth spans that need one, two and three passes,
+    exact ties, no visible entry and visible entries of non-positive or non-finite depth."""
+    rng = np.random.default_rng(n)
+    order = jax.jit(tiles.depth_order)
+    cases = {
+        "street": rng.uniform(0.5, 300.0, n),
+        "narrow": rng.uniform(2.0, 2.001, n),
+        "wide": np.exp(rng.uniform(np.log(1e-3), np.log(1e30), n)),
+        "ties": rng.choice([1.0, 2.5, 7.25], n),
+    }
+    for name, d in cases.items():
+        d = d.astype(np.float32)
+        for vis in (rng.random(n) > 0.3, np.ones(n, bool), np.zeros(n, bool)):
+            if n > 4 and name == "street":
+                d[:3] = (-1.0, np.inf, np.nan)  # visible but not in front: with the rest
+                vis = vis.copy()
+                vis[:3] = True
+            ok = vis & np.isfinite(d) & (d > 0)
+            want = np.concatenate([np.flatnonzero(ok)[np.argsort(d[ok], kind="stable")],
+                                   np.flatnonzero(~ok)])
+            got = np.asarray(order(jnp.asarray(d), jnp.asarray(vis)))
+            np.testing.assert_array_equal(got, want, err_msg=f"{name}, n={n}")
