@@ -4,7 +4,9 @@ Prints one JSON line per figure. Figures:
 
 * ``step_time``: 10 iterations of one 3-camera keyframe at full resolution, warm, min of
   repeats, wall and this process's CPU time (``uptime`` load included; on a shared
-  machine the CPU time is the better estimate of the unloaded wall time).
+  machine the CPU time is the better estimate of the unloaded wall time), at the
+  pipeline's buckets (pair headroom 1.25, visible Gaussians compacted:
+  ``max_visible``); ``ms_per_step_all_slots`` is the same step over all N slots.
 * ``scheduler_update_time``: one `scheduler.update` (jitted) per keyframe.
 * ``on_the_fly``: known (GT) poses, keyframes streamed in order, insertion then
   ``iters`` steps per keyframe (one step = all K cameras of one keyframe), scheduler
@@ -331,21 +333,33 @@ def run(args):
         st = opt.add_keyframe(st, 0, images[0], c_from_w[0])
         st, _ = _insert(insert_fn, st, 0, images[0], depths[0], args.max_samples,
                         args.sky_depth, render_fn)
-        caps = {}
+        # The pipeline's buckets (`jaxrig.pipeline.ExactTrain`): pair headroom 1.25 and
+        # each camera's visible Gaussians compacted into a `visible_bucket` (the per-slot
+        # work follows what the keyframe sees, not the capacity). The step over all N
+        # slots (no compaction), the figure of earlier reports, is timed beside it.
+        caps, vis = {}, {}
         t0 = time.time()
-        st1, m = opt.capacity_step(step, st, 0, 2, caps)
+        st1, m = opt.capacity_step(step, st, 0, 2, caps, 1.25, visible=vis)
         jax.block_until_ready(m["loss"])
         compile_s = time.time() - t0
-        b = opt.Batch(jnp.asarray(0, jnp.int32), 2, caps[2])
-        reps, cpu = [], []
-        for _ in range(3):
-            t0, c0 = time.time(), time.process_time()
-            s2 = st1
-            for _ in range(10):
-                s2, m = step(s2, b)
-            jax.block_until_ready(m["loss"])
-            reps.append(time.time() - t0)
-            cpu.append(time.process_time() - c0)
+
+        def time_steps(batch):
+            reps, cpu = [], []
+            for _ in range(3):
+                t0, c0 = time.time(), time.process_time()
+                s2 = st1
+                for _ in range(10):
+                    s2, m = step(s2, batch)
+                jax.block_until_ready(m["loss"])
+                reps.append(time.time() - t0)
+                cpu.append(time.process_time() - c0)
+            return reps, cpu, m
+
+        b_all = opt.Batch(jnp.asarray(0, jnp.int32), 2, caps[2])
+        jax.block_until_ready(step(st1, b_all)[1]["loss"])
+        reps_all, _, _ = time_steps(b_all)
+        b = opt.Batch(jnp.asarray(0, jnp.int32), 2, caps[2], vis[2])
+        reps, cpu, m = time_steps(b)
         cams = opt.camera_poses(st.params, st.keyframes, 0)
 
         @eqx.filter_jit
@@ -365,7 +379,9 @@ def run(args):
               render_fwd_bwd_only_10x_s=render_only,
               num_gaussians=int(jnp.sum(st.alive)), capacity=st.alive.shape[0],
               max_intersections=caps[2], num_intersections=int(m["num_intersections"]),
+              max_visible=vis[2], num_visible=int(m["num_visible"]),
               ms_per_step=1e3 * min(reps) / 10, cpu_ms_per_step=1e3 * min(cpu) / 10,
+              ms_per_step_all_slots=1e3 * min(reps_all) / 10,
               load_1min=os.getloadavg()[0],
               seconds_min=min(reps), seconds_all=reps, first_call_s=compile_s)
         s = sch.frequency_scheduler()

@@ -756,6 +756,7 @@ _visible_jit = jax.jit(keyframe_visible, static_argnums=2)
 def capacity_step(
     step_fn, state: OptimState, keyframe, level: int, capacities: dict, headroom: float = 2.0,
     visible: dict | None = None, visible_headroom: float = 1.25,
+    grow_together: float | None = None,
 ):
     """One exact step with a per-level (tile, Gaussian) capacity chosen on the host.
 
@@ -772,6 +773,13 @@ def capacity_step(
     level without an entry is sized by `keyframe_visible` (`jaxrig.render.visible_bucket`
     with ``visible_headroom``), and a step whose ``visible_overflow`` is non-zero is
     redone with a larger bucket. None: no compaction (every step sorts all N slots).
+
+    ``grow_together`` (optional fraction, with ``visible``): when one of the two buckets
+    grows, the other grows too if the step used more than this fraction of it, so that
+    two growths due at about the same time make one new (pair, visible) bucket pair, one
+    compile, rather than two in a row (a caller that compiles buckets ahead, as
+    `jaxrig.pipeline.ExactTrain`, then has the pair it predicted). Results are unchanged:
+    every step is exact whatever its buckets.
     """
     kf = jnp.asarray(keyframe, jnp.int32)
     if level not in capacities:
@@ -789,9 +797,14 @@ def capacity_step(
             v_over = int(metrics["visible_overflow"])
             if v_over:  # the pair count is of the kept Gaussians only: size pairs again
                 visible[level] = visible_bucket(int(metrics["num_visible"]), visible_headroom)
+                if grow_together is not None and need > grow_together * cap:
+                    capacities[level] = intersection_bucket(cap + 1, headroom)
                 continue
         if over or need * headroom > 2 * cap:  # overflowed or close to it: grow
             capacities[level] = intersection_bucket(need, headroom)
+            if (grow_together is not None and mv is not None
+                    and int(metrics["num_visible"]) > grow_together * mv):
+                visible[level] = visible_bucket(mv + 1, visible_headroom)
         if over == 0:
             return new, metrics
 

@@ -784,7 +784,8 @@ class ExactTrain:
 
     def __call__(self, optim, sched, slot, level: int):
         optim, m = opt.capacity_step(self._step, optim, slot, int(level),
-                                     self.capacities, self.headroom, visible=self.visible)
+                                     self.capacities, self.headroom, visible=self.visible,
+                                     grow_together=self.near_full)
         sched = self.update_sched(sched, jnp.asarray(slot, jnp.int32), jnp.int32(level),
                                   m["render_x"])
         if self.prewarm is not None:
@@ -810,19 +811,23 @@ class ExactTrain:
                             lambda: self.optimize.lower(optim, batch).compile())
 
     def _predict(self, optim, level: int, m: dict) -> None:
-        """A bucket used beyond ``near_full`` of its size: compile the bucket a growth
-        would pick (`capacity_step`'s rule) before the step that overflows needs it."""
+        """Buckets used beyond ``near_full`` of their size: compile the (pair, visible)
+        bucket pair a growth would pick (`capacity_step`'s rule, which with
+        ``grow_together`` grows both when both are that full) before the step that
+        overflows needs it."""
+        from jaxrig.render import visible_bucket
+
         cap = self.capacities[level]
         mv = None if self.visible is None else self.visible[level]
+        nxt_cap, nxt_mv = cap, mv
         if int(m["num_intersections"]) > self.near_full * cap:
-            nxt = opt.intersection_bucket(cap + 1, self.headroom)
-            self.prewarm_level(optim, level, nxt, mv)
-            if self.on_pair_growth is not None:
-                self.on_pair_growth(optim, level, nxt)
+            nxt_cap = opt.intersection_bucket(cap + 1, self.headroom)
         if mv is not None and int(m["num_visible"]) > self.near_full * mv:
-            from jaxrig.render import visible_bucket
-
-            self.prewarm_level(optim, level, cap, visible_bucket(mv + 1, 1.25))
+            nxt_mv = visible_bucket(mv + 1, 1.25)
+        if (nxt_cap, nxt_mv) != (cap, mv):
+            self.prewarm_level(optim, level, nxt_cap, nxt_mv)
+        if nxt_cap != cap and self.on_pair_growth is not None:
+            self.on_pair_growth(optim, level, nxt_cap)
 
     def _cache_size(self) -> int:
         return int(self.optimize._cache_size())

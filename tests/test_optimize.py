@@ -355,6 +355,52 @@ def test_capacity_step_visible_compaction_is_exact_and_grows():
                                    rtol=1e-5, atol=1e-7, err_msg=k)
 
 
+def _fake_step(need_pairs: int, need_visible: int, calls: list):
+    """A stand-in for the jitted step with fixed per-camera needs: it reports what a
+    render at the batch's buckets would (overflow counts, the full visible count, the
+    pair count of the kept Gaussians only), and records every batch it ran."""
+
+    def step(state, batch):
+        calls.append((batch.max_intersections, batch.max_visible))
+        mv = batch.max_visible
+        v_over = max(need_visible - mv, 0) if mv is not None else 0
+        pairs = need_pairs if v_over == 0 else need_pairs * mv // need_visible
+        return state, {"num_intersections": pairs, "num_visible": need_visible,
+                       "overflow": max(pairs - batch.max_intersections, 0),
+                       "visible_overflow": v_over}
+
+    return step
+
+
+@pytest.mark.parametrize("short", ["pairs", "visible"])
+def test_capacity_step_grows_both_buckets_together_when_both_are_near_full(short):
+    """With ``grow_together``, the growth of one bucket also grows the other when the
+    step used more than that fraction of it (one new bucket pair, not two in a row);
+    without it only the short bucket grows. The returned step is the one at the final
+    buckets, with no overflow."""
+    need_p, need_v = 3000, 900
+    for together, grown_other in ((None, False), (0.7, True), (0.95, False)):
+        caps = {2: 2048 if short == "pairs" else 4096}  # 3000 / 4096 = 0.73 used
+        vis = {2: 512 if short == "visible" else 1024}  # 900 / 1024 = 0.88 used
+        calls = []
+        _, m = opt.capacity_step(_fake_step(need_p, need_v, calls), None, 0, 2, caps, 1.25,
+                                 visible=vis, grow_together=together)
+        assert m["overflow"] == 0 and m["visible_overflow"] == 0
+        assert calls[-1] == (caps[2], vis[2])
+        if short == "pairs":
+            assert caps[2] == opt.intersection_bucket(need_p, 1.25) == 4096
+            assert vis[2] == (2048 if grown_other else 1024), together
+        else:
+            assert vis[2] == visible_bucket(need_v, 1.25) == 2048
+            # the pair count of the truncated step (1706 of 4096) is not near full
+            assert caps[2] == 4096, together
+    # the visible bucket short and the pairs beyond the fraction: both grow at once
+    caps, vis, calls = {2: 2048}, {2: 512}, []
+    _, m = opt.capacity_step(_fake_step(1900, need_v, calls), None, 0, 2, caps, 1.25,
+                             visible=vis, grow_together=0.5)
+    assert (caps[2], vis[2]) == (4096, 2048) and calls == [(2048, 512), (4096, 2048)]
+
+
 def test_central_delta_gradient_is_the_adjoint_sum_of_render_pose_gradients():
     """``cam_k = rel_k · exp(δ) · C = exp(Ad(rel_k) δ) · rel_k · C``, so the central delta's
     gradient is ``Σ_k Ad(rel_k)ᵀ ∂L/∂ε_k`` with ``ε_k`` render's own (FD-tested) left

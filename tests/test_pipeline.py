@@ -450,6 +450,29 @@ def test_prewarm_compiles_ahead_and_the_call_reuses_it():
     pre.close()
 
 
+def test_train_compiles_ahead_the_bucket_pair_a_growth_will_use():
+    """`ExactTrain` queues the (pair, visible) buckets `capacity_step` will grow to: both
+    grown when both are near full (the joint pair it then uses), one when one is,
+    nothing otherwise; a pair growth also tells the keyframe render its next bucket."""
+    from jaxrig import pipeline as pl
+
+    class Queue:
+        def __init__(self):
+            self.keys = []
+
+        def submit(self, key, fn):
+            self.keys.append(key)
+
+    for pairs, visible, want in ((3000, 900, (8192, 2048)), (3000, 500, (8192, 1024)),
+                                 (2000, 900, (4096, 2048)), (2000, 500, None)):
+        q, grown = Queue(), []
+        train = pl.ExactTrain(lambda *a: None, {2: 4096}, visible={2: 1024}, prewarm=q)
+        train.on_pair_growth = lambda optim, level, cap, out=grown: out.append((level, cap))
+        train._predict(None, 2, {"num_intersections": pairs, "num_visible": visible})
+        assert q.keys == ([] if want is None else [("train", 2) + want])
+        assert grown == ([(2, 8192)] if pairs > 0.7 * 4096 else [])
+
+
 @pytest.mark.slow
 def test_jit_cache_clears_leave_the_result_unchanged(tiny_run, cache, tmp_path):
     """``runtime.jit_map_fraction`` tiny: JAX's executables are dropped before every
