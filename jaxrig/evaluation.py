@@ -714,29 +714,27 @@ class _Replayed:
 
 
 @contextlib.contextmanager
-def pose_stream(path: str, mode: str, key: str):
+def pose_stream(path: str, mode: str, key: str, tracker=None):
     """Record, or replay, everything the tracker gives a `jaxrig.pipeline.Pipeline`.
 
-    ``mode="record"``: the bootstrap results (in call order) and every
-    `jaxrig.tracking.track_timestep` output (by timestep) are pickled to ``path`` on a
-    clean exit, with the wall milliseconds they took. ``mode="replay"``: the pipeline
-    gets exactly those results back without running the bootstrap or the tracker (the
-    tracker's state is a placeholder). ``key`` names what the stream depends on (scene,
-    settings, bootstrap and tracking configs); a stream recorded under another key, or
-    a call sequence that does not match it, raises ``ValueError``.
+    Yields a `jaxrig.pipeline.Tracker` to give the pipeline (``Pipeline(...,
+    tracker=...)`` or its ``tracker`` attribute) for the run, and a dict ``info`` (its
+    ``ms``: bootstrap, init_tracking, track — recorded wall ms), as ``(tracker, info)``.
 
-    Patches ``jaxrig.bootstrap.bootstrap``, ``jaxrig.tracking.init_tracking`` and
-    ``jaxrig.pipeline._track_call`` for the duration (one run per process).
-    Yields a dict: ``ms`` (bootstrap, init_tracking, track: recorded wall ms) after the
-    run.
+    ``mode="record"``: the calls go to ``tracker`` (default: the method's own,
+    `jaxrig.pipeline.Tracker()`); the bootstrap results (in call order) and every track
+    output (by timestep) are pickled to ``path`` on a clean exit of the block, with the
+    wall milliseconds they took. ``mode="replay"``: the yielded tracker returns exactly
+    those results without running the bootstrap or the tracker (the tracking state is
+    a placeholder). ``key`` names what the stream depends on (scene, settings,
+    bootstrap and tracking configs); a stream recorded under another key, or a call
+    sequence that does not match it, raises ``ValueError``.
     """
     import pickle
 
-    from jaxrig import bootstrap as bs
     from jaxrig import pipeline as pl
-    from jaxrig import tracking
 
-    saved = (bs.bootstrap, tracking.init_tracking, pl._track_call)
+    base = pl.Tracker() if tracker is None else tracker
     if mode == "record":
         rec = {"key": key, "boot": [], "track": {},
                "ms": {"bootstrap": 0.0, "init_tracking": 0.0, "track": 0.0}}
@@ -749,8 +747,9 @@ def pose_stream(path: str, mode: str, key: str):
                 return out
             return call
 
-        boot_fn, init_fn = timed("bootstrap", saved[0]), timed("init_tracking", saved[1])
-        track_timed = timed("track", saved[2])
+        boot_fn, init_fn = timed("bootstrap", base.bootstrap), timed("init_tracking",
+                                                                     base.init_tracking)
+        track_timed = timed("track", base.track)
 
         def boot(*a, **kw):
             out = boot_fn(*a, **kw)
@@ -783,11 +782,7 @@ def pose_stream(path: str, mode: str, key: str):
     else:
         raise ValueError(f"pose_stream: mode must be 'record' or 'replay', got {mode!r}")
     info = {"ms": rec["ms"]}
-    bs.bootstrap, tracking.init_tracking, pl._track_call = boot, init_fn, track_call
-    try:
-        yield info
-    finally:
-        bs.bootstrap, tracking.init_tracking, pl._track_call = saved
+    yield pl.Tracker(bootstrap=boot, init_tracking=init_fn, track=track_call), info
     if mode == "record":
         tmp = f"{path}.partial"
         try:
@@ -882,7 +877,8 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings,
                        dataclasses.asdict(s), repr(cfg.bootstrap), repr(cfg.track)], default=str)
     start = time.perf_counter()
     if mode:
-        with pose_stream(stream, mode, key) as info:
+        with pose_stream(stream, mode, key) as (tracker, info):
+            p.tracker = tracker
             pl.run_stream(p, frames)
     else:
         pl.run_stream(p, frames)

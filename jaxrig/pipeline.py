@@ -66,6 +66,7 @@ __all__ = [
     "ReconState",
     "Steps",
     "StreamEndedDuringBootstrap",
+    "Tracker",
     "evaluate_views",
     "fill_uncovered",
     "keyframe_depth",
@@ -1024,6 +1025,8 @@ class Pipeline:
       names: K camera names; sizes: K ``(width, height)`` (all equal here).
       ground_truth: a `jaxrig.io.scene.SceneGroundTruth` — required for
         ``pose_source="gt"`` (poses and intrinsics); otherwise unused.
+      tracker: the bootstrap and tracking callables of ``pose_source="track"``
+        (`Tracker`; default: the method's own).
 
     Attributes (host bookkeeping, all JSON-able except ``track``): ``trajectory``
     ``{t: central_from_world [7]}`` for every timestep with a pose (tracked / GT;
@@ -1033,7 +1036,8 @@ class Pipeline:
     """
 
     def __init__(self, config: PipelineConfig, names: Sequence[str],
-                 sizes: Sequence[tuple[int, int]], ground_truth=None):
+                 sizes: Sequence[tuple[int, int]], ground_truth=None,
+                 tracker: Tracker | None = None):
         if config.pose_source not in ("track", "gt"):
             raise PipelineError(f"pose_source must be 'track' or 'gt', got {config.pose_source!r}")
         if config.mode != "full":
@@ -1049,6 +1053,7 @@ class Pipeline:
         self.steps = make_steps(config, self.width, self.height)
         self.state: ReconState | None = None
         self.rig: Rig | None = None
+        self.tracker = Tracker() if tracker is None else tracker
         self.track = None
         self.track_config = None
         self.depth_range = (config.depth.min_depth, config.depth.max_depth)
@@ -1186,7 +1191,7 @@ class Pipeline:
         if last_try and gate is not None:
             f = self.config.last_try_focal_factor
             cfg = dataclasses.replace(cfg, max_focal_std=None if f is None else gate * f)
-        res = bs.bootstrap(images, cfg, self.names)
+        res = self.tracker.bootstrap(images, cfg, self.names)
         if res.status == bs.Status.NEED_MORE_FRAMES:
             self.bootstrap_message = res.message
             return False
@@ -1228,7 +1233,7 @@ class Pipeline:
 
         tcfg = self.config.track if self.config.track is not None else tracking.TrackConfig()
         self.track_config = tcfg
-        self.track = tracking.init_tracking(res, images, tcfg, self.names)
+        self.track = self.tracker.init_tracking(res, images, tcfg, self.names)
         for j, f in enumerate(frames):
             self.trajectory[f.index] = [float(x) for x in cfw[j]]
         self._boot_result = res
@@ -1306,8 +1311,8 @@ class Pipeline:
         if bootstrap:
             return np.asarray(self.trajectory[t], np.float32), True, {}, self.track
         # tracking updates its host state in place: work on a copy, committed at the end
-        track, out = _track_call(copy.deepcopy(self.track), frame.images, t,
-                                 self.track_config)
+        track, out = self.tracker.track(copy.deepcopy(self.track), frame.images, t,
+                                        self.track_config)
         if out.lost:
             return None, False, dict(out.ms), track
         pose = np.asarray(jaxlie.SE3.from_matrix(jnp.asarray(out.central_from_world,
@@ -1792,10 +1797,43 @@ def tree_json(tree) -> Any:
     raise TypeError(f"camera tree of type {type(tree).__name__} is not JSON-able")
 
 
-def _track_call(track_state, images, t, config):
+def _bootstrap(images, config, names):
+    from jaxrig import bootstrap as bs
+
+    return bs.bootstrap(images, config, names)
+
+
+def _init_tracking(result, images, config, names):
+    from jaxrig import tracking
+
+    return tracking.init_tracking(result, images, config, names)
+
+
+def _track_timestep(track_state, images, t, config):
     from jaxrig import tracking
 
     return tracking.track_timestep(track_state, list(images), t, config)
+
+
+@dataclasses.dataclass(frozen=True)
+class Tracker:
+    """Where a ``pose_source="track"`` `Pipeline` gets its poses: three host callables,
+    by default the real method's. Pass another to the `Pipeline` (``tracker=``) to wrap,
+    record or replay them (`jaxrig.evaluation.pose_stream`) without patching modules.
+
+    Attributes:
+      bootstrap: ``(images [K][n] uint8 arrays, BootstrapConfig, names) ->
+        BootstrapResult`` (`jaxrig.bootstrap.bootstrap`).
+      init_tracking: ``(BootstrapResult, images, TrackConfig, names) -> state``
+        (`jaxrig.tracking.init_tracking`).
+      track: ``(state, images [K], t, TrackConfig) -> (state, TrackOutput)``
+        (`jaxrig.tracking.track_timestep`; the pipeline passes a copy of its state and
+        keeps the returned one only when the timestep is committed).
+    """
+
+    bootstrap: Callable = _bootstrap
+    init_tracking: Callable = _init_tracking
+    track: Callable = _track_timestep
 
 
 def run_stream(pipeline: Pipeline, frames: Iterable, on_step: Callable | None = None) -> None:

@@ -136,12 +136,12 @@ def test_novel_view_pose_in_the_estimate_world():
 # ------------------------------------------------------------------ pose stream
 
 
-def test_pose_stream_replays_exactly_what_was_recorded(tmp_path, monkeypatch):
+def test_pose_stream_replays_exactly_what_was_recorded(tmp_path):
     """Record the (stand-in) bootstrap / tracker calls, then replay them: the same
-    objects come back in the same order and neither is called again."""
+    objects come back in the same order and neither is called again; no module is
+    patched (the pipeline gets the stream's `Tracker`)."""
     from jaxrig import bootstrap as bs
     from jaxrig import pipeline as pl
-    from jaxrig import tracking
 
     calls = []
 
@@ -157,28 +157,27 @@ def test_pose_stream_replays_exactly_what_was_recorded(tmp_path, monkeypatch):
         calls.append(("track", t))
         return state + [t], {"t": t, "pose": np.eye(4) * (t + 1)}
 
-    monkeypatch.setattr(bs, "bootstrap", fake_boot)
-    monkeypatch.setattr(tracking, "init_tracking", fake_init)
-    monkeypatch.setattr(pl, "_track_call", fake_track)
+    fake = pl.Tracker(bootstrap=fake_boot, init_tracking=fake_init, track=fake_track)
     path = str(tmp_path / "stream.pkl")
 
-    def drive():
-        outs = [bs.bootstrap([[0] * 8], None, ()), bs.bootstrap([[0] * 12], None, ())]
-        state = tracking.init_tracking(outs[-1], None, None, None)
+    def drive(tracker):
+        outs = [tracker.bootstrap([[0] * 8], None, ()), tracker.bootstrap([[0] * 12], None, ())]
+        state = tracker.init_tracking(outs[-1], None, None, None)
         for t in (12, 13, 14):
-            state, out = pl._track_call(copy.deepcopy(state), None, t, None)
+            state, out = tracker.track(copy.deepcopy(state), None, t, None)
             outs.append(out)
         return outs
 
-    with ev.pose_stream(path, "record", "k1") as info:
-        recorded = drive()
+    boot_before = bs.bootstrap
+    with ev.pose_stream(path, "record", "k1", tracker=fake) as (tracker, info):
+        recorded = drive(tracker)
     assert [c[0] for c in calls] == ["boot", "boot", "init", "track", "track", "track"]
     assert set(info["ms"]) == {"bootstrap", "init_tracking", "track"}
-    # the wrappers are gone after the block
-    assert bs.bootstrap is fake_boot and pl._track_call is fake_track
+    assert bs.bootstrap is boot_before  # nothing patched
+    assert pl.Tracker().bootstrap is pl._bootstrap
     calls.clear()
-    with ev.pose_stream(path, "replay", "k1"):
-        replayed = drive()
+    with ev.pose_stream(path, "replay", "k1") as (tracker, _):
+        replayed = drive(tracker)
     assert calls == []
     assert len(replayed) == len(recorded)
     for a, b in zip(replayed, recorded, strict=True):
@@ -187,8 +186,9 @@ def test_pose_stream_replays_exactly_what_was_recorded(tmp_path, monkeypatch):
             np.testing.assert_array_equal(a[k], b[k])
     with pytest.raises(ValueError, match="another run"), ev.pose_stream(path, "replay", "k2"):
         pass
-    with pytest.raises(ValueError, match="not tracked"), ev.pose_stream(path, "replay", "k1"):
-        pl._track_call(None, None, 99, None)
+    with (pytest.raises(ValueError, match="not tracked"),
+          ev.pose_stream(path, "replay", "k1") as (tracker, _)):
+        tracker.track(None, None, 99, None)
 
 
 # --------------------------------------------------------------------- table writers
