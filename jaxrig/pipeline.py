@@ -775,6 +775,7 @@ class ExactTrain:
         self.visible = visible
         self.prewarm = prewarm
         self.near_full = float(near_full)
+        self.visible_headroom = 1.25  # capacity_step's visible rule, here and in _predict
         self.on_pair_growth: Callable | None = None  # (optim, level, next bucket) hook
 
     def _step(self, optim, batch):
@@ -786,6 +787,7 @@ class ExactTrain:
     def __call__(self, optim, sched, slot, level: int):
         optim, m = opt.capacity_step(self._step, optim, slot, int(level),
                                      self.capacities, self.headroom, visible=self.visible,
+                                     visible_headroom=self.visible_headroom,
                                      grow_together=self.near_full)
         sched = self.update_sched(sched, jnp.asarray(slot, jnp.int32), jnp.int32(level),
                                   m["render_x"])
@@ -824,7 +826,7 @@ class ExactTrain:
         if int(m["num_intersections"]) > self.near_full * cap:
             nxt_cap = opt.intersection_bucket(cap + 1, self.headroom)
         if mv is not None and int(m["num_visible"]) > self.near_full * mv:
-            nxt_mv = visible_bucket(mv + 1, 1.25)
+            nxt_mv = visible_bucket(mv + 1, self.visible_headroom)
         if (nxt_cap, nxt_mv) != (cap, mv):
             self.prewarm_level(optim, level, nxt_cap, nxt_mv)
         if nxt_cap != cap and self.on_pair_growth is not None:

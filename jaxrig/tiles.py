@@ -236,9 +236,9 @@ def depth_order(depths: Array, visible: Array) -> Array:
     n = depths.shape[0]
     ib = max((n - 1).bit_length(), 1)
     db = 31 - ib
-    if db < 8:  # > 2^23 entries: digits too narrow to pay off
-        return jnp.argsort(jnp.where(visible, depths, jnp.inf), stable=True).astype(jnp.int32)
     ok = visible & jnp.isfinite(depths) & (depths > 0)
+    if db < 8:  # > 2^23 entries: digits too narrow to pay off
+        return jnp.argsort(jnp.where(ok, depths, jnp.inf), stable=True).astype(jnp.int32)
     bits = lax.bitcast_convert_type(jnp.where(ok, depths, 1.0).astype(jnp.float32), jnp.int32)
     rel = bits - jnp.min(jnp.where(ok, bits, _INT32_MAX))
     deepest = jnp.max(jnp.where(ok, rel, -1))
