@@ -263,7 +263,7 @@ def run(args):
                            background=(0.0, 0.0, 0.0))
     cap_kf = int(2 ** np.ceil(np.log2(len(train_t))))
     insert_fn = _insert_fn(args.max_samples)
-    step = jax.jit(opt.optimize_step)
+    step = opt.JitStep()
 
     @functools.partial(jax.jit, static_argnums=4)
     def render_fn(params, alive, kf, slot, cap):

@@ -1,9 +1,10 @@
 """Joint photometric optimisation of Gaussians and rig cameras (paper Sec. 3.3).
 
 One pure step, ``optimize_step(state, batch) -> (state, metrics)``, jitted by the caller
-(``jax.jit(optimize_step)``; everything static lives in pytree *static fields*, so a
-plain ``jax.jit`` recompiles only when a static size changes: Gaussian capacity,
-keyframe capacity, LOD level, SH degree).
+(``jax.jit(optimize_step)``, or `JitStep`, which keeps the unchanged keyframe buffer out
+of the compiled outputs instead of copying it every step; everything static lives in
+pytree *static fields*, so a plain ``jax.jit`` recompiles only when a static size
+changes: Gaussian capacity, keyframe capacity, LOD level, SH degree).
 
 **What one step does.** It renders the K cameras of one keyframe (``batch.keyframe``)
 at the LOD level ``batch.level`` (the ground truth box-downsampled by
@@ -67,6 +68,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -83,6 +85,7 @@ from jaxrig.scheduler import downsample, spectral_mass
 
 __all__ = [
     "Batch",
+    "JitStep",
     "KeyframeBuffer",
     "OptimConfig",
     "OptimState",
@@ -714,6 +717,40 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
         state, params=params, alive=alive, opt_state=opt_state, step=state.step + 1
     )
     return new, metrics
+
+
+class JitStep:
+    """``jax.jit`` of a step ``(state, batch) -> (state, metrics)`` that leaves the
+    state's `KeyframeBuffer` out of the compiled outputs.
+
+    The step never changes the keyframes, but a jitted function that returns an input
+    unchanged (not donated) still copies it into a fresh output buffer: the default
+    run's ``images [64, 3, 240, 320, 3]`` uint8, 44 MB, on every step. Here the compiled
+    function returns the state without its keyframes and the call puts the caller's
+    buffer back (the same arrays: nothing is copied). Donating the state instead would
+    invalidate the input that `capacity_step` redoes an overflowing step from.
+
+    ``lower(state, batch)`` and ``_cache_size()`` are the jitted function's.
+    """
+
+    def __init__(self, step: Callable | None = None):
+        self.step = optimize_step if step is None else step
+
+        def without_keyframes(state, batch):
+            new, metrics = self.step(state, batch)
+            return dataclasses.replace(new, keyframes=None), metrics
+
+        self._jit = jax.jit(without_keyframes)
+
+    def __call__(self, state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
+        new, metrics = self._jit(state, batch)
+        return dataclasses.replace(new, keyframes=state.keyframes), metrics
+
+    def lower(self, state: OptimState, batch: Batch):
+        return self._jit.lower(state, batch)
+
+    def _cache_size(self) -> int:
+        return int(self._jit._cache_size())
 
 
 def _keyframe_views(state: OptimState, slot, level: int):

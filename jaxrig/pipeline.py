@@ -768,7 +768,7 @@ class ExactTrain:
     def __init__(self, update_sched: Callable, capacities: dict[int, int],
                  headroom: float = 1.25, visible: dict[int, int] | None = None,
                  prewarm: Prewarm | None = None, near_full: float = 0.7):
-        self.optimize = jax.jit(opt.optimize_step)
+        self.optimize = opt.JitStep(opt.optimize_step)
         self.update_sched = update_sched
         self.capacities = capacities
         self.headroom = float(headroom)

@@ -254,6 +254,26 @@ def test_step_compiled_for_one_rig_serves_another_central_camera():
     assert STEP._cache_size() == size and np.isfinite(float(m["loss"]))
 
 
+def test_jit_step_equals_the_plain_jit_and_keeps_the_callers_keyframes():
+    """`JitStep` runs the same step as ``jax.jit(optimize_step)`` (bit-identical state
+    and metrics over two steps) while its compiled outputs hold no keyframe buffer: the
+    returned state's keyframes are the caller's own arrays, not copies."""
+    g = _gaussians(n=250, capacity=CAP)
+    st0 = _state(g, dataclasses.replace(g, means=g.means + 0.02), config=STEP_CONFIG)
+    step = opt.JitStep()
+    a, b = st0, st0
+    for slot in (0, 1):
+        batch = opt.Batch(jnp.asarray(slot, jnp.int32), 1)
+        a, ma = STEP(a, batch)
+        b, mb = step(b, batch)
+        assert b.keyframes is st0.keyframes
+        for x, y in zip(jax.tree.leaves((a, ma)), jax.tree.leaves((b, mb)), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    out_shapes = jax.tree.leaves(step.lower(st0, batch).out_info)
+    assert all(s.dtype != jnp.uint8 for s in out_shapes)  # no images among the outputs
+    assert step._cache_size() == 1
+
+
 def test_loss_decreases_on_tiny_scene():
     g = _gaussians(n=250, capacity=CAP)
     rng = np.random.default_rng(3)
