@@ -252,7 +252,7 @@ def depth_order(depths: Array, visible: Array) -> Array:
     def radix_pass(carry):
         p, order = carry
         digit = lax.shift_right_logical(key[order], p * db) & ((1 << db) - 1)
-        packed = lax.sort((digit << ib) | iota)
+        packed = lax.sort((digit << ib) | iota, is_stable=False)  # keys are unique
         return p + 1, order[packed & ((1 << ib) - 1)]
 
     return lax.while_loop(more, radix_pass, (jnp.int32(0), iota))[1]
@@ -316,7 +316,9 @@ def bin_gaussians(
     if cfg.packed_key:
         rb = cfg.rank_bits
         key = jnp.where(slot_ok, (tile << rb) | rank, _INT32_MAX)
-        key = lax.sort(key)
+        # Valid keys are unique and the sentinels equal: an unstable sort gives the
+        # same array (XLA:CPU's is ~7 % faster than its stable one).
+        key = lax.sort(key, is_stable=False)
         tile_s = key >> rb
         rank_s = key & ((1 << rb) - 1)
     else:
@@ -499,7 +501,8 @@ def _work(cfg: RasterConfig, binning: Binning, need: Array) -> _Work:
     cnt = jnp.where(need, binning.unit_count, -1)
     ib = max((u - 1).bit_length(), 1)
     if (c + 1).bit_length() + ib <= 31:  # = argsort(-cnt, stable=True), one int32 sort
-        perm = lax.sort(((c - cnt) << ib) | jnp.arange(u, dtype=jnp.int32)) & ((1 << ib) - 1)
+        key = ((c - cnt) << ib) | jnp.arange(u, dtype=jnp.int32)  # unique keys
+        perm = lax.sort(key, is_stable=False) & ((1 << ib) - 1)
     else:
         perm = jnp.argsort(-cnt, stable=True).astype(jnp.int32)
     return _Work(
