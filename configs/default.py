@@ -47,7 +47,7 @@ def get_config() -> ml_collections.ConfigDict:
     # Ablation switches (the paper's Table 5 rows).
     config.ablation = ml_collections.ConfigDict()
     config.ablation.single_ba = False  # tracking: every camera on its own, no rig BA
-    config.ablation.no_camera_align = False  # cam_from_central frozen in optimisation
+    config.ablation.no_camera_align = False  # mapping starts at identity cam_from_central
     config.ablation.no_scheduling = False  # uniform keyframe sampling, fixed LOD
     config.ablation.no_merging = False  # no inter-camera merging at insertion
 

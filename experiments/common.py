@@ -149,8 +149,6 @@ def pipeline_config(config):
         except ImportError:
             track = None
     lrs = {f"lr_{k}": float(v) for k, v in c.optim.get("lr", {}).items()}
-    if ab.no_camera_align:
-        lrs.update(lr_rel_trans=0.0, lr_rel_rot=0.0)
     optim = opt.OptimConfig(lod_factors=tuple(c.optim.lod_factors),
                             prune_every=int(c.optim.prune_every),
                             optimize_poses=bool(c.optim.optimize_poses),
@@ -180,6 +178,7 @@ def pipeline_config(config):
                                       power=float(c.scheduler.get("power", 1.0)),
                                       scheduling=not ab.no_scheduling),
         refine_iters=int(c.optim.refine_iters), sh_degree=int(c.optim.sh_degree),
+        align_cameras=not bool(ab.no_camera_align),
         max_visible=int(c.optim.get("max_visible", 0)),
         iters_per_frame=int(c.optim.get("iters_per_frame", 0)),
         prewarm=bool(c.optim.get("prewarm", True)),

@@ -677,6 +677,8 @@ def _pipeline_config(method: str, s: RunSettings, test_every: int, base=None):
     elif method == "no_scheduling":
         cfg = dataclasses.replace(cfg, scheduler=dataclasses.replace(cfg.scheduler,
                                                                      scheduling=False))
+    elif method == "no_camera_align":
+        cfg = dataclasses.replace(cfg, align_cameras=False)
     elif method == "single_ba":
         from jaxrig import tracking
 
@@ -857,14 +859,6 @@ def run_method(scene_path: str, scene: str, method: str, s: RunSettings,
     p = pl.Pipeline(cfg, p_names, [size] * len(p_names), p_gt)
     if method == "sequential":
         p.is_test = lambda i: is_held_out(int(i) // k_all, s.test_every, s.test_offset)
-    if method == "no_camera_align":
-        orig_init = p._init_state
-
-        def init_unaligned(rig):
-            ident = np.tile(np.array([1, 0, 0, 0, 0, 0, 0], np.float32), (len(rig.names), 1))
-            return orig_init(dataclasses.replace(rig, cam_from_central=ident))
-
-        p._init_state = init_unaligned
 
     mode = ""
     if not stream or s.pose_source != "track":

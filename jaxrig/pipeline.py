@@ -191,6 +191,11 @@ class PipelineConfig:
     """Offline refinement steps after the stream (0 = pure on-the-fly)."""
     sh_degree: int = 0
     """Spherical-harmonic degree of the Gaussians' colours (0..3)."""
+    align_cameras: bool = True
+    """Start the mapping from the bootstrap's ``cam_from_central`` (its inter-camera
+    alignment). False is the paper's "w/o camera align" ablation: every camera starts
+    at the central camera's pose (identity ``cam_from_central``) and the joint
+    optimisation has to find the rig; tracking keeps the bootstrap's rig."""
     jit_map_fraction: float = 0.5
     """Before a timestep, drop JAX's compiled executables (`jaxrig.jit_memory.relieve`)
     when this process's memory mappings exceed this fraction of ``vm.max_map_count``:
@@ -1130,6 +1135,9 @@ class Pipeline:
 
     def _init_state(self, rig: Rig) -> None:
         c = self.config
+        if not c.align_cameras:  # the "w/o camera align" ablation (see PipelineConfig)
+            ident = np.tile(np.float32([[1, 0, 0, 0, 0, 0, 0]]), (len(rig.names), 1))
+            rig = dataclasses.replace(rig, cam_from_central=ident)
         optim = self._initial_optim(rig)
         s = sch.frequency_scheduler(c.scheduler)
         self.state = ReconState(

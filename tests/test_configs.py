@@ -29,7 +29,8 @@ def test_learning_rates_reach_the_optimiser():
     config.ablation.no_camera_align = True
     pc = common.pipeline_config(config)
     assert pc.optim.lr_sh_dc == 0.02
-    assert pc.optim.lr_rel_rot == 0.0 and pc.optim.lr_rel_trans == 0.0
+    # the ablation is the paper's (mapping starts unaligned), not a frozen rig
+    assert not pc.align_cameras and pc.optim.lr_rel_rot == config.optim.lr.rel_rot
 
 
 def test_paper_tables_methods_start_from_the_reconstruct_config():
@@ -60,3 +61,8 @@ def test_paper_tables_methods_start_from_the_reconstruct_config():
     nm = ev._pipeline_config("no_merging", rs, rs.test_every, ref)
     assert nm == dataclasses.replace(full, insert=dataclasses.replace(ref.insert, merge=False))
     assert ev._pipeline_config("single_ba", rs, rs.test_every, ref).track.single_ba
+    # reconstruct's --config.ablation.no_camera_align=True and the table's method agree
+    config.ablation.no_camera_align = True
+    assert ev._pipeline_config("no_camera_align", rs, rs.test_every, ref) == dataclasses.replace(
+        full, align_cameras=False) == dataclasses.replace(
+        common.pipeline_config(config), iters_per_keyframe=3, test_every=6, test_offset=3)

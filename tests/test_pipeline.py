@@ -204,6 +204,25 @@ def test_pipeline_empty_stream_raises():
         pl.run_stream(p, [])
 
 
+def test_unaligned_cameras_start_the_mapping_at_the_central_pose():
+    """``align_cameras=False`` (the "w/o camera align" ablation): the mapping state starts
+    every camera at identity ``cam_from_central``, whatever rig the bootstrap found;
+    with the default the state holds that rig."""
+    from jaxrig import pipeline as pl
+
+    rel = np.float32([[1, 0, 0, 0, 0, 0, 0], [0.96592583, 0, 0.25881905, 0, 0.3, 0, 0.02]])
+    intr = np.float32([[20, 20, 8, 6]] * 2)
+    for align in (True, False):
+        cfg = pl.PipelineConfig(pose_source="track", prewarm=False, test_every=0,
+                                align_cameras=align, gaussian_capacity=256,
+                                keyframe_capacity=2)
+        p = pl.Pipeline(cfg, ["a", "b"], [(16, 12)] * 2)
+        p._init_state(pl.Rig(("a", "b"), 0, intr, rel))
+        got = np.asarray(p.state.optim.keyframes.cam_from_central)
+        want = rel if align else np.tile(rel[:1], (2, 1))
+        np.testing.assert_allclose(got, want, atol=1e-7)
+
+
 def test_last_bootstrap_try_loosens_the_focal_gate_only_so_far(monkeypatch):
     """Tries at n_init, +n_init/2, ... use ``max_focal_std``; the tries at the largest
     window and at the end of the stream use ``last_try_focal_factor`` times it; a result
