@@ -405,7 +405,7 @@ def render(
     pose_delta: Array | None = None,
     tile_size: int = 8,
     chunk: int = 32,
-    batch: int = 32,
+    batch: int = 64,
     max_intersections: int | None = None,
     max_visible: int | None = None,
 ) -> RenderResult:
@@ -423,7 +423,9 @@ def render(
       tile_size, chunk, batch: static work decomposition (results do not depend on
         them beyond float rounding): square tiles of ``tile_size`` pixels; each tile's
         front-to-back list cut into units of ``chunk`` slots; ``batch`` units
-        composited together.
+        composited together. 64 (against 32): the same forward time and a faster
+        backward on 2 cores (the bench's 3-camera training step at 320x240 with 64k
+        pairs a camera: 192 -> 183 ms; 160x120 103 -> 95 ms; 80x60 unchanged).
       max_intersections: static capacity of the (tile, Gaussian) list; default
         ``max(16 N, 65536)`` capped at ``N × tiles`` (the exact worst case). Overflow
         is reported; size it with `count_intersections` (e.g. a power-of-two bucket).
@@ -500,7 +502,7 @@ def render_rig(
     sh: Array | None = None,
     tile_size: int = 8,
     chunk: int = 32,
-    batch: int = 32,
+    batch: int = 64,
     max_intersections: int | None = None,
     max_visible: int | None = None,
 ) -> RenderResult:
