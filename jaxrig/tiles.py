@@ -47,6 +47,14 @@ Backward (custom VJP)
   scattered to the Gaussians. Residual memory is O(units × tile²), no per-slot
   state is stored.
 
+On the CPU
+  `composite` runs the C++ kernel of `jaxrig.native` by default (`RasterConfig.native`):
+  the same semantics, each tile's list walked front to back in plain loops vectorised
+  over its pixels, tiles shared among threads, slot gradients summed per Gaussian in
+  unit order (independent of the thread count). The loops above are the reference it
+  is tested against and the path on other backends. Measured on the bench's 3-camera
+  training step at 320x240 (2-core AMD EPYC): 275 -> 178 ms with the kernel.
+
 Packed per-Gaussian parameters (``params [N, 10]``, or ``[V, N, 10]`` for V pooled
 views; columns): ``mean_x, mean_y`` (pixels, centres at +0.5), conic ``a, b, c``
 (``Σ₂⁻¹ = [[a, b], [b, c]]``), opacity, ``r, g, b``, camera depth ``z``.
@@ -86,6 +94,10 @@ class RasterConfig:
       force_two_key_sort: use the two-key sort even when a packed key fits (tests).
       num_views: V views composited together from one pool of work units (see
         `pool_views`); `bin_gaussians` bins one view at a time whatever V is.
+      native: composite with the CPU kernel of `jaxrig.native` (True), with the
+        pure-JAX loops of this module (False), or the kernel whenever it is built and
+        the default backend is the CPU (None). Both give the same result to float
+        rounding; the loops are the reference and the path on GPUs.
     """
 
     width: int
@@ -97,6 +109,7 @@ class RasterConfig:
     num_gaussians: int
     force_two_key_sort: bool = False
     num_views: int = 1
+    native: bool | None = None
 
     @property
     def tiles_x(self) -> int:
@@ -646,12 +659,58 @@ def _outputs(cfg: RasterConfig, params: Array, tile_rgbd: Array, tile_t: Array):
     return rgbd, _tiles_to_image(cfg, tile_t).reshape(lead + hw)
 
 
+def use_native(cfg: RasterConfig, dtype=jnp.float32) -> bool:
+    """Whether `composite` runs the CPU kernel for ``cfg`` (see `RasterConfig.native`)."""
+    if cfg.native is False:
+        return False
+    from jaxrig import native
+
+    on_cpu = jax.default_backend() == "cpu"
+    if cfg.native is None:
+        return on_cpu and jnp.dtype(dtype) == jnp.float32 and native.available()
+    if not on_cpu or jnp.dtype(dtype) != jnp.float32:
+        raise ValueError("RasterConfig(native=True) needs the CPU backend and float32 params")
+    if not native.available():
+        raise RuntimeError(f"the native compositor is unavailable: {native.unavailable_reason()}")
+    return True
+
+
+def _native_attrs(cfg: RasterConfig) -> dict:
+    return dict(tile=np.int64(cfg.tile), tiles_x=np.int64(cfg.tiles_x),
+                tiles_view=np.int64(cfg.num_tiles),
+                num_tiles=np.int64(cfg.num_views * cfg.num_tiles), chunk=np.int64(cfg.chunk))
+
+
+def _native_forward(cfg: RasterConfig, binning: Binning, params: Array):
+    """`_forward`'s ``(tile_rgbd [V·T, 4, P], tile_t [V·T, P])`` by the CPU kernel."""
+    from jaxrig import native
+
+    nt, npx = cfg.num_views * cfg.num_tiles, cfg.tile * cfg.tile
+    out = (jax.ShapeDtypeStruct((nt, 4, npx), jnp.float32),
+           jax.ShapeDtypeStruct((nt, npx), jnp.float32))
+    return jax.ffi.ffi_call(native.FORWARD, out, vmap_method="sequential")(
+        binning.unit_tile, binning.unit_count, binning.unit_gid,
+        params.reshape(-1, NUM_PARAMS), **_native_attrs(cfg))
+
+
+def _native_backward(cfg, binning, params, tile_rgbd, tile_t, g_rgbd, g_t):
+    """``d params`` (shape of ``params``) by the CPU kernel; cotangents in tile layout."""
+    from jaxrig import native
+
+    flat = params.reshape(-1, NUM_PARAMS)
+    d = jax.ffi.ffi_call(native.BACKWARD, jax.ShapeDtypeStruct(flat.shape, jnp.float32),
+                         vmap_method="sequential")(
+        binning.unit_tile, binning.unit_count, binning.unit_gid, flat, g_rgbd, g_t,
+        tile_rgbd, tile_t, **_native_attrs(cfg))
+    return d.reshape(params.shape)
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def composite(cfg: RasterConfig, binning: Binning, params: Array) -> tuple[Array, Array]:
     """Exact front-to-back compositing of binned 2D Gaussians.
 
     Args:
-      cfg: static sizes.
+      cfg: static sizes (``cfg.native`` picks the CPU kernel or the pure-JAX loops).
       binning: from `bin_gaussians` (one view) or `pool_views` (``cfg.num_views``
         views); not differentiated.
       params: ``[N, 10]`` packed per-Gaussian parameters (see the module docstring),
@@ -662,26 +721,41 @@ def composite(cfg: RasterConfig, binning: Binning, params: Array) -> tuple[Array
       ``params``: ``Σ w_i (r, g, b, z)_i`` with ``w_i = α_i T_i`` and the final
       transmittance (``alpha = 1 − T``).
     """
-    tile_rgbd, tile_t, _ = _forward(cfg, binning, params)
+    _views_shape(cfg, params)
+    if use_native(cfg, params.dtype):
+        tile_rgbd, tile_t = _native_forward(cfg, binning, params)
+    else:
+        tile_rgbd, tile_t, _ = _forward(cfg, binning, params)
     return _outputs(cfg, params, tile_rgbd, tile_t)
 
 
 def _composite_fwd(cfg, binning, params):
+    _views_shape(cfg, params)
+    if use_native(cfg, params.dtype):
+        tile_rgbd, tile_t = _native_forward(cfg, binning, params)
+        out = _outputs(cfg, params, tile_rgbd, tile_t)
+        return out, (binning, params, tile_rgbd, tile_t)
     tile_rgbd, tile_t, (t_in, contrib, active) = _forward(cfg, binning, params)
     out = _outputs(cfg, params, tile_rgbd, tile_t)
     return out, (binning, params, t_in, contrib, active, tile_t)
 
 
 def _composite_bwd(cfg, res, cts):
-    binning, params, t_in, contrib, active, tile_t = res
     g_rgbd, g_t = cts
+    hw = (cfg.height, cfg.width)
+    if len(res) == 4:  # the CPU kernel's residuals
+        binning, params, tile_rgbd, tile_t = res
+        g_rgbd = _image_to_tiles(cfg, g_rgbd.astype(jnp.float32).reshape(
+            (cfg.num_views,) + hw + (4,)))
+        g_t = _image_to_tiles(cfg, g_t.astype(jnp.float32).reshape((cfg.num_views,) + hw))
+        return None, _native_backward(cfg, binning, params, tile_rgbd, tile_t, g_rgbd, g_t)
+    binning, params, t_in, contrib, active, tile_t = res
     ts, b = cfg.tile, cfg.batch
     u = binning.unit_tile.shape[0]
     npx = ts * ts
     nb = u // b
     nt = cfg.num_views * cfg.num_tiles
     f = params.dtype
-    hw = (cfg.height, cfg.width)
     g_rgbd = _image_to_tiles(cfg, g_rgbd.astype(f).reshape((cfg.num_views,) + hw + (4,)))
     g_t = _image_to_tiles(cfg, g_t.astype(f).reshape((cfg.num_views,) + hw))
     ut = jnp.minimum(binning.unit_tile, nt - 1)
