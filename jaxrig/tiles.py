@@ -48,7 +48,9 @@ Backward (custom VJP)
   state is stored.
 
 On the CPU
-  `composite` runs the C++ kernel of `jaxrig.native` by default (`RasterConfig.native`):
+  `bin_gaussians` and `composite` run the C++ kernels of `jaxrig.native` by default
+  (`RasterConfig.native`). The binning kernel builds the same unit arrays by one pass
+  over the Gaussians in depth order and a counting sort by tile. The compositor has
   the same semantics, each tile's list walked front to back in plain loops vectorised
   over its pixels, tiles shared among threads, slot gradients summed per Gaussian in
   unit order (independent of the thread count). The loops above are the reference it
@@ -292,6 +294,8 @@ def bin_gaussians(
         pairs of the bounding box whose tile the ellipse cannot reach with
         ``α >= 1/255`` are dropped (exact: they would contribute nothing).
     """
+    if use_native(cfg, means2d.dtype):
+        return _native_bin(cfg, means2d, radii, depths, visible, conics, opacities)
     n = means2d.shape[0]
     ts, tx, ty, nt = cfg.tile, cfg.tiles_x, cfg.tiles_y, cfg.num_tiles
     m_cap, c, u_cap = cfg.max_intersections, cfg.chunk, cfg.max_units
@@ -376,6 +380,30 @@ def bin_gaussians(
         overflow=jnp.maximum(total - m_cap, 0).astype(jnp.int32),
         truncated_pixels=truncated,
     )
+
+
+def _native_bin(cfg, means2d, radii, depths, visible, conics, opacities) -> Binning:
+    """`bin_gaussians` by the CPU kernel of `jaxrig.native` (the same unit arrays)."""
+    from jaxrig import native
+
+    n, u, c = means2d.shape[0], cfg.max_units, cfg.chunk
+    reach = conics is not None
+    if not reach:
+        conics, opacities = jnp.zeros((n, 3), jnp.float32), jnp.zeros((n,), jnp.float32)
+    i32 = functools.partial(jax.ShapeDtypeStruct, dtype=jnp.int32)
+    sg = lax.stop_gradient
+    tile, first, last, count, gid, stats = jax.ffi.ffi_call(
+        native.BIN, (i32((u,)), i32((u,)), i32((u,)), i32((u,)), i32((u, c)), i32((4,))),
+        vmap_method="sequential")(
+        sg(means2d).astype(jnp.float32), radii.astype(jnp.int32),
+        sg(depths).astype(jnp.float32), visible.astype(bool),
+        sg(conics).astype(jnp.float32), sg(opacities).astype(jnp.float32),
+        width=np.int64(cfg.width), height=np.int64(cfg.height), tile=np.int64(cfg.tile),
+        max_intersections=np.int64(cfg.max_intersections), chunk=np.int64(c),
+        reach=np.int64(reach))
+    return Binning(unit_tile=tile, unit_first=first != 0, unit_last=last != 0,
+                   unit_count=count, unit_gid=gid, num_units=stats[0],
+                   num_intersections=stats[1], overflow=stats[2], truncated_pixels=stats[3])
 
 
 # ----------------------------------------------------------------------------- views

@@ -1,10 +1,12 @@
-"""The native CPU compositor (jaxrig/native) against the pure-JAX loops of jaxrig.tiles.
+"""The native CPU kernels (jaxrig/native) against the pure-JAX versions in jaxrig.tiles.
 
 The loops are themselves checked against a naive renderer and finite differences in
 test_render.py (which, on the CPU, now runs the kernel wherever it is built); here the
 two implementations of `tiles.composite` are compared directly, forward and backward,
 on layouts chosen to reach every branch: padded tiles, many units per tile, empty and
-saturated tiles, clamped alphas, several pooled views, vmap.
+saturated tiles, clamped alphas, several pooled views, vmap. The binning kernel must
+give `bin_gaussians`' unit arrays exactly (capacity overflow, ties and bad depths
+included).
 """
 
 from __future__ import annotations
@@ -159,3 +161,46 @@ def test_library_name_follows_the_source_and_without_a_compiler_there_is_none(mo
     monkeypatch.delenv("CXX")
     monkeypatch.setenv("JAXRIG_NATIVE_CACHE", os.fspath(path.parent / "elsewhere"))
     assert native.library_path().parent == path.parent / "elsewhere"
+
+
+def _bin_inputs(seed, n, w, h, tied=False, bad=False):
+    rng = np.random.default_rng(seed)
+    params, radii = _gaussians(rng, n, w, h)
+    visible = rng.uniform(size=n) > 0.15
+    depths = params[:, 9].copy()
+    if tied:  # many equal depths: ties go by index
+        depths = np.round(depths / 10.0).astype(np.float32) * 10.0
+    if bad:  # visible entries of non-positive or non-finite depth go last
+        depths[:5] = [0.0, -1.0, np.inf, np.nan, 1e-30]
+        visible[:5] = True
+    return (jnp.asarray(params[:, :2]), jnp.asarray(radii), jnp.asarray(depths),
+            jnp.asarray(visible), jnp.asarray(params[:, 2:5]), jnp.asarray(params[:, 5]))
+
+
+BIN_CASES = {
+    # name: (seed, n, width, height, tile, chunk, max_intersections, conics, tied, bad)
+    "tile8_reach": (0, 700, 40, 24, 8, 32, None, True, False, False),
+    "odd_size_no_reach": (1, 300, 23, 17, 5, 8, None, False, False, False),
+    "overflow": (2, 900, 48, 32, 8, 16, 1500, True, False, False),
+    "tied_and_bad_depths": (3, 500, 32, 16, 4, 4, None, True, True, True),
+}
+
+
+@pytest.mark.parametrize("name", list(BIN_CASES))
+def test_native_binning_equals_bin_gaussians(name):
+    seed, n, w, h, tile, chunk, m_cap, with_conics, tied, bad = BIN_CASES[name]
+    means, radii, depths, visible, conics, opac = _bin_inputs(seed, n, w, h, tied, bad)
+    cfg = dataclasses.replace(_raster_config(n, w, h, tile, chunk, 16, m_cap), native=False)
+    kw = dict(conics=conics, opacities=opac) if with_conics else {}
+
+    def run(c):
+        return jax.jit(lambda *a: tiles.bin_gaussians(c, *a, **kw))(means, radii, depths, visible)
+
+    ref = run(cfg)
+    out = run(dataclasses.replace(cfg, native=True))
+    for field in dataclasses.fields(tiles.Binning):
+        a, b = getattr(ref, field.name), getattr(out, field.name)
+        assert a.shape == b.shape and a.dtype == b.dtype, field.name
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(a), err_msg=field.name)
+    if m_cap is not None:
+        assert int(out.overflow) > 0 and int(out.truncated_pixels) > 0

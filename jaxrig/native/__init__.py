@@ -1,10 +1,12 @@
 """CPU kernels outside XLA's loop emitter, built on first use and called as XLA FFI targets.
 
 `composite.cc` composites binned Gaussians (forward and backward) with the semantics of
-`jaxrig.tiles.composite`, whose pure-JAX loops stay the reference and the path on
-other backends. On XLA:CPU those loops are dominated by per-iteration dispatch (a few
-small thunks per depth slot per unit batch); the kernel walks every tile's list in
-plain, vectorised C++ loops instead.
+`jaxrig.tiles.composite`; `binning.cc` builds the work units of
+`jaxrig.tiles.bin_gaussians`. Their pure-JAX versions stay the reference and the path
+on other backends. On XLA:CPU the compositing loops are dominated by per-iteration
+dispatch (a few small thunks per depth slot per unit batch), and the binning sorts
+its whole pair capacity; the kernels walk every tile's list in plain, vectorised C++
+loops and bin by one counting sort.
 
 Build: the source is compiled once per machine with the system's C++ compiler
 (``$CXX`` or ``g++``; C++20) against the XLA FFI headers that jaxlib ships, into
@@ -29,11 +31,12 @@ import threading
 import warnings
 from pathlib import Path
 
-__all__ = ["available", "unavailable_reason", "library_path", "FORWARD", "BACKWARD"]
+__all__ = ["available", "unavailable_reason", "library_path", "FORWARD", "BACKWARD", "BIN"]
 
 FORWARD = "jaxrig_composite_forward"
 BACKWARD = "jaxrig_composite_backward"
-_SOURCE = Path(__file__).with_name("composite.cc")
+BIN = "jaxrig_bin_gaussians"
+_SOURCES = [Path(__file__).with_name(f) for f in ("composite.cc", "binning.cc")]
 _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-std=c++20",
           "-shared", "-fPIC", "-pthread"]
 
@@ -69,24 +72,24 @@ def library_path() -> Path | None:
     if cxx is None:
         return None
     key = hashlib.sha256()
-    for part in (_SOURCE.read_bytes(), cxx.encode(), " ".join(_FLAGS).encode(),
+    for part in (*(src.read_bytes() for src in _SOURCES), cxx.encode(), " ".join(_FLAGS).encode(),
                  jaxlib.__version__.encode(), _cpu_tag().encode(), platform.machine().encode()):
         key.update(part)
         key.update(b"\0")
-    return _cache_dir() / f"composite-{key.hexdigest()[:20]}.so"
+    return _cache_dir() / f"kernels-{key.hexdigest()[:20]}.so"
 
 
 def _build(out: Path) -> None:
     import jax
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [_compiler(), *_FLAGS, f"-I{jax.ffi.include_dir()}", str(_SOURCE)]
+    cmd = [_compiler(), *_FLAGS, f"-I{jax.ffi.include_dir()}", *map(str, _SOURCES)]
     # Build beside the target and rename: concurrent builders (test workers) never
     # load a half-written library.
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
     try:
-        res = subprocess.run([*cmd, "-o", tmp], capture_output=True, text=True, timeout=300)
+        res = subprocess.run([*cmd, "-o", tmp], capture_output=True, text=True, timeout=600)
         if res.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-2000:]}")
         os.replace(tmp, out)
@@ -110,6 +113,7 @@ def _load() -> None:
                                 platform="cpu")
     jax.ffi.register_ffi_target(BACKWARD, jax.ffi.pycapsule(lib.JaxrigCompositeBackward),
                                 platform="cpu")
+    jax.ffi.register_ffi_target(BIN, jax.ffi.pycapsule(lib.JaxrigBinGaussians), platform="cpu")
     _state["path"] = path
 
 
