@@ -693,11 +693,12 @@ def use_native(cfg: RasterConfig, dtype=jnp.float32) -> bool:
         return False
     from jaxrig import native
 
-    on_cpu = jax.default_backend() == "cpu"
+    fits = jax.default_backend() == "cpu" and jnp.dtype(dtype) == jnp.float32 and cfg.tile <= 32
     if cfg.native is None:
-        return on_cpu and jnp.dtype(dtype) == jnp.float32 and native.available()
-    if not on_cpu or jnp.dtype(dtype) != jnp.float32:
-        raise ValueError("RasterConfig(native=True) needs the CPU backend and float32 params")
+        return fits and native.available()
+    if not fits:
+        raise ValueError("RasterConfig(native=True) needs the CPU backend, float32 and tiles "
+                         "of at most 32 px")
     if not native.available():
         raise RuntimeError(f"the native compositor is unavailable: {native.unavailable_reason()}")
     return True

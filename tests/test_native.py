@@ -146,6 +146,7 @@ def test_the_pure_jax_loops_stay_available_and_are_chosen_off_the_kernel(monkeyp
         dataclasses.replace(cfg, native=None), binning, p)).lower(params).as_text()
     hlo_loops = jax.jit(lambda p: tiles.composite(cfg, binning, p)).lower(params).as_text()
     assert native.FORWARD in hlo_auto and native.FORWARD not in hlo_loops
+    assert not tiles.use_native(dataclasses.replace(cfg, native=None, tile=64))  # too wide
     monkeypatch.setattr(native, "available", lambda: False)
     assert not tiles.use_native(dataclasses.replace(cfg, native=None))
     with pytest.raises(RuntimeError, match="unavailable"):

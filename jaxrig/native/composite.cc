@@ -47,7 +47,7 @@ constexpr float kAlphaMin = 1.0f / 255.0f;
 constexpr float kAlphaMax = 0.99f;
 constexpr float kTMin = 1e-4f;
 constexpr int kNumParams = 10;
-constexpr int kMaxPixels = 64 * 64;
+constexpr int kMaxPixels = 32 * 32;  // tiles up to 32 px (per-tile state on the stack)
 
 // Eight floats processed together (GCC/Clang vector extensions: AVX with
 // -march=native where the CPU has it, pairs of SSE registers otherwise). The pixel
@@ -323,7 +323,7 @@ void BackwardTile(const Layout& L, const TileRange& tr, const int32_t* unit_coun
 ffi::Error CheckLayout(const Layout& L, ffi::Buffer<ffi::S32>& unit_gid,
                        ffi::Buffer<ffi::F32>& params) {
   if (L.tile < 1 || L.tile * L.tile > kMaxPixels)
-    return ffi::Error::InvalidArgument("jaxrig composite: tile side must be 1..64");
+    return ffi::Error::InvalidArgument("jaxrig composite: tile side must be 1..32");
   if (L.tiles_x < 1 || L.tiles_view < 1 || L.num_tiles % L.tiles_view != 0)
     return ffi::Error::InvalidArgument("jaxrig composite: inconsistent tile counts");
   if (static_cast<int64_t>(unit_gid.element_count()) != L.num_units * L.chunk)
