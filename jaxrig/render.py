@@ -423,7 +423,8 @@ def render(
       tile_size, chunk, batch: static work decomposition (results do not depend on
         them beyond float rounding): square tiles of ``tile_size`` pixels; each tile's
         front-to-back list cut into units of ``chunk`` slots; ``batch`` units
-        composited together. 64 (against 32): the same forward time and a faster
+        composited together (by the pure-JAX loops; the native CPU compositor walks
+        tiles whole). 64 (against 32), measured with the pure-JAX loops: the same forward time and a faster
         backward on 2 cores (the bench's 3-camera training step at 320x240 with 64k
         pairs a camera: 192 -> 183 ms; 160x120 103 -> 95 ms; 80x60 unchanged).
       max_intersections: static capacity of the (tile, Gaussian) list; default

@@ -55,7 +55,8 @@ On the CPU
   over its pixels, tiles shared among threads, slot gradients summed per Gaussian in
   unit order (independent of the thread count). The loops above are the reference it
   is tested against and the path on other backends. Measured on the bench's 3-camera
-  training step at 320x240 (2-core AMD EPYC): 275 -> 178 ms with the kernel.
+  training step at 320x240 (2-core AMD EPYC): 258-275 ms with the pure-JAX code, 178 ms
+  with the native compositor, 134-141 ms with both kernels.
 
 Packed per-Gaussian parameters (``params [N, 10]``, or ``[V, N, 10]`` for V pooled
 views; columns): ``mean_x, mean_y`` (pixels, centres at +0.5), conic ``a, b, c``
