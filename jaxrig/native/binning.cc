@@ -197,20 +197,19 @@ ffi::Error BinImpl(ffi::Buffer<ffi::F32> means2d, ffi::Buffer<ffi::S32> radii,
 
 }  // namespace
 
+using I32s = ffi::Buffer<ffi::S32>;
+using F32s = ffi::Buffer<ffi::F32>;
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrigBinGaussians, BinImpl,
                               ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::PRED>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::S32>>()
-                                  .Ret<ffi::Buffer<ffi::S32>>()
-                                  .Ret<ffi::Buffer<ffi::S32>>()
-                                  .Ret<ffi::Buffer<ffi::S32>>()
-                                  .Ret<ffi::Buffer<ffi::S32>>()
-                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Arg<F32s>()  // means2d
+                                  .Arg<I32s>()  // radii
+                                  .Arg<F32s>()  // depths
+                                  .Arg<ffi::Buffer<ffi::PRED>>()  // visible
+                                  .Arg<F32s>()  // conics
+                                  .Arg<F32s>()  // opacities
+                                  .Ret<I32s>().Ret<I32s>().Ret<I32s>().Ret<I32s>().Ret<I32s>()
+                                  .Ret<I32s>()  // unit arrays, stats
                                   .Attr<int64_t>("width")
                                   .Attr<int64_t>("height")
                                   .Attr<int64_t>("tile")

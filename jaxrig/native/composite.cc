@@ -31,6 +31,7 @@
 #include <cstring>
 #include <string>
 #include <thread>
+#include <utility>
 #include <vector>
 
 #if defined(__x86_64__) || defined(_M_X64)
@@ -200,6 +201,31 @@ struct AlphaTerms {
   }
 };
 
+// One slot's front-to-back step over one vector of pixels (gsplat's skip and stop
+// rules): the compositing weight `w` (0 where skipped or stopped) from the
+// transmittance `t` in front of the slot; advances T, clears `live` where the stop
+// rule fires, and ORs the remaining live lanes into `still`.
+struct Step {
+  V8 t, w;
+  I8 inc;
+  Step(const AlphaTerms& at, V8& T, I8& live, I8& still) {
+    t = T;
+    const I8 ok = at.ok & live;
+    const V8 tn = t * (1.0f - at.a);
+    inc = ok & (tn > kTMin);
+    w = Select(inc, at.a * t, V8{});
+    T = Select(inc, tn, t);
+    live &= ~(ok & ~inc);
+    still |= live;
+  }
+};
+
+inline bool AnyLane(I8 mask) {
+  bool any = false;
+  for (int i = 0; i < kLanes; ++i) any |= mask[i] != 0;
+  return any;
+}
+
 void ForwardTile(const Layout& L, const TileRange& tr, const int32_t* unit_count,
                  const int32_t* unit_gid, const float* params, float* rgbd, float* trans) {
   const Pixels pix(L, tr.tile);
@@ -219,20 +245,10 @@ void ForwardTile(const Layout& L, const TileRange& tr, const int32_t* unit_count
       if (!LoadSlot(L, params, unit_gid[u * L.chunk + k], &q)) continue;
       I8 still = I8{};
       for (int v = 0; v < nv; ++v) {
-        const AlphaTerms at(q, pix.px[v], pix.py[v]);
-        const V8 t = T[v];
-        const I8 ok = at.ok & live[v];
-        const V8 tn = t * (1.0f - at.a);
-        const I8 inc = ok & (tn > kTMin);
-        const V8 w = Select(inc, at.a * t, V8{});
-        C0[v] += w * q.r; C1[v] += w * q.g; C2[v] += w * q.b; C3[v] += w * q.z;
-        T[v] = Select(inc, tn, t);
-        live[v] &= ~(ok & ~inc);
-        still |= live[v];
+        const Step st(AlphaTerms(q, pix.px[v], pix.py[v]), T[v], live[v], still);
+        C0[v] += st.w * q.r; C1[v] += st.w * q.g; C2[v] += st.w * q.b; C3[v] += st.w * q.z;
       }
-      bool any = false;
-      for (int i = 0; i < kLanes; ++i) any |= still[i] != 0;
-      if (!any) { any_live = false; break; }
+      if (!AnyLane(still)) { any_live = false; break; }
     }
   }
   const int n = pix.n;
@@ -288,18 +304,12 @@ void BackwardTile(const Layout& L, const TileRange& tr, const int32_t* unit_coun
       I8 still = I8{};
       for (int v = 0; v < nv; ++v) {
         const AlphaTerms at(q, pix.px[v], pix.py[v]);
-        const V8 t = T[v];
-        const I8 ok = at.ok & live[v];
-        const V8 tn = t * (1.0f - at.a);
-        const I8 inc = ok & (tn > kTMin);
-        const V8 w = Select(inc, at.a * t, V8{});
+        const Step st(at, T[v], live[v], still);
+        const V8 w = st.w;
         const V8 gdot = G0[v] * q.r + G1[v] * q.g + G2[v] * q.b + G3[v] * q.z;
         const V8 ac = acc[v] - gdot * w;
         acc[v] = ac;
-        const V8 da = Select(inc, t * gdot - ac / (1.0f - at.a), V8{});
-        T[v] = Select(inc, tn, t);
-        live[v] &= ~(ok & ~inc);
-        still |= live[v];
+        const V8 da = Select(st.inc, st.t * gdot - ac / (1.0f - at.a), V8{});
         const V8 dg = Select(at.g < kAlphaMax, da, V8{});
         const V8 ds = -dg * at.g;
         s_mx += ds * (q.ca * at.dx + q.cb * at.dy);
@@ -313,9 +323,7 @@ void BackwardTile(const Layout& L, const TileRange& tr, const int32_t* unit_coun
       d[0] = Sum(s_mx); d[1] = Sum(s_my); d[2] = 0.5f * Sum(s_a); d[3] = Sum(s_b);
       d[4] = 0.5f * Sum(s_c); d[5] = Sum(s_o);
       d[6] = Sum(s_r); d[7] = Sum(s_g); d[8] = Sum(s_bl); d[9] = Sum(s_z);
-      bool any = false;
-      for (int i = 0; i < kLanes; ++i) any |= still[i] != 0;
-      if (!any) { any_live = false; break; }
+      if (!AnyLane(still)) { any_live = false; break; }
     }
   }
 }
@@ -427,33 +435,26 @@ ffi::Error BackwardImpl(ffi::Buffer<ffi::S32> unit_tile, ffi::Buffer<ffi::S32> u
 
 }  // namespace
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrigCompositeForward, ForwardImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Attr<int64_t>("tile")
-                                  .Attr<int64_t>("tiles_x")
-                                  .Attr<int64_t>("tiles_view")
-                                  .Attr<int64_t>("num_tiles")
-                                  .Attr<int64_t>("chunk"));
+// The bindings share their leading arguments (unit_tile, unit_count, unit_gid,
+// params) and their attributes.
+using I32s = ffi::Buffer<ffi::S32>;
+using F32s = ffi::Buffer<ffi::F32>;
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrigCompositeBackward, BackwardImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Attr<int64_t>("tile")
-                                  .Attr<int64_t>("tiles_x")
-                                  .Attr<int64_t>("tiles_view")
-                                  .Attr<int64_t>("num_tiles")
-                                  .Attr<int64_t>("chunk"));
+static auto UnitArgs() { return ffi::Ffi::Bind().Arg<I32s>().Arg<I32s>().Arg<I32s>().Arg<F32s>(); }
+
+template <typename Binding>
+static auto TileAttrs(Binding b) {
+  return std::move(b)
+      .template Attr<int64_t>("tile")
+      .template Attr<int64_t>("tiles_x")
+      .template Attr<int64_t>("tiles_view")
+      .template Attr<int64_t>("num_tiles")
+      .template Attr<int64_t>("chunk");
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxrigCompositeForward, ForwardImpl,
+                              TileAttrs(UnitArgs().Ret<F32s>().Ret<F32s>()));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(
+    JaxrigCompositeBackward, BackwardImpl,
+    TileAttrs(UnitArgs().Arg<F32s>().Arg<F32s>().Arg<F32s>().Arg<F32s>().Ret<F32s>()));
