@@ -8,14 +8,14 @@ dispatch (a few small thunks per depth slot per unit batch), and the binning sor
 its whole pair capacity; the kernels walk every tile's list in plain, vectorised C++
 loops and bin by one counting sort.
 
-Build: the source is compiled once per machine with the system's C++ compiler
-(``$CXX`` or ``g++``; C++20) against the XLA FFI headers that jaxlib ships, into
-``$JAXRIG_NATIVE_CACHE`` (default ``~/.cache/jaxrig/native``) under a name that hashes
-the source, the compiler, the jaxlib version and the CPU's feature flags (the build
+Build: the sources are compiled into one library once per machine with the system's
+C++ compiler (``$CXX`` or ``g++``; C++20) against the XLA FFI headers that jaxlib ships,
+into ``$JAXRIG_NATIVE_CACHE`` (default ``~/.cache/jaxrig/native``) under a name that
+hashes the sources, the compiler, the jaxlib version and the CPU's feature flags (the build
 uses ``-march=native``). Without a compiler, or when the build fails, `available()`
 is False with the reason in `unavailable_reason()`, and rendering uses the pure-JAX
-loops (same results to float rounding). ``JAXRIG_NATIVE=0`` turns the kernels off;
-``JAXRIG_NATIVE_THREADS`` caps their worker threads (default: every core).
+code (same results to float rounding). ``JAXRIG_NATIVE=0`` turns the kernels off;
+``JAXRIG_NATIVE_THREADS`` caps the compositor's worker threads (default: every core).
 """
 
 from __future__ import annotations
