@@ -424,9 +424,10 @@ def render(
         them beyond float rounding): square tiles of ``tile_size`` pixels; each tile's
         front-to-back list cut into units of ``chunk`` slots; ``batch`` units
         composited together (by the pure-JAX loops; the native CPU compositor walks
-        tiles whole). 64 (against 32), measured with the pure-JAX loops: the same forward time and a faster
-        backward on 2 cores (the bench's 3-camera training step at 320x240 with 64k
-        pairs a camera: 192 -> 183 ms; 160x120 103 -> 95 ms; 80x60 unchanged).
+        tiles whole). 64 (against 32), measured with the pure-JAX loops: the same
+        forward time and a faster backward on 2 cores (the bench's 3-camera training
+        step at 320x240 with 64k pairs a camera: 192 -> 183 ms; 160x120 103 -> 95 ms;
+        80x60 unchanged).
       max_intersections: static capacity of the (tile, Gaussian) list; default
         ``max(16 N, 65536)`` capped at ``N × tiles`` (the exact worst case). Overflow
         is reported; size it with `count_intersections` (e.g. a power-of-two bucket).
