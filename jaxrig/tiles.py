@@ -97,10 +97,11 @@ class RasterConfig:
       force_two_key_sort: use the two-key sort even when a packed key fits (tests).
       num_views: V views composited together from one pool of work units (see
         `pool_views`); `bin_gaussians` bins one view at a time whatever V is.
-      native: composite with the CPU kernel of `jaxrig.native` (True), with the
-        pure-JAX loops of this module (False), or the kernel whenever it is built and
-        the default backend is the CPU (None). Both give the same result to float
-        rounding; the loops are the reference and the path on GPUs.
+      native: bin and composite with the CPU kernels of `jaxrig.native` (True), with
+        the pure-JAX code of this module (False), or the kernels whenever they are
+        built, the default backend is the CPU, the parameters float32 and tiles at most
+        32 px (None). Both give the same result to float rounding; the pure-JAX code is
+        the reference and the path on GPUs.
     """
 
     width: int
@@ -689,7 +690,8 @@ def _outputs(cfg: RasterConfig, params: Array, tile_rgbd: Array, tile_t: Array):
 
 
 def use_native(cfg: RasterConfig, dtype=jnp.float32) -> bool:
-    """Whether `composite` runs the CPU kernel for ``cfg`` (see `RasterConfig.native`)."""
+    """Whether `bin_gaussians` and `composite` run the CPU kernels for ``cfg`` (see
+    `RasterConfig.native`)."""
     if cfg.native is False:
         return False
     from jaxrig import native
@@ -701,7 +703,7 @@ def use_native(cfg: RasterConfig, dtype=jnp.float32) -> bool:
         raise ValueError("RasterConfig(native=True) needs the CPU backend, float32 and tiles "
                          "of at most 32 px")
     if not native.available():
-        raise RuntimeError(f"the native compositor is unavailable: {native.unavailable_reason()}")
+        raise RuntimeError(f"the native kernels are unavailable: {native.unavailable_reason()}")
     return True
 
 
@@ -751,16 +753,10 @@ def composite(cfg: RasterConfig, binning: Binning, params: Array) -> tuple[Array
       ``params``: ``Σ w_i (r, g, b, z)_i`` with ``w_i = α_i T_i`` and the final
       transmittance (``alpha = 1 − T``).
     """
-    _views_shape(cfg, params)
-    if use_native(cfg, params.dtype):
-        tile_rgbd, tile_t = _native_forward(cfg, binning, params)
-    else:
-        tile_rgbd, tile_t, _ = _forward(cfg, binning, params)
-    return _outputs(cfg, params, tile_rgbd, tile_t)
+    return _composite_fwd(cfg, binning, params)[0]
 
 
 def _composite_fwd(cfg, binning, params):
-    _views_shape(cfg, params)
     if use_native(cfg, params.dtype):
         tile_rgbd, tile_t = _native_forward(cfg, binning, params)
         out = _outputs(cfg, params, tile_rgbd, tile_t)
@@ -771,23 +767,20 @@ def _composite_fwd(cfg, binning, params):
 
 
 def _composite_bwd(cfg, res, cts):
-    g_rgbd, g_t = cts
+    params = res[1]
+    f = params.dtype
     hw = (cfg.height, cfg.width)
-    if len(res) == 4:  # the CPU kernel's residuals
-        binning, params, tile_rgbd, tile_t = res
-        g_rgbd = _image_to_tiles(cfg, g_rgbd.astype(jnp.float32).reshape(
-            (cfg.num_views,) + hw + (4,)))
-        g_t = _image_to_tiles(cfg, g_t.astype(jnp.float32).reshape((cfg.num_views,) + hw))
+    g_rgbd = _image_to_tiles(cfg, cts[0].astype(f).reshape((cfg.num_views,) + hw + (4,)))
+    g_t = _image_to_tiles(cfg, cts[1].astype(f).reshape((cfg.num_views,) + hw))
+    if use_native(cfg, f):  # the same choice as `_composite_fwd`: its residuals
+        binning, _, tile_rgbd, tile_t = res
         return None, _native_backward(cfg, binning, params, tile_rgbd, tile_t, g_rgbd, g_t)
-    binning, params, t_in, contrib, active, tile_t = res
+    binning, _, t_in, contrib, active, tile_t = res
     ts, b = cfg.tile, cfg.batch
     u = binning.unit_tile.shape[0]
     npx = ts * ts
     nb = u // b
     nt = cfg.num_views * cfg.num_tiles
-    f = params.dtype
-    g_rgbd = _image_to_tiles(cfg, g_rgbd.astype(f).reshape((cfg.num_views,) + hw + (4,)))
-    g_t = _image_to_tiles(cfg, g_t.astype(f).reshape((cfg.num_views,) + hw))
     ut = jnp.minimum(binning.unit_tile, nt - 1)
     g_u = g_rgbd[ut]  # [U, 4, P]
     q = jnp.sum(g_u * contrib, axis=1)  # [U, P]

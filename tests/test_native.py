@@ -23,7 +23,7 @@ from jaxrig import native, tiles
 from jaxrig.render import _raster_config
 
 pytestmark = pytest.mark.skipif(
-    not native.available(), reason=f"native compositor not built: {native.unavailable_reason()}"
+    not native.available(), reason=f"native kernels not built: {native.unavailable_reason()}"
 )
 
 
@@ -154,9 +154,19 @@ def test_the_pure_jax_loops_stay_available_and_are_chosen_off_the_kernel(monkeyp
     assert not tiles.use_native(dataclasses.replace(cfg, native=None), jnp.float64)
 
 
-def test_library_name_follows_the_source_and_without_a_compiler_there_is_none(monkeypatch):
+def test_library_name_follows_the_sources_and_without_a_compiler_there_is_none(
+        monkeypatch, tmp_path):
     path = native.library_path()
     assert path is not None and path.exists() and path.suffix == ".so"
+    copies = []
+    for src in native._SOURCES:
+        (tmp_path / src.name).write_bytes(src.read_bytes())
+        copies.append(tmp_path / src.name)
+    monkeypatch.setattr(native, "_SOURCES", copies)
+    assert native.library_path() == path  # same bytes, same build
+    copies[-1].write_bytes(copies[-1].read_bytes() + b"\n// edited\n")
+    assert native.library_path() != path  # an edited source is rebuilt
+    monkeypatch.undo()
     monkeypatch.setenv("CXX", "no-such-compiler-jaxrig")
     assert native.library_path() is None
     monkeypatch.delenv("CXX")

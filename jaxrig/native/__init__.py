@@ -124,13 +124,13 @@ def available() -> bool:
             try:
                 _load()
                 _state["ok"] = True
-            except Exception as e:  # any failure means: use the pure-JAX loops
+            except Exception as e:  # any failure means: use the pure-JAX code
                 _state["ok"] = False
                 _state["reason"] = f"{type(e).__name__}: {e}"
                 if os.environ.get("JAXRIG_NATIVE", "1") != "0":
                     warnings.warn(
-                        "jaxrig: the native CPU compositor is unavailable, rendering uses "
-                        f"the slower pure-JAX loops ({_state['reason'][:300]})",
+                        "jaxrig: the native CPU kernels are unavailable, rendering uses "
+                        f"the slower pure-JAX code ({_state['reason'][:300]})",
                         RuntimeWarning, stacklevel=2)
         return _state["ok"]
 

@@ -26,7 +26,6 @@
 #include <algorithm>
 #include <bit>
 #include <atomic>
-#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <string>
@@ -96,10 +95,10 @@ struct TileRange {
   int64_t work;              // valid slots, for the schedule
 };
 
-// The occupied tiles with their unit ranges, most work first; an error message when
-// some tile's units are not contiguous.
+// The occupied tiles with their unit ranges, most work first, and the total of their
+// valid slots; an error message when some tile's units are not contiguous.
 std::string TileRanges(const Layout& L, const int32_t* unit_tile, const int32_t* unit_count,
-                       std::vector<TileRange>* out) {
+                       std::vector<TileRange>* out, int64_t* work) {
   std::vector<int32_t> seen(L.num_tiles, 0);
   int32_t prev = -1;
   for (int64_t u = 0; u < L.num_units; ++u) {
@@ -118,6 +117,8 @@ std::string TileRanges(const Layout& L, const int32_t* unit_tile, const int32_t*
   }
   std::stable_sort(out->begin(), out->end(),
                    [](const TileRange& a, const TileRange& b) { return a.work > b.work; });
+  *work = 0;
+  for (const auto& r : *out) *work += r.work;
   return "";
 }
 
@@ -142,17 +143,17 @@ class FlushDenormals {
 #endif
 };
 
-// Runs fn(worker, tile_index) over the tiles on `threads` workers (dynamic schedule).
+// Runs fn(tile_index) over the tiles on `threads` workers (dynamic schedule).
 template <typename F>
 void ParallelTiles(int threads, size_t num, F&& fn) {
   std::atomic<size_t> next{0};
-  auto worker = [&](int w) {
+  auto worker = [&] {
     FlushDenormals ftz;
-    for (size_t i = next++; i < num; i = next++) fn(w, i);
+    for (size_t i = next++; i < num; i = next++) fn(i);
   };
   std::vector<std::thread> pool;
-  for (int w = 1; w < threads; ++w) pool.emplace_back(worker, w);
-  worker(0);
+  for (int w = 1; w < threads; ++w) pool.emplace_back(worker);
+  worker();
   for (auto& th : pool) th.join();
 }
 
@@ -262,7 +263,8 @@ void ForwardTile(const Layout& L, const TileRange& tr, const int32_t* unit_count
 }
 
 // Writes every visited slot's gradient to its own row of `slot_grad` ([U, C, 10], the
-// layout of unit_gid) and the number of visited slots of each unit to `visited`.
+// layout of unit_gid) and the number of visited slots of each unit to `visited`
+// (zeroed by the caller; units after the tile's stop stay 0).
 void BackwardTile(const Layout& L, const TileRange& tr, const int32_t* unit_count,
                   const int32_t* unit_gid, const float* params, const float* g_rgbd,
                   const float* g_t, const float* rgbd, const float* trans, float* slot_grad,
@@ -287,7 +289,6 @@ void BackwardTile(const Layout& L, const TileRange& tr, const int32_t* unit_coun
                      : 0.0f;
     }
   }
-  for (int32_t u = tr.begin; u < tr.end; ++u) visited[u] = 0;
   bool any_live = true;
   for (int32_t u = tr.begin; u < tr.end && any_live; ++u) {
     const int32_t cnt = std::clamp<int32_t>(unit_count[u], 0, static_cast<int32_t>(L.chunk));
@@ -369,14 +370,14 @@ ffi::Error ForwardImpl(ffi::Buffer<ffi::S32> unit_tile, ffi::Buffer<ffi::S32> un
   std::fill(out_rgbd, out_rgbd + L.num_tiles * 4 * npx, 0.0f);
   std::fill(out_t, out_t + L.num_tiles * npx, 1.0f);
   std::vector<TileRange> ranges;
-  std::string msg = TileRanges(L, unit_tile.typed_data(), unit_count.typed_data(), &ranges);
-  if (!msg.empty()) return ffi::Error::InvalidArgument("jaxrig composite: " + msg);
   int64_t work = 0;
-  for (const auto& r : ranges) work += r.work;
+  std::string msg =
+      TileRanges(L, unit_tile.typed_data(), unit_count.typed_data(), &ranges, &work);
+  if (!msg.empty()) return ffi::Error::InvalidArgument("jaxrig composite: " + msg);
   const int32_t* cnt = unit_count.typed_data();
   const int32_t* gid = unit_gid.typed_data();
   const float* prm = params.typed_data();
-  ParallelTiles(NumThreads(work), ranges.size(), [&](int, size_t i) {
+  ParallelTiles(NumThreads(work), ranges.size(), [&](size_t i) {
     ForwardTile(L, ranges[i], cnt, gid, prm, out_rgbd, out_t);
   });
   return ffi::Error::Success();
@@ -398,10 +399,10 @@ ffi::Error BackwardImpl(ffi::Buffer<ffi::S32> unit_tile, ffi::Buffer<ffi::S32> u
       d_params->element_count() != params.element_count())
     return ffi::Error::InvalidArgument("jaxrig composite backward: buffer shapes");
   std::vector<TileRange> ranges;
-  std::string msg = TileRanges(L, unit_tile.typed_data(), unit_count.typed_data(), &ranges);
-  if (!msg.empty()) return ffi::Error::InvalidArgument("jaxrig composite: " + msg);
   int64_t work = 0;
-  for (const auto& r : ranges) work += r.work;
+  std::string msg =
+      TileRanges(L, unit_tile.typed_data(), unit_count.typed_data(), &ranges, &work);
+  if (!msg.empty()) return ffi::Error::InvalidArgument("jaxrig composite: " + msg);
   const int64_t size = L.num_rows * kNumParams;
   float* out = d_params->typed_data();
   std::fill(out, out + size, 0.0f);
@@ -416,7 +417,7 @@ ffi::Error BackwardImpl(ffi::Buffer<ffi::S32> unit_tile, ffi::Buffer<ffi::S32> u
   const float* prm = params.typed_data();
   float* sg = slot_grad.data();
   int32_t* vis = visited.data();
-  ParallelTiles(NumThreads(work), ranges.size(), [&](int, size_t i) {
+  ParallelTiles(NumThreads(work), ranges.size(), [&](size_t i) {
     BackwardTile(L, ranges[i], cnt, gid, prm, g_rgbd.typed_data(), g_t.typed_data(),
                  rgbd.typed_data(), trans.typed_data(), sg, vis);
   });
