@@ -16,6 +16,10 @@ Prints one JSON line per figure. Figures:
 * ``pose_refinement``: central poses and relative transforms perturbed by 1° and 5 cm
   at start, on-the-fly with pose optimisation; mean pose error before and after.
 
+Learning rates: the Gaussians train with the product's rates (``configs/default.py``'s
+``optim.lr``, what ``experiments.reconstruct`` uses; ``--lrs peer`` for
+`jaxrig.optimize.OptimConfig`'s defaults, the figures of reports before 2026-12-24).
+
 Initial Gaussians: ``jaxrig.sampling.insert_timestep`` (the insertion issue's LoG
 insertion + merging) fed with the generator's GT depth (sky pixels, depth inf, get a
 dome at ``sky_depth`` metres) behind `_insert` — swap in `jaxrig.depth` later.
@@ -245,6 +249,20 @@ def _psnr_test(state, test_poses, test_images, intr, render_test):
     return float(np.mean(vals))
 
 
+def gaussian_lrs(which: str) -> dict:
+    """The Gaussians' learning rates the figures use: ``default`` = the product's
+    (``configs/default.py``'s ``optim.lr``, what `experiments.reconstruct` trains with),
+    ``peer`` = `jaxrig.optimize.OptimConfig`'s defaults (the on-the-fly peer's, tuned
+    for 30 steps per keyframe). Pose learning rates are set per figure."""
+    if which == "peer":
+        return {}
+    from configs import default
+
+    lr = default.get_config().optim.lr
+    return {f"lr_{k}": float(lr[k]) for k in
+            ("means", "log_scales", "quats", "opacity", "sh_dc", "sh_rest")}
+
+
 def run(args):
     global FILL_STRIDE
     FILL_STRIDE = args.fill_stride
@@ -260,7 +278,7 @@ def run(args):
     scene_scale = float(steps.mean() / 0.1)
     base = opt.OptimConfig(scene_scale=scene_scale, lod_factors=(4, 2, 1),
                            optimize_poses=False, prune_every=50, prune_max_radius=0.5 * w,
-                           background=(0.0, 0.0, 0.0))
+                           background=(0.0, 0.0, 0.0), **gaussian_lrs(args.lrs))
     cap_kf = int(2 ** np.ceil(np.log2(len(train_t))))
     insert_fn = _insert_fn(args.max_samples)
     step = opt.JitStep()
@@ -503,7 +521,10 @@ def run(args):
     _emit(figure="meta", uptime_str=subprocess.run(["uptime"], capture_output=True,
                                                    text=True).stdout.strip(),
           step_compiles_total=step._cache_size(), frames=args.frames, width=w, height=h,
-          scene_scale=scene_scale, max_samples=args.max_samples)
+          scene_scale=scene_scale, max_samples=args.max_samples, lrs=args.lrs,
+          gaussian_lrs={k: getattr(base, k) for k in (
+              "lr_means", "lr_log_scales", "lr_quats", "lr_opacity", "lr_sh_dc",
+              "lr_sh_rest")})
 
 
 def main():
@@ -530,6 +551,9 @@ def main():
                          "GT cameras (the optimisation still starts from the perturbed poses)")
     ap.add_argument("--save_poses", default="",
                     help="pose figure: .npz of GT / estimated poses before and after")
+    ap.add_argument("--lrs", default="default", choices=("default", "peer"),
+                    help="Gaussian learning rates: configs/default.py's (the product's) or "
+                         "OptimConfig's defaults (the peer's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scheduling", default="both", choices=("both", "on", "off"),
                     help="on_the_fly figure: which scheduler settings to run")
