@@ -10,7 +10,8 @@ Prints one JSON line per figure. Figures:
 * ``scheduler_update_time``: one `scheduler.update` (jitted) per keyframe.
 * ``on_the_fly``: known (GT) poses, keyframes streamed in order, insertion then
   ``iters`` steps per keyframe (one step = all K cameras of one keyframe), scheduler
-  on and off at the same number of steps; PSNR on held-out timesteps (every 8th, offset 4).
+  on and off at the same number of steps; PSNR on held-out timesteps (every 8th, offset 4),
+  also per test timestep (``psnr_test_per_timestep``, mean over the K cameras).
 * ``ceiling``: the same keyframes all inserted, then optimised offline at full
   resolution with uniform sampling for ``ceiling_factor`` × the on-the-fly budget.
 * ``pose_refinement``: central poses and relative transforms perturbed by 1° and 5 cm
@@ -235,6 +236,8 @@ def pose_errors(est, gt, central, rel_est, rel_gt):
 
 
 def _psnr_test(state, test_poses, test_images, intr, render_test):
+    """Held-out PSNR: ``(mean over all views, [mean over the K cameras per test
+    timestep])``."""
     vals = []
     g = state.gaussians()
     w, h = test_images[0].shape[2], test_images[0].shape[1]
@@ -245,8 +248,8 @@ def _psnr_test(state, test_poses, test_images, intr, render_test):
         rgb = render_test(g, jnp.asarray(poses), jnp.asarray(intr), cap)
         gt = imgs.astype(np.float32) / 255.0
         mse = np.mean((np.clip(np.asarray(rgb), 0, 1) - gt) ** 2, axis=(1, 2, 3))
-        vals.extend(-10 * np.log10(mse))
-    return float(np.mean(vals))
+        vals.append(-10 * np.log10(mse))
+    return float(np.mean(vals)), [round(float(np.mean(v)), 3) for v in vals]
 
 
 def gaussian_lrs(which: str) -> dict:
@@ -429,11 +432,12 @@ def run(args):
     if "onthefly" in args.figures:
         for sched in {"both": (True, False), "on": (True,), "off": (False,)}[args.scheduling]:
             st, ss, n, secs = stream(base, sched, args.seed)
-            p = _psnr_test(st, test_poses, test_images, intr, render_test)
+            p, per_t = _psnr_test(st, test_poses, test_images, intr, render_test)
             results[sched] = (st, n)
             _emit(figure="on_the_fly", scheduling=sched, frames=args.frames,
                   keyframes=len(train_t), test_views=len(test_t) * k, steps=n,
                   iters_per_keyframe=args.iters, psnr_test=p,
+                  psnr_test_per_timestep=dict(zip(map(int, test_t), per_t, strict=True)),
                   num_gaussians=int(jnp.sum(st.alive)), capacity=int(st.alive.shape[0]),
                   levels=np.bincount(np.asarray(ss.level)[: len(train_t)], minlength=3).tolist(),
                   seconds=secs, step_compiles=step._cache_size())
@@ -449,9 +453,11 @@ def run(args):
         caps = {}
         for c in range(args.ceiling_factor):
             st, _ = opt.refine(step, st, chunk, jax.random.PRNGKey(100 + c), capacities=caps)
-            p = _psnr_test(st, test_poses, test_images, intr, render_test)
+            p, per_t = _psnr_test(st, test_poses, test_images, intr, render_test)
             _emit(figure="ceiling", factor_done=c + 1, factor_target=args.ceiling_factor,
-                  steps=(c + 1) * chunk, psnr_test=p, num_gaussians=int(jnp.sum(st.alive)),
+                  steps=(c + 1) * chunk, psnr_test=p,
+                  psnr_test_per_timestep=dict(zip(map(int, test_t), per_t, strict=True)),
+                  num_gaussians=int(jnp.sum(st.alive)),
                   seconds=time.time() - t0, total_steps_target=n)
     if "pose" in args.figures:
         rng = np.random.default_rng(args.seed)
@@ -498,7 +504,7 @@ def run(args):
             np.savez(args.save_poses, gt=cam_from_world[train_t], central=central, rel_gt=rel,
                      **{f"{w}_{n_}": a for w, s_ in (("before", st0), ("after", st))
                         for n_, a in zip(("est", "rel"), _est_poses(s_), strict=True)})
-        p = _psnr_test(st, test_poses, test_images, intr, render_test)
+        p, _ = _psnr_test(st, test_poses, test_images, intr, render_test)
         _emit(figure="pose_refinement", steps=n,
               rot_err_deg_before=before["none"]["rot_deg"],
               trans_err_cm_before=before["none"]["centre_cm"],
