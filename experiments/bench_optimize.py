@@ -46,7 +46,7 @@ import jaxlie
 import numpy as np
 from PIL import Image
 
-from experiments.common import setup_jax
+from experiments.common import pipeline_config, setup_jax
 from jaxrig import metrics as jm
 from jaxrig import optimize as opt
 from jaxrig import sampling
@@ -252,18 +252,22 @@ def _psnr_test(state, test_poses, test_images, intr, render_test):
     return float(np.mean(vals)), [round(float(np.mean(v)), 3) for v in vals]
 
 
+_GAUSSIAN_LRS = ("lr_means", "lr_log_scales", "lr_quats", "lr_opacity", "lr_sh_dc",
+                 "lr_sh_rest")
+
+
 def gaussian_lrs(which: str) -> dict:
     """The Gaussians' learning rates the figures use: ``default`` = the product's
-    (``configs/default.py``'s ``optim.lr``, what `experiments.reconstruct` trains with),
-    ``peer`` = `jaxrig.optimize.OptimConfig`'s defaults (the on-the-fly peer's, tuned
-    for 30 steps per keyframe). Pose learning rates are set per figure."""
+    (``configs/default.py`` through `experiments.common.pipeline_config`, what
+    `experiments.reconstruct` trains with), ``peer`` = `jaxrig.optimize.OptimConfig`'s
+    defaults (the on-the-fly peer's, tuned for 30 steps per keyframe). Pose learning
+    rates are set per figure."""
     if which == "peer":
         return {}
     from configs import default
 
-    lr = default.get_config().optim.lr
-    return {f"lr_{k}": float(lr[k]) for k in
-            ("means", "log_scales", "quats", "opacity", "sh_dc", "sh_rest")}
+    optim = pipeline_config(default.get_config()).optim
+    return {k: getattr(optim, k) for k in _GAUSSIAN_LRS}
 
 
 def run(args):
@@ -528,9 +532,7 @@ def run(args):
                                                    text=True).stdout.strip(),
           step_compiles_total=step._cache_size(), frames=args.frames, width=w, height=h,
           scene_scale=scene_scale, max_samples=args.max_samples, lrs=args.lrs,
-          gaussian_lrs={k: getattr(base, k) for k in (
-              "lr_means", "lr_log_scales", "lr_quats", "lr_opacity", "lr_sh_dc",
-              "lr_sh_rest")})
+          gaussian_lrs={k: getattr(base, k) for k in _GAUSSIAN_LRS})
 
 
 def main():
