@@ -111,6 +111,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.optim.max_visible = 1 << 16
     config.optim.keyframe_capacity = 64
     config.optim.refine_iters = 0  # offline refinement after the stream
+    # Its learning rates decay exponentially to this fraction of the ones above at its
+    # last step (1.0: constant).
+    config.optim.refine_lr_final = 0.01
 
     config.scheduler = ml_collections.ConfigDict()
     config.scheduler.tau_f = 2.0

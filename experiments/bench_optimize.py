@@ -455,13 +455,17 @@ def run(args):
         t0 = time.time()
         chunk = args.iters * len(train_t)
         caps = {}
+        lr_schedule = opt.refine_schedule(n, args.refine_lr_final)
         for c in range(args.ceiling_factor):
-            st, _ = opt.refine(step, st, chunk, jax.random.PRNGKey(100 + c), capacities=caps)
+            st, _ = opt.refine(step, st, chunk, jax.random.PRNGKey(100 + c), capacities=caps,
+                               lr_schedule=lr_schedule, start=c * chunk)
             p, per_t = _psnr_test(st, test_poses, test_images, intr, render_test)
             _emit(figure="ceiling", factor_done=c + 1, factor_target=args.ceiling_factor,
                   steps=(c + 1) * chunk, psnr_test=p,
                   psnr_test_per_timestep=dict(zip(map(int, test_t), per_t, strict=True)),
                   num_gaussians=int(jnp.sum(st.alive)),
+                  lr_scale=float(lr_schedule((c + 1) * chunk)),
+                  refine_lr_final=args.refine_lr_final,
                   seconds=time.time() - t0, total_steps_target=n)
     if "pose" in args.figures:
         rng = np.random.default_rng(args.seed)
@@ -548,6 +552,9 @@ def main():
     ap.add_argument("--power", type=float, default=sch.SchedulerConfig.power,
                     help="on_the_fly figure: keyframes drawn proportional to r ** power")
     ap.add_argument("--ceiling_factor", type=int, default=20)
+    ap.add_argument("--refine_lr_final", type=float, default=1.0,
+                    help="ceiling: rates decay exponentially to this fraction over the "
+                         "whole offline run (1: constant)")
     ap.add_argument("--lr_pose_rot", type=float, default=1e-3)
     ap.add_argument("--lr_pose_trans", type=float, default=4e-4)
     ap.add_argument("--lr_rel_rot", type=float, default=0.0,

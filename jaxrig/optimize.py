@@ -101,6 +101,7 @@ __all__ = [
     "optimize_step",
     "photometric_loss",
     "refine",
+    "refine_schedule",
     "render_keyframe",
     "set_gaussians",
 ]
@@ -230,6 +231,9 @@ class Batch(eqx.Module):
     """Static per-camera capacity of visible Gaussians (`jaxrig.render.render_rig`'s
     ``max_visible``; None: all N slots). Pick it with `jaxrig.render.visible_bucket` from
     the ``num_visible`` metric; overflow is the ``visible_overflow`` metric."""
+    lr_scale: Array | None = None
+    """Optional ``[] float32`` multiplier of every learning rate for this step (traced:
+    a schedule over steps does not recompile; `refine` decays it). None: 1."""
 
 
 def intersection_bucket(num_intersections, headroom: float = 1.25, minimum: int = 4096) -> int:
@@ -686,6 +690,9 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
     grads = jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), grads)
     opt = make_optimizer(config)
     updates, opt_state = opt.update(grads, state.opt_state, state.params)
+    if batch.lr_scale is not None:  # the rates act after Adam: scaling them is this
+        scale = jnp.asarray(batch.lr_scale, jnp.float32)
+        updates = jax.tree.map(lambda u: scale * u, updates)
     params = optax.apply_updates(state.params, updates)
 
     alive = state.alive
@@ -793,7 +800,7 @@ _visible_jit = jax.jit(keyframe_visible, static_argnums=2)
 def capacity_step(
     step_fn, state: OptimState, keyframe, level: int, capacities: dict, headroom: float = 2.0,
     visible: dict | None = None, visible_headroom: float = 1.25,
-    grow_together: float | None = None,
+    grow_together: float | None = None, lr_scale=None,
 ):
     """One exact step with a per-level (tile, Gaussian) capacity chosen on the host.
 
@@ -817,6 +824,8 @@ def capacity_step(
     compile, rather than two in a row (a caller that compiles buckets ahead, as
     `jaxrig.pipeline.ExactTrain`, then has the pair it predicted). Results are unchanged:
     every step is exact whatever its buckets.
+
+    ``lr_scale``: the step's `Batch.lr_scale` (None: the configured rates).
     """
     kf = jnp.asarray(keyframe, jnp.int32)
     if level not in capacities:
@@ -826,7 +835,7 @@ def capacity_step(
     while True:
         cap = capacities[level]
         mv = None if visible is None else visible[level]
-        new, metrics = step_fn(state, Batch(kf, level, cap, mv))
+        new, metrics = step_fn(state, Batch(kf, level, cap, mv, lr_scale))
         need = int(metrics["num_intersections"])
         over = int(metrics["overflow"])
         v_over = 0
@@ -846,6 +855,15 @@ def capacity_step(
             return new, metrics
 
 
+def refine_schedule(num_steps: int, final: float) -> Callable:
+    """The learning-rate multiplier of an offline refinement of ``num_steps`` steps:
+    ``final ** (i / num_steps)`` at step ``i`` (`optax.exponential_decay` from 1), so
+    the rates end at ``final`` × the configured ones (1.0: constant rates)."""
+    if not 0.0 < final <= 1.0:
+        raise ValueError(f"refine_schedule: final must be in (0, 1], got {final}")
+    return optax.exponential_decay(1.0, max(int(num_steps), 1), float(final))
+
+
 def refine(
     step_fn,
     state: OptimState,
@@ -853,13 +871,18 @@ def refine(
     key: Array,
     level: int | None = None,
     capacities: dict | None = None,
+    lr_schedule: Callable | None = None,
+    start: int = 0,
 ):
     """Offline refinement after the stream: ``num_steps`` steps over all valid keyframes.
 
     Host loop; keyframes are drawn uniformly at LOD ``level`` (default: full resolution).
     ``step_fn`` is the caller's jitted `optimize_step`. With ``capacities`` (a dict,
     see `capacity_step`), intersection capacities are managed per level; without it
-    every step uses the state's config. Returns ``(state, last metrics)``.
+    every step uses the state's config. ``lr_schedule`` (an optax schedule, e.g.
+    `refine_schedule`): step ``i`` of this call trains with its rates multiplied by
+    ``lr_schedule(start + i)`` (``start`` lets a refinement run in several calls);
+    None: constant rates. Returns ``(state, last metrics)``.
     """
     if level is None:
         level = len(state.config.lod_factors) - 1
@@ -868,9 +891,13 @@ def refine(
         raise ValueError("refine: the keyframe buffer is empty")
     slots = np.asarray(jax.random.choice(key, jnp.asarray(valid), (num_steps,)))
     metrics = {}
-    for s in slots:
+    for i, s in enumerate(slots):
+        scale = None if lr_schedule is None else jnp.asarray(lr_schedule(start + i),
+                                                             jnp.float32)
         if capacities is None:
-            state, metrics = step_fn(state, Batch(jnp.asarray(s, jnp.int32), level))
+            state, metrics = step_fn(state, Batch(jnp.asarray(s, jnp.int32), level,
+                                                  lr_scale=scale))
         else:
-            state, metrics = capacity_step(step_fn, state, s, level, capacities)
+            state, metrics = capacity_step(step_fn, state, s, level, capacities,
+                                           lr_scale=scale)
     return state, metrics

@@ -189,6 +189,10 @@ class PipelineConfig:
     """Compile training-step shapes ahead of need in a background thread (`Prewarm`)."""
     refine_iters: int = 0
     """Offline refinement steps after the stream (0 = pure on-the-fly)."""
+    refine_lr_final: float = 0.01
+    """The refinement's learning rates decay exponentially from the configured ones to
+    this fraction of them at its last step (`jaxrig.optimize.refine_schedule`; 1.0:
+    constant rates)."""
     sh_degree: int = 0
     """Spherical-harmonic degree of the Gaussians' colours (0..3)."""
     align_cameras: bool = True
@@ -789,11 +793,11 @@ class ExactTrain:
                                batch.max_visible))
         return self.optimize(optim, batch)
 
-    def __call__(self, optim, sched, slot, level: int):
+    def __call__(self, optim, sched, slot, level: int, lr_scale=None):
         optim, m = opt.capacity_step(self._step, optim, slot, int(level),
                                      self.capacities, self.headroom, visible=self.visible,
                                      visible_headroom=self.visible_headroom,
-                                     grow_together=self.near_full)
+                                     grow_together=self.near_full, lr_scale=lr_scale)
         sched = self.update_sched(sched, jnp.asarray(slot, jnp.int32), jnp.int32(level),
                                   m["render_x"])
         if self.prewarm is not None:
@@ -1620,7 +1624,9 @@ class Pipeline:
                 f"no keyframe after {self._seen} timestep(s) (all held out or lost)")
 
     def refine(self, num_steps: int) -> None:
-        """Optional offline refinement over all keyframes (after the stream)."""
+        """Optional offline refinement over all keyframes (after the stream): keyframes
+        drawn uniformly, full resolution, rates decaying to ``refine_lr_final`` of the
+        configured ones (`jaxrig.optimize.refine_schedule`)."""
         if num_steps <= 0 or self.state is None:
             return
         st = self.steps
@@ -1629,8 +1635,10 @@ class Pipeline:
         slots = np.asarray(jax.random.randint(key, (num_steps,), 0, n))
         optim, sched = self.state.optim, self.state.sched
         lvl = len(self.config.optim.lod_factors) - 1
-        for s_ in slots:
-            optim, sched, _ = st.train(optim, sched, jnp.asarray(s_, jnp.int32), lvl)
+        lr_schedule = opt.refine_schedule(num_steps, self.config.refine_lr_final)
+        for i, s_ in enumerate(slots):
+            optim, sched, _ = st.train(optim, sched, jnp.asarray(s_, jnp.int32), lvl,
+                                       jnp.asarray(lr_schedule(i), jnp.float32))
         self.state = dataclasses.replace(self.state, optim=optim, sched=sched)
 
     def central_poses(self) -> dict[int, np.ndarray]:

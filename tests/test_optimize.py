@@ -274,6 +274,49 @@ def test_jit_step_equals_the_plain_jit_and_keeps_the_callers_keyframes():
     assert step._cache_size() == 1
 
 
+def test_lr_scale_multiplies_every_update_and_refine_decays_it():
+    """``Batch.lr_scale`` multiplies the rates after Adam, so a step's parameter change
+    is exactly that multiple of the unscaled step's (same gradients, same Adam state);
+    it is traced (a schedule does not recompile). `refine_schedule` goes from 1 to
+    ``final`` over the refinement; `refine` with it is the plain loop of scaled steps,
+    step ``i`` at ``schedule(start + i)``."""
+    g = _gaussians(n=250, capacity=CAP)
+    st0 = _state(g, dataclasses.replace(g, means=g.means + 0.02), config=STEP_CONFIG)
+    slot = jnp.asarray(0, jnp.int32)
+    full, _ = STEP(st0, opt.Batch(slot, 1, lr_scale=jnp.float32(1.0)))
+    size = STEP._cache_size()
+    plain, _ = STEP(st0, opt.Batch(slot, 1))
+    for s in (0.25, 0.0):
+        part, _ = STEP(st0, opt.Batch(slot, 1, lr_scale=jnp.float32(s)))
+        for k in st0.params:
+            d_full = np.asarray(full.params[k]) - np.asarray(st0.params[k])
+            d_part = np.asarray(part.params[k]) - np.asarray(st0.params[k])
+            np.testing.assert_allclose(d_part, s * d_full, rtol=1e-5, atol=1e-6, err_msg=k)
+            np.testing.assert_array_equal(np.asarray(plain.params[k]),
+                                          np.asarray(full.params[k]))
+        for a, b in zip(jax.tree.leaves(part.opt_state), jax.tree.leaves(full.opt_state),
+                        strict=True):  # the moments do not depend on the rate
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert STEP._cache_size() == size + 1  # one for the scaled batches, one plain
+
+    sched = opt.refine_schedule(100, 0.01)
+    np.testing.assert_allclose([float(sched(0)), float(sched(50)), float(sched(100))],
+                               [1.0, 0.1, 0.01], rtol=1e-5)
+    with pytest.raises(ValueError, match="final"):
+        opt.refine_schedule(10, 0.0)
+    key = jax.random.PRNGKey(4)
+    sched = opt.refine_schedule(6, 0.1)
+    for num, start in ((6, 0), (2, 4)):  # a whole refinement; the tail of one
+        out, _ = opt.refine(STEP, st0, num, key, level=1, lr_schedule=sched, start=start)
+        ref = st0
+        for i, s in enumerate(np.asarray(jax.random.choice(key, jnp.asarray([0, 1]), (num,)))):
+            ref, _ = STEP(ref, opt.Batch(jnp.asarray(s, jnp.int32), 1,
+                                         lr_scale=jnp.float32(sched(start + i))))
+        for k in st0.params:
+            np.testing.assert_allclose(np.asarray(out.params[k]), np.asarray(ref.params[k]),
+                                       rtol=1e-6, atol=1e-7, err_msg=k)
+
+
 def test_loss_decreases_on_tiny_scene():
     g = _gaussians(n=250, capacity=CAP)
     rng = np.random.default_rng(3)

@@ -531,12 +531,15 @@ def test_held_out_pose_alignment_reaches_metrics_and_the_table(cache, tmp_path):
 
 def test_iters_per_frame_optimises_on_non_keyframe_training_timesteps(cache, tmp_path):
     """Oracle poses, a keyframe every 2nd training timestep: t = 0, 3 are keyframes, t = 1
-    a training non-keyframe (optimised iters_per_frame steps), t = 2 held out (never)."""
+    a training non-keyframe (optimised iters_per_frame steps), t = 2 held out (never);
+    then ``refine_iters`` offline refinement steps after the stream."""
     proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={tmp_path / 'w'}",
                 "--config.pose.keyframe_every=2", "--config.optim.iters_per_frame=2",
+                "--config.optim.refine_iters=3",
                 "--config.export.video=False", "--config.export.colmap=False")
     assert proc.returncode == 0, proc.stderr[-3000:]
     m = json.loads((tmp_path / "w" / "metrics.json").read_text())
     assert m["keyframes"] == 2
-    assert m["train_steps"] == 2 * 3 + 1 * 2  # iters_per_keyframe 3 (tiny) x 2 + 2 x 1
+    # iters_per_keyframe 3 (tiny) x 2 keyframes + 2 x 1 frame + 3 refinement steps
+    assert m["train_steps"] == 2 * 3 + 1 * 2 + 3
     assert m["frame_optimization_ms"] > 0
