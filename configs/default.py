@@ -78,6 +78,13 @@ def get_config() -> ml_collections.ConfigDict:
     config.optim.prewarm = True
     config.optim.lod_factors = (4, 2, 1)
     config.optim.prune_every = 50
+    # Every prune_every steps a Gaussian dies when its opacity is below 0.005 or its screen
+    # radius in a trained camera exceeds this fraction of the image width (0: no radius
+    # rule). There is no densification to refill what the radius rule removes: at 0.5 the
+    # default job (street/front3, 60 timesteps) lost 0.1 dB (26.48 -> 26.37) and the offline
+    # refinement of its first 24 timesteps up to 1 dB (34.90 -> 33.90 after 1050 steps at
+    # constant rates).
+    config.optim.prune_max_radius_frac = 0.0
     config.optim.optimize_poses = True
     config.optim.exposure = False
     # Adam learning rates per parameter group (`jaxrig.optimize.OptimConfig.lr_*`).

@@ -256,6 +256,14 @@ _GAUSSIAN_LRS = ("lr_means", "lr_log_scales", "lr_quats", "lr_opacity", "lr_sh_d
                  "lr_sh_rest")
 
 
+def product_config():
+    """The product's `PipelineConfig` (``configs/default.py`` through
+    `experiments.common.pipeline_config`, what `experiments.reconstruct` runs)."""
+    from configs import default
+
+    return pipeline_config(default.get_config())
+
+
 def gaussian_lrs(which: str) -> dict:
     """The Gaussians' learning rates the figures use: ``default`` = the product's
     (``configs/default.py`` through `experiments.common.pipeline_config`, what
@@ -264,9 +272,7 @@ def gaussian_lrs(which: str) -> dict:
     rates are set per figure."""
     if which == "peer":
         return {}
-    from configs import default
-
-    optim = pipeline_config(default.get_config()).optim
+    optim = product_config().optim
     return {k: getattr(optim, k) for k in _GAUSSIAN_LRS}
 
 
@@ -284,7 +290,8 @@ def run(args):
         [jaxlie.SE3(jnp.asarray(p)).inverse().translation() for p in c_from_w]), axis=0), axis=1)
     scene_scale = float(steps.mean() / 0.1)
     base = opt.OptimConfig(scene_scale=scene_scale, lod_factors=(4, 2, 1),
-                           optimize_poses=False, prune_every=50, prune_max_radius=0.5 * w,
+                           optimize_poses=False, prune_every=50,
+                           prune_max_radius=args.prune_max_radius * w,
                            background=(0.0, 0.0, 0.0), **gaussian_lrs(args.lrs))
     cap_kf = int(2 ** np.ceil(np.log2(len(train_t))))
     insert_fn = _insert_fn(args.max_samples)
@@ -536,7 +543,8 @@ def run(args):
                                                    text=True).stdout.strip(),
           step_compiles_total=step._cache_size(), frames=args.frames, width=w, height=h,
           scene_scale=scene_scale, max_samples=args.max_samples, lrs=args.lrs,
-          gaussian_lrs={k: getattr(base, k) for k in _GAUSSIAN_LRS})
+          gaussian_lrs={k: getattr(base, k) for k in _GAUSSIAN_LRS},
+          prune_max_radius_frac=args.prune_max_radius, refine_lr_final=args.refine_lr_final)
 
 
 def main():
@@ -552,9 +560,12 @@ def main():
     ap.add_argument("--power", type=float, default=sch.SchedulerConfig.power,
                     help="on_the_fly figure: keyframes drawn proportional to r ** power")
     ap.add_argument("--ceiling_factor", type=int, default=20)
-    ap.add_argument("--refine_lr_final", type=float, default=1.0,
+    ap.add_argument("--prune_max_radius", type=float, default=None,
+                    help="prune a Gaussian whose screen radius exceeds this fraction of the "
+                         "image width (0: only low-opacity pruning; default: the product's)")
+    ap.add_argument("--refine_lr_final", type=float, default=None,
                     help="ceiling: rates decay exponentially to this fraction over the "
-                         "whole offline run (1: constant)")
+                         "whole offline run (1: constant; default: the product's)")
     ap.add_argument("--lr_pose_rot", type=float, default=1e-3)
     ap.add_argument("--lr_pose_trans", type=float, default=4e-4)
     ap.add_argument("--lr_rel_rot", type=float, default=0.0,
@@ -574,6 +585,11 @@ def main():
                     help="on_the_fly figure: which scheduler settings to run")
     ap.add_argument("--figures", default="timing,onthefly,ceiling,pose")
     args = ap.parse_args()
+    product = product_config()
+    if args.prune_max_radius is None:
+        args.prune_max_radius = product.prune_max_radius_frac
+    if args.refine_lr_final is None:
+        args.refine_lr_final = product.refine_lr_final
     gt = os.path.join(args.scene_dir, "gt", "rig.json")
     if not os.path.isfile(gt):  # one clear line, not a traceback
         ap.exit(2, f"error: {gt} not found: --scene_dir must be a scene written by "

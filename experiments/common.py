@@ -179,6 +179,7 @@ def pipeline_config(config):
                                       scheduling=not ab.no_scheduling),
         refine_iters=int(c.optim.refine_iters), sh_degree=int(c.optim.sh_degree),
         refine_lr_final=float(c.optim.get("refine_lr_final", 0.01)),
+        prune_max_radius_frac=float(c.optim.get("prune_max_radius_frac", 0.0)),
         align_cameras=not bool(ab.no_camera_align),
         max_visible=int(c.optim.get("max_visible", 0)),
         iters_per_frame=int(c.optim.get("iters_per_frame", 0)),

@@ -179,8 +179,11 @@ class PipelineConfig:
     insert: sampling.InsertConfig = sampling.InsertConfig(max_samples=2048)
     optim: opt.OptimConfig = opt.OptimConfig(lod_factors=(4, 2, 1), prune_every=50)
     scheduler: sch.SchedulerConfig = sch.SchedulerConfig()
-    prune_max_radius_frac: float = 0.5
-    """Prune Gaussians whose screen radius exceeds this fraction of the image width."""
+    prune_max_radius_frac: float = 0.0
+    """Prune Gaussians whose screen radius exceeds this fraction of the image width
+    (0: off). Off by default: with no densification to refill what it removes, at 0.5 it
+    cost the offline refinement of street/front3 (24 timesteps) up to 1 dB per 210 steps
+    and the default job 0.1 dB."""
     iters_per_frame: int = 0
     """Optimisation steps on every training timestep that is not a keyframe (over the
     keyframes so far, drawn by the scheduler as after a keyframe): the mapping budget
