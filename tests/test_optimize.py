@@ -283,9 +283,9 @@ def test_lr_scale_multiplies_every_update_and_refine_decays_it():
     g = _gaussians(n=250, capacity=CAP)
     st0 = _state(g, dataclasses.replace(g, means=g.means + 0.02), config=STEP_CONFIG)
     slot = jnp.asarray(0, jnp.int32)
-    full, _ = STEP(st0, opt.Batch(slot, 1, lr_scale=jnp.float32(1.0)))
+    plain, _ = STEP(st0, opt.Batch(slot, 1))  # maybe compiled by an earlier test
     size = STEP._cache_size()
-    plain, _ = STEP(st0, opt.Batch(slot, 1))
+    full, _ = STEP(st0, opt.Batch(slot, 1, lr_scale=jnp.float32(1.0)))
     for s in (0.25, 0.0):
         part, _ = STEP(st0, opt.Batch(slot, 1, lr_scale=jnp.float32(s)))
         for k in st0.params:
@@ -297,7 +297,7 @@ def test_lr_scale_multiplies_every_update_and_refine_decays_it():
         for a, b in zip(jax.tree.leaves(part.opt_state), jax.tree.leaves(full.opt_state),
                         strict=True):  # the moments do not depend on the rate
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert STEP._cache_size() == size + 1  # one for the scaled batches, one plain
+    assert STEP._cache_size() == size + 1  # all scaled batches share one compile
 
     sched = opt.refine_schedule(100, 0.01)
     np.testing.assert_allclose([float(sched(0)), float(sched(50)), float(sched(100))],
