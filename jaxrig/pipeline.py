@@ -182,8 +182,8 @@ class PipelineConfig:
     prune_max_radius_frac: float = 0.0
     """Prune Gaussians whose screen radius exceeds this fraction of the image width
     (0: off). Off by default: with no densification to refill what it removes, at 0.5 it
-    cost the offline refinement of street/front3 (24 timesteps) up to 1 dB per 210 steps
-    and the default job 0.1 dB."""
+    cost the offline refinement of street/front3 (24 timesteps) up to 1 dB (33.90 vs
+    34.90 dB after 1050 steps) and the default job 0.1 dB."""
     iters_per_frame: int = 0
     """Optimisation steps on every training timestep that is not a keyframe (over the
     keyframes so far, drawn by the scheduler as after a keyframe): the mapping budget
@@ -209,6 +209,14 @@ class PipelineConfig:
     XLA:CPU maps each compiled kernel, and a long run that outgrows the limit dies in a
     compile. The executables still needed are loaded again (same binaries, same
     results). 0: never."""
+
+    def __post_init__(self):
+        # checked here, before a stream, not when the refinement starts after it
+        try:
+            opt.refine_schedule(1, self.refine_lr_final)
+        except ValueError as e:
+            raise ValueError(f"PipelineConfig.refine_lr_final (config.optim.refine_lr_final):"
+                             f" {e}") from None
 
 
 # ---------------------------------------------------------------------------- state

@@ -286,14 +286,14 @@ def test_lr_scale_multiplies_every_update_and_refine_decays_it():
     plain, _ = STEP(st0, opt.Batch(slot, 1))  # maybe compiled by an earlier test
     size = STEP._cache_size()
     full, _ = STEP(st0, opt.Batch(slot, 1, lr_scale=jnp.float32(1.0)))
+    for k in st0.params:
+        np.testing.assert_array_equal(np.asarray(plain.params[k]), np.asarray(full.params[k]))
     for s in (0.25, 0.0):
         part, _ = STEP(st0, opt.Batch(slot, 1, lr_scale=jnp.float32(s)))
         for k in st0.params:
             d_full = np.asarray(full.params[k]) - np.asarray(st0.params[k])
             d_part = np.asarray(part.params[k]) - np.asarray(st0.params[k])
             np.testing.assert_allclose(d_part, s * d_full, rtol=1e-5, atol=1e-6, err_msg=k)
-            np.testing.assert_array_equal(np.asarray(plain.params[k]),
-                                          np.asarray(full.params[k]))
         for a, b in zip(jax.tree.leaves(part.opt_state), jax.tree.leaves(full.opt_state),
                         strict=True):  # the moments do not depend on the rate
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -196,6 +196,16 @@ def test_stream_ending_during_bootstrap_says_what_it_needs(cache, tmp_path):
     assert "bootstrap" in line and "after 4 timestep" in line and "at least 8" in line
 
 
+def test_bad_refine_rate_is_refused_when_the_config_is_built():
+    """Before any stream, not after it when the refinement would start."""
+    from jaxrig import pipeline as pl
+
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match=r"refine_lr_final.*\(0, 1\]"):
+            pl.PipelineConfig(refine_lr_final=bad)
+    assert pl.PipelineConfig(refine_lr_final=1.0).refine_lr_final == 1.0
+
+
 def test_pipeline_empty_stream_raises():
     from jaxrig import pipeline as pl
 
