@@ -100,8 +100,8 @@ def _mat(p7):
     return np.asarray(jaxlie.SE3(jnp.asarray(p7)).as_matrix())
 
 
-def _insert_fn(max_samples):
-    cfg = sampling.InsertConfig(max_samples=max_samples)
+def _insert_fn(max_samples, tau_a):
+    cfg = sampling.InsertConfig(max_samples=max_samples, tau_a=tau_a)
     return jax.jit(lambda g, *a: sampling.insert_timestep(g, *a, config=cfg))
 
 
@@ -235,9 +235,10 @@ def pose_errors(est, gt, central, rel_est, rel_gt):
     return out
 
 
-def _psnr_test(state, test_poses, test_images, intr, render_test):
+def _psnr_test(state, test_poses, test_images, intr, render_test, save_dir="", tag=""):
     """Held-out PSNR: ``(mean over all views, [mean over the K cameras per test
-    timestep])``."""
+    timestep])``. ``save_dir``: also write each view as a PNG of ground truth | render |
+    absolute error ×4 (``{tag}_test{i}_cam{k}.png``)."""
     vals = []
     g = state.gaussians()
     w, h = test_images[0].shape[2], test_images[0].shape[1]
@@ -249,6 +250,14 @@ def _psnr_test(state, test_poses, test_images, intr, render_test):
         gt = imgs.astype(np.float32) / 255.0
         mse = np.mean((np.clip(np.asarray(rgb), 0, 1) - gt) ** 2, axis=(1, 2, 3))
         vals.append(-10 * np.log10(mse))
+        if save_dir:
+            os.makedirs(save_dir, exist_ok=True)
+            r = np.clip(np.asarray(rgb), 0, 1)
+            for cam in range(r.shape[0]):
+                err = np.clip(4.0 * np.abs(r[cam] - gt[cam]), 0, 1)
+                row = np.concatenate([gt[cam], r[cam], err], axis=1)
+                Image.fromarray((255 * row).astype(np.uint8)).save(
+                    os.path.join(save_dir, f"{tag}_test{len(vals) - 1}_cam{cam}.png"))
     return float(np.mean(vals)), [round(float(np.mean(v)), 3) for v in vals]
 
 
@@ -294,7 +303,7 @@ def run(args):
                            prune_max_radius=args.prune_max_radius * w,
                            background=(0.0, 0.0, 0.0), **gaussian_lrs(args.lrs))
     cap_kf = int(2 ** np.ceil(np.log2(len(train_t))))
-    insert_fn = _insert_fn(args.max_samples)
+    insert_fn = _insert_fn(args.max_samples, args.tau_a)
     step = opt.JitStep()
 
     @functools.partial(jax.jit, static_argnums=4)
@@ -339,13 +348,13 @@ def run(args):
                     st.keyframes, cam_from_central=jnp.asarray(rel, jnp.float32),
                     central_from_world=st.keyframes.central_from_world.at[slot].set(
                         jnp.asarray(c_from_w[t], jnp.float32)))
-                tmp, _ = _insert(insert_fn, dataclasses.replace(st, params=p, keyframes=kf_gt),
+                tmp, n_new = _insert(insert_fn, dataclasses.replace(st, params=p, keyframes=kf_gt),
                                  slot, images[t], depths[t], args.max_samples, args.sky_depth,
                                  render_fn)
                 st = opt.set_gaussians(st, tmp.gaussians())
             else:
-                st, _ = _insert(insert_fn, st, slot, images[t], depths[t], args.max_samples,
-                                args.sky_depth, render_fn)
+                st, n_new = _insert(insert_fn, st, slot, images[t], depths[t],
+                                    args.max_samples, args.sky_depth, render_fn)
             ss = s.add(ss, slot, sch.gt_spectral_pyramid(
                 jnp.asarray(images[t], jnp.float32) / 255.0, (4, 2, 1)))
             for _ in range(args.iters):
@@ -355,7 +364,7 @@ def run(args):
                 st, m = opt.capacity_step(step, st, kf, lvl, caps)
                 ss = upd(ss, kf, lvl, m["render_x"])
                 nsteps += 1
-            print(f"keyframe {slot} t={t} steps={nsteps} {time.time() - t0:.0f}s "
+            print(f"keyframe {slot} t={t} steps={nsteps} {time.time() - t0:.0f}s new={n_new} "
                   f"psnr={float(m['psnr']):.2f} level={lvl}", file=sys.stderr, flush=True)
         return st, ss, nsteps, time.time() - t0
 
@@ -443,7 +452,8 @@ def run(args):
     if "onthefly" in args.figures:
         for sched in {"both": (True, False), "on": (True,), "off": (False,)}[args.scheduling]:
             st, ss, n, secs = stream(base, sched, args.seed)
-            p, per_t = _psnr_test(st, test_poses, test_images, intr, render_test)
+            p, per_t = _psnr_test(st, test_poses, test_images, intr, render_test,
+                                  args.save_renders, f"onthefly_{'on' if sched else 'off'}")
             results[sched] = (st, n)
             _emit(figure="on_the_fly", scheduling=sched, frames=args.frames,
                   keyframes=len(train_t), test_views=len(test_t) * k, steps=n,
@@ -466,7 +476,9 @@ def run(args):
         for c in range(args.ceiling_factor):
             st, _ = opt.refine(step, st, chunk, jax.random.PRNGKey(100 + c), capacities=caps,
                                lr_schedule=lr_schedule, start=c * chunk)
-            p, per_t = _psnr_test(st, test_poses, test_images, intr, render_test)
+            p, per_t = _psnr_test(st, test_poses, test_images, intr, render_test,
+                                  args.save_renders if c + 1 == args.ceiling_factor else "",
+                                  f"ceiling{c + 1}")
             _emit(figure="ceiling", factor_done=c + 1, factor_target=args.ceiling_factor,
                   steps=(c + 1) * chunk, psnr_test=p,
                   psnr_test_per_timestep=dict(zip(map(int, test_t), per_t, strict=True)),
@@ -542,7 +554,8 @@ def run(args):
     _emit(figure="meta", uptime_str=subprocess.run(["uptime"], capture_output=True,
                                                    text=True).stdout.strip(),
           step_compiles_total=step._cache_size(), frames=args.frames, width=w, height=h,
-          scene_scale=scene_scale, max_samples=args.max_samples, lrs=args.lrs,
+          scene_scale=scene_scale, max_samples=args.max_samples, tau_a=args.tau_a,
+          lrs=args.lrs,
           gaussian_lrs={k: getattr(base, k) for k in _GAUSSIAN_LRS},
           prune_max_radius_frac=args.prune_max_radius, refine_lr_final=args.refine_lr_final)
 
@@ -552,7 +565,11 @@ def main():
     ap.add_argument("--scene_dir", required=True)
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--iters", type=int, default=10)
-    ap.add_argument("--max_samples", type=int, default=1024)
+    ap.add_argument("--max_samples", type=int, default=None,
+                    help="insertion: candidates per camera and keyframe (default: the "
+                         "product's)")
+    ap.add_argument("--tau_a", type=float, default=None,
+                    help="insertion threshold on P_a (Eq. 4; default: the product's)")
     ap.add_argument("--capacity", type=int, default=65536)
     ap.add_argument("--fill_stride", type=int, default=5)
     ap.add_argument("--sky_depth", type=float, default=300.0)
@@ -580,6 +597,9 @@ def main():
     ap.add_argument("--lrs", default="default", choices=("default", "peer"),
                     help="Gaussian learning rates: configs/default.py's (the product's) or "
                          "OptimConfig's defaults (the peer's)")
+    ap.add_argument("--save_renders", default="",
+                    help="on_the_fly / ceiling (last factor): write every held-out view as "
+                         "a PNG (ground truth | render | error x4) into this folder")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scheduling", default="both", choices=("both", "on", "off"),
                     help="on_the_fly figure: which scheduler settings to run")
@@ -590,6 +610,10 @@ def main():
         args.prune_max_radius = product.prune_max_radius_frac
     if args.refine_lr_final is None:
         args.refine_lr_final = product.refine_lr_final
+    if args.max_samples is None:
+        args.max_samples = product.insert.max_samples
+    if args.tau_a is None:
+        args.tau_a = product.insert.tau_a
     gt = os.path.join(args.scene_dir, "gt", "rig.json")
     if not os.path.isfile(gt):  # one clear line, not a traceback
         ap.exit(2, f"error: {gt} not found: --scene_dir must be a scene written by "

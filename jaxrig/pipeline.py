@@ -39,7 +39,7 @@ import time
 import warnings
 import weakref
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -108,6 +108,12 @@ class DepthSettings:
     points (2nd/98th percentile of their z in every camera, widened by ``widen``).
     """
 
+    source: str = "sweep"
+    """``"sweep"``: the plane sweep (the method). ``"gt"``: oracle depth, the scene's
+    ground-truth depth maps (``SCENE/gt/depth``; sky, depth inf, is unmeasured and gets the
+    fill's sky depth), confidence 1 — a diagnostic that isolates the mapping from the depth
+    estimate, with ``pose_source="gt"`` only (ground-truth depth is metric; tracked poses
+    are at the bootstrap's scale)."""
     prev_keyframes: int = 2
     num_depths: int = 48
     num_fine: int = 9
@@ -176,7 +182,8 @@ class PipelineConfig:
     track: Any = None
     """``jaxrig.tracking.TrackConfig`` (None: its defaults)."""
     depth: DepthSettings = DepthSettings()
-    insert: sampling.InsertConfig = sampling.InsertConfig(max_samples=2048)
+    insert: sampling.InsertConfig = sampling.InsertConfig(max_samples=2048, tau_a=0.1)
+    """LoG insertion (``tau_a = 0.1``: `configs/default.py` gives why and the figures)."""
     optim: opt.OptimConfig = opt.OptimConfig(lod_factors=(4, 2, 1), prune_every=50)
     scheduler: sch.SchedulerConfig = sch.SchedulerConfig()
     prune_max_radius_frac: float = 0.0
@@ -211,6 +218,13 @@ class PipelineConfig:
     results). 0: never."""
 
     def __post_init__(self):
+        if self.depth.source not in ("sweep", "gt"):
+            raise ValueError("PipelineConfig.depth.source (config.depth.source) must be "
+                             f"'sweep' or 'gt', got {self.depth.source!r}")
+        if self.depth.source == "gt" and self.pose_source != "gt":
+            raise ValueError("config.depth.source='gt' (oracle depth) needs "
+                             "config.pose.source='gt': ground-truth depth is metric, tracked "
+                             "poses are at the bootstrap's scale")
         # checked here, before a stream, not when the refinement starts after it
         try:
             opt.refine_schedule(1, self.refine_lr_final)
@@ -315,6 +329,15 @@ def keyframe_depth(
         )
 
     return jax.vmap(one)(images, intrinsics, cam_from_world, src_img, src_k, src_pose, valid)
+
+
+class OracleDepth(NamedTuple):
+    """``depth.source="gt"``: the fields of `jaxrig.depth.DepthResult` that insertion
+    uses, ``[K, H, W]`` each."""
+
+    depth: Array
+    confidence: Array
+    valid: Array
 
 
 def _block_inv_depth(depth: Array, valid: Array, b: int) -> tuple[Array, Array]:
@@ -1426,6 +1449,15 @@ class Pipeline:
         return dataclasses.replace(state, optim=optim, sched=sched,
                                    kf_timestep=pad(state.kf_timestep, -1))
 
+    def _gt_depth(self, index: int) -> OracleDepth:
+        """``depth.source="gt"``: every camera's ground-truth depth at frame ``index``
+        (finite and positive: valid, confidence 1; sky: unmeasured)."""
+        d = np.stack([self.gt.depth(n, index) for n in self.names]).astype(np.float32)
+        valid = np.isfinite(d) & (d > 0)
+        return OracleDepth(depth=jnp.asarray(np.where(valid, d, 0.0)),
+                          confidence=jnp.asarray(valid.astype(np.float32)),
+                          valid=jnp.asarray(valid))
+
     def _ensure_free(self, g: Gaussians, need: int) -> Gaussians:
         free = g.capacity - int(jnp.sum(g.alive))
         if free >= need:
@@ -1450,8 +1482,11 @@ class Pipeline:
         dargs = self._depth_args(optim, slot, images_u8)
         images, cams = dargs[0], dargs[2]
         hi = self.depth_range[1]
-        self._await_compile(("depth",))
-        dres = st.depth(*dargs)
+        if c.depth.source == "gt":
+            dres = self._gt_depth(int(frame.index))
+        else:
+            self._await_compile(("depth",))
+            dres = st.depth(*dargs)
         jax.block_until_ready(dres.depth)
         ms["depth"] = 1e3 * (time.perf_counter() - t0)
         _debug("depth", ms)
@@ -1564,7 +1599,8 @@ class Pipeline:
         rgb = jnp.zeros((k, self.height, self.width, 3), jnp.float32)
         alpha = jnp.zeros((k, self.height, self.width), jnp.float32)
         sky = jnp.float32(1.0)
-        pre.submit(("depth",), lambda: st.depth.lower(*dargs).compile())
+        if self.config.depth.source != "gt":
+            pre.submit(("depth",), lambda: st.depth.lower(*dargs).compile())
         pre.submit(("insert",), lambda: st.insert.lower(
             g, images, cams, intr, rgb, dres.depth, dres.confidence, dres.valid).compile())
         pre.submit(("fill",), lambda: st.fill.lower(

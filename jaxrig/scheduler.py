@@ -50,6 +50,12 @@ weights did not help: held-out PSNR 25.41 / 25.29 / 25.29 / 24.43 / 23.99 dB for
 power 0 (uniform draws, the LOD test kept) / 0.5 / 1 / 4 / 8. Drawing the newest
 keyframe with probability 0.2 on top (the on-the-fly peer's rule) gave 25.19 against
 25.66 dB: steps moved to the newest keyframes cost the older views more than they gain.
+Weights further divided by ``(1 + steps) ** b`` (so every keyframe ends with about the
+same number of steps, the newest ones taking most of their own 10) gave, on the oracle
+on-the-fly figure (`experiments.bench_optimize`, 60 timesteps, 530 steps), 28.02 / 27.88
+dB for b = 1 / 2 against 28.47 dB: the first test views lost 2.6 dB (t4: 31.7 -> 29.1)
+and the last ones gained nothing (t52: 25.7 -> 25.5 / 26.0), so the end of the stream is
+not short of steps.
 
 ``scheduling=False`` is the ablation: uniform sampling over valid keyframes and a fixed
 LOD schedule (one level finer after every ``steps_per_level`` steps of that keyframe).

@@ -553,3 +553,28 @@ def test_iters_per_frame_optimises_on_non_keyframe_training_timesteps(cache, tmp
     # iters_per_keyframe 3 (tiny) x 2 keyframes + 2 x 1 frame + 3 refinement steps
     assert m["train_steps"] == 2 * 3 + 1 * 2 + 3
     assert m["frame_optimization_ms"] > 0
+
+
+def test_oracle_depth_is_the_scenes_ground_truth(tiny_run, cache):
+    """``depth.source="gt"``: each camera's depth map read back as np.load gives it,
+    sky (inf) unmeasured; refused with tracked poses (metric depth, bootstrap scale)."""
+    from jaxrig import pipeline as pl
+    from jaxrig.io import read_ground_truth
+
+    (scene,) = [d for d in cache.iterdir() if d.is_dir()]
+    names = sorted(d.name for d in (scene / "gt" / "depth").iterdir())
+    gt = read_ground_truth(str(scene), cameras=names)
+    cfg = pl.PipelineConfig(pose_source="gt", prewarm=False,
+                            depth=pl.DepthSettings(source="gt"))
+    p = pl.Pipeline(cfg, names, [(64, 48)] * len(names), ground_truth=gt)
+    d = p._gt_depth(1)
+    for k, n in enumerate(names):
+        ref = np.load(scene / "gt" / "depth" / n / "000001.npy")
+        ok = np.isfinite(ref) & (ref > 0)
+        np.testing.assert_array_equal(np.asarray(d.valid[k]), ok)
+        np.testing.assert_array_equal(np.asarray(d.depth[k])[ok], ref[ok])
+        np.testing.assert_array_equal(np.asarray(d.confidence[k]), ok.astype(np.float32))
+    with pytest.raises(ValueError, match=r"depth.source='gt'.*pose.source='gt'"):
+        pl.PipelineConfig(pose_source="track", depth=pl.DepthSettings(source="gt"))
+    with pytest.raises(ValueError, match="'sweep' or 'gt'"):
+        pl.PipelineConfig(depth=pl.DepthSettings(source="mvs"))
