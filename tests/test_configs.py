@@ -66,3 +66,17 @@ def test_paper_tables_methods_start_from_the_reconstruct_config():
     assert ev._pipeline_config("no_camera_align", rs, rs.test_every, ref) == dataclasses.replace(
         full, align_cameras=False) == dataclasses.replace(
         common.pipeline_config(config), iters_per_keyframe=3, test_every=6, test_offset=3)
+
+
+def test_insertion_and_depth_source_reach_the_pipeline_config():
+    config = importlib.import_module("configs.default").get_config()
+    pc = common.pipeline_config(config)
+    assert (pc.insert.tau_a, pc.insert.max_samples) == (config.insert.tau_a,
+                                                        config.insert.max_samples)
+    assert pc.depth.source == "sweep"
+    config = importlib.import_module("configs.default_gt").get_config()
+    config.depth.source = "gt"
+    assert common.pipeline_config(config).depth.source == "gt"
+    config.pose.source = "track"  # GT depth is metric, tracked poses are not
+    with pytest.raises(ValueError, match=r"config\.depth\.source='gt'.*config\.pose\.source"):
+        common.pipeline_config(config)
