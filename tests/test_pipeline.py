@@ -64,13 +64,17 @@ def test_tiny_end_to_end_outputs(tiny_run):
     assert m["test_pose_align_steps"] == 0 and m["test_psnr_pose_aligned"] is None
     # oracle poses (refined photometrically): the central trajectory stays on the truth
     assert m["path_length"] > 0 and m["ate_percent"] < 0.5
-    # no recompilation per keyframe: one compile per LOD level of the training step
-    assert 1 <= m["compiles"]["train"] <= 2 and m["compiles"]["depth"] == 1
+    # no recompilation per keyframe: one compile of the training step per LOD level and
+    # bucket (tiny sizes its pair buckets from a first count; one may grow on overflow)
+    log = [json.loads(x) for x in (wd / "log.jsonl").read_text().splitlines()]
+    buckets = {(lvl, r["pair_capacity"][lvl], r["visible_capacity"][lvl])
+               for r in log for lvl in r["pair_capacity"]}
+    assert 1 <= m["compiles"]["train"] <= len(buckets) <= 2 * 2, buckets
+    assert m["compiles"]["depth"] == 1
     assert (wd / "config.json").is_file()
     # the valve did not fire (a few thousand mappings, far under half of the limit)
     assert m["jit_maps"]["cache_clears"] == []
     assert m["jit_maps"]["peak"] > 0 or not sys.platform.startswith("linux")
-    log = [json.loads(x) for x in (wd / "log.jsonl").read_text().splitlines()]
     assert [r["timestep"] for r in log] == [0, 1, 3]
     assert all("ms_optimization" in r and "gaussians" in r for r in log)
     assert "test PSNR" in proc.stdout  # the final table
