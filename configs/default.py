@@ -67,15 +67,12 @@ def get_config() -> ml_collections.ConfigDict:
 
     config.insert = ml_collections.ConfigDict()
     config.insert.max_samples = 2048  # per camera and keyframe (the top-P_a candidates)
-    # Candidate threshold on P_a (Eq. 4). The paper's 0.2, with our Eq. 5 P, passes only
+    # Candidate threshold on P_a (Eq. 4), the paper's 0.2. With our Eq. 5 P it passes only
     # strong edges: views that see close up what earlier keyframes saw from afar keep the
     # earlier, larger Gaussians and stay blurred (`jaxrig.sampling.InsertConfig.tau_a`).
-    # At 0.1 every camera fills its max_samples. Street/front3, 60 timesteps, 0.2 -> 0.1:
-    # default run 26.48 -> 27.04 dB, SSIM 0.765 -> 0.790, 93 k -> 167 k Gaussians, 3.2 ->
-    # 3.9 s per keyframe (one 2-core EPYC); data.scene_seed=1 25.16 -> 25.82 dB, SSIM
-    # 0.720 -> 0.745; oracle poses and depth (`experiments.bench_optimize`, 530 steps)
-    # 28.64 -> 29.66 dB. Lower (0.05) inserts the same samples: the cap binds.
-    config.insert.tau_a = 0.1
+    # `configs/default_dense.py` lowers it to 0.1 (+0.6 dB, 1.8x the Gaussians, and over
+    # the 5-minute budget of this job on a slow 2-core CPU); its docstring has the figures.
+    config.insert.tau_a = 0.2
     config.insert.tau_d = 0.1
 
     config.optim = ml_collections.ConfigDict()
@@ -109,10 +106,11 @@ def get_config() -> ml_collections.ConfigDict:
         means=1e-4, log_scales=0.015, quats=3e-3, opacity=0.1, sh_dc=0.01, sh_rest=2.5e-4,
         pose_trans=1e-4, pose_rot=1e-4, rel_trans=1e-4, rel_rot=1e-4, exposure=5e-4))
     config.optim.sh_degree = 0
-    # One capacity bucket for the whole default run (167 k Gaussians at the end): every
-    # growth recompiles the training step (one compile per LOD level, ~50 s each at load 9
-    # on 2 cores).
-    config.optim.gaussian_capacity = 262144
+    # One capacity bucket for the whole default run: every growth recompiles the training
+    # step (one compile per LOD level, ~50 s each at load 9 on 2 cores). Each step also
+    # projects every slot to find the visible ones: at 262144 the default run took 54 s
+    # longer (cold, same Gaussians).
+    config.optim.gaussian_capacity = 131072
     # Starting (tile, Gaussian) pair capacity per camera at full resolution (LOD level
     # with factor n starts at this / n); a step that needs more is redone exactly with
     # the next power-of-two bucket (one ~25 s compile each). 0: size every level from a

@@ -184,8 +184,7 @@ class PipelineConfig:
     track: Any = None
     """``jaxrig.tracking.TrackConfig`` (None: its defaults)."""
     depth: DepthSettings = DepthSettings()
-    insert: sampling.InsertConfig = sampling.InsertConfig(max_samples=2048, tau_a=0.1)
-    """LoG insertion (``tau_a = 0.1``: `configs/default.py` gives why and the figures)."""
+    insert: sampling.InsertConfig = sampling.InsertConfig(max_samples=2048)
     optim: opt.OptimConfig = opt.OptimConfig(lod_factors=(4, 2, 1), prune_every=50)
     scheduler: sch.SchedulerConfig = sch.SchedulerConfig()
     prune_max_radius_frac: float = 0.0

@@ -80,8 +80,8 @@ class InsertConfig:
     ``P`` (Eq. 5 as above) it passes only strong edges: a view that sees close up what
     earlier keyframes saw from afar (a rig driving forward) is covered by their larger
     Gaussians, renders blurred, and still has few candidates (0.7 % of the pixels of a
-    blurred held-out view of the default scene at ``P_a > 0.2``, 7 % at 0.1). The
-    product's configs use 0.1 (``configs/default.py`` gives the figures)."""
+    blurred held-out view of the default scene at ``P_a > 0.2``, 7 % at 0.1).
+    ``configs/default_dense.py`` uses 0.1 and gives the figures."""
     sigma: float = 1.0
     """Standard deviation of the LoG / blur Gaussian, pixels."""
     norm: str = "l1"

@@ -9,8 +9,8 @@ from experiments import common
 from jaxrig import optimize as opt
 
 
-@pytest.mark.parametrize("name", ["default", "default_gt", "street", "aerial", "tiny",
-                                  "tiny_track"])
+@pytest.mark.parametrize("name", ["default", "default_gt", "default_dense", "street", "aerial",
+                                  "tiny", "tiny_track"])
 def test_every_config_builds_a_pipeline_config(name):
     config = importlib.import_module(f"configs.{name}").get_config()
     pc = common.pipeline_config(config)
@@ -80,3 +80,13 @@ def test_insertion_and_depth_source_reach_the_pipeline_config():
     config.pose.source = "track"  # GT depth is metric, tracked poses are not
     with pytest.raises(ValueError, match=r"config\.depth\.source='gt'.*config\.pose\.source"):
         common.pipeline_config(config)
+
+
+def test_dense_variant_changes_only_the_insertion_threshold_and_capacity():
+    base = common.pipeline_config(importlib.import_module("configs.default").get_config())
+    dense = common.pipeline_config(
+        importlib.import_module("configs.default_dense").get_config())
+    assert dense.insert.tau_a == 0.1 < base.insert.tau_a
+    assert dense == dataclasses.replace(
+        base, insert=dataclasses.replace(base.insert, tau_a=0.1),
+        gaussian_capacity=dense.gaussian_capacity)
