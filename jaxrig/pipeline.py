@@ -113,9 +113,10 @@ class DepthSettings:
     ground-truth depth maps (``SCENE/gt/depth``; sky, depth inf, is unmeasured and gets the
     fill's sky depth), confidence 1 — a diagnostic that isolates the mapping from the depth
     estimate, with ``pose_source="gt"`` only (ground-truth depth is metric; tracked poses
-    are at the bootstrap's scale). ``configs/default_gt.py`` (street/front3, 60 timesteps,
-    53 keyframes): held-out PSNR / SSIM 28.29 dB / 0.824 with the sweep, 28.08 / 0.823
-    with ground-truth depth, so the sweep costs the mapping nothing there."""
+    are at the bootstrap's scale). ``configs/default_gt.py`` with ``insert.tau_a=0.1``
+    (street/front3, 60 timesteps, 53 keyframes): held-out PSNR / SSIM 28.29 dB / 0.824
+    with the sweep, 28.08 / 0.823 with ground-truth depth, so the sweep costs the mapping
+    nothing there."""
     prev_keyframes: int = 2
     num_depths: int = 48
     num_fine: int = 9
