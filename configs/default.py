@@ -67,11 +67,19 @@ def get_config() -> ml_collections.ConfigDict:
 
     config.insert = ml_collections.ConfigDict()
     config.insert.max_samples = 2048  # per camera and keyframe (the top-P_a candidates)
-    # Candidate threshold on P_a (Eq. 4), the paper's 0.2. With our Eq. 5 P it passes only
-    # strong edges: views that see close up what earlier keyframes saw from afar keep the
-    # earlier, larger Gaussians and stay blurred (`jaxrig.sampling.InsertConfig.tau_a`).
-    # `configs/default_dense.py` lowers it to 0.1 (+0.6 dB, 1.8x the Gaussians, and over
-    # the 5-minute budget of this job on a slow 2-core CPU); its docstring has the figures.
+    # Candidates: the on-the-fly peer's stochastic draw, a pixel with probability
+    # min(gain * P_a, 1) (P_a: Eq. 4 against the render; the draw's key depends on the
+    # seed and the keyframe slot only). The paper's deterministic P_a > tau_a (0.2) passes
+    # only strong edges with our Eq. 5 P: views that see close up what earlier keyframes
+    # saw from afar keep the earlier, larger Gaussians and stay blurred, while the draw
+    # also samples moderate texture, with Gaussians sized by its P (Eq. 6). Default job
+    # (street/front3, 60 timesteps, same 2-core EPYC, both caches empty): threshold 0.2 ->
+    # draw with gain 1 / 2: 26.48 -> 27.99 / 28.25 dB, SSIM 0.765 -> 0.826 / 0.827, 93 k ->
+    # 142 k / 172 k Gaussians, 218 -> 279 / 283 s. `configs/default_threshold.py` is the
+    # paper's rule (its docstring has the oracle figures). tau_a is used only without the
+    # draw.
+    config.insert.stochastic = True
+    config.insert.gain = 2.0
     config.insert.tau_a = 0.2
     config.insert.tau_d = 0.1
 
@@ -106,11 +114,12 @@ def get_config() -> ml_collections.ConfigDict:
         means=1e-4, log_scales=0.015, quats=3e-3, opacity=0.1, sh_dc=0.01, sh_rest=2.5e-4,
         pose_trans=1e-4, pose_rot=1e-4, rel_trans=1e-4, rel_rot=1e-4, exposure=5e-4))
     config.optim.sh_degree = 0
-    # One capacity bucket for the whole default run: every growth recompiles the training
-    # step (one compile per LOD level, ~50 s each at load 9 on 2 cores). Each step also
-    # projects every slot to find the visible ones: at 262144 the default run took 54 s
-    # longer (cold, same Gaussians).
-    config.optim.gaussian_capacity = 131072
+    # One capacity bucket for the whole default run (172 k Gaussians): every growth
+    # recompiles the training step (one compile per LOD level, ~50 s each at load 9 on 2
+    # cores). Each step also projects every slot to find the visible ones: with the
+    # threshold insertion's 93 k Gaussians, 262144 instead of 131072 made the default run
+    # 54 s longer (cold).
+    config.optim.gaussian_capacity = 262144
     # Starting (tile, Gaussian) pair capacity per camera at full resolution (LOD level
     # with factor n starts at this / n); a step that needs more is redone exactly with
     # the next power-of-two bucket (one ~25 s compile each). 0: size every level from a

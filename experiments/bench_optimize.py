@@ -100,9 +100,10 @@ def _mat(p7):
     return np.asarray(jaxlie.SE3(jnp.asarray(p7)).as_matrix())
 
 
-def _insert_fn(max_samples, tau_a):
-    cfg = sampling.InsertConfig(max_samples=max_samples, tau_a=tau_a)
-    return jax.jit(lambda g, *a: sampling.insert_timestep(g, *a, config=cfg))
+def _insert_fn(max_samples, tau_a, stochastic=False, gain=2.0):
+    cfg = sampling.InsertConfig(max_samples=max_samples, tau_a=tau_a, stochastic=stochastic,
+                                gain=gain)
+    return jax.jit(lambda g, *a, key=None: sampling.insert_timestep(g, *a, config=cfg, key=key))
 
 
 _count = jax.jit(opt.keyframe_intersections, static_argnums=2)
@@ -121,7 +122,8 @@ def _insert(insert_fn, state, slot, images_u8, depth, max_samples, sky_depth, re
     conf = np.ones_like(d)
     g, cnt = sampling.insert_with_growth(
         insert_fn, state.gaussians(), img, mats, kf.intrinsics, jnp.clip(renders, 0, 1),
-        jnp.asarray(d), jnp.asarray(conf), num_cameras=img.shape[0], max_samples=max_samples)
+        jnp.asarray(d), jnp.asarray(conf), num_cameras=img.shape[0], max_samples=max_samples,
+        key=jax.random.PRNGKey(int(slot)))
     g, nfill = _fill(g, images_u8, depth, np.asarray(cams), kf.intrinsics, alpha,
                      FILL_STRIDE, sky_depth)
     return opt.set_gaussians(state, g), int(jnp.sum(cnt.inserted)) + nfill
@@ -303,7 +305,8 @@ def run(args):
                            prune_max_radius=args.prune_max_radius * w,
                            background=(0.0, 0.0, 0.0), **gaussian_lrs(args.lrs))
     cap_kf = int(2 ** np.ceil(np.log2(len(train_t))))
-    insert_fn = _insert_fn(args.max_samples, args.tau_a)
+    insert_fn = _insert_fn(args.max_samples, args.tau_a, bool(args.stochastic),
+                           args.gain)
     step = opt.JitStep()
 
     @functools.partial(jax.jit, static_argnums=4)
@@ -555,7 +558,7 @@ def run(args):
                                                    text=True).stdout.strip(),
           step_compiles_total=step._cache_size(), frames=args.frames, width=w, height=h,
           scene_scale=scene_scale, max_samples=args.max_samples, tau_a=args.tau_a,
-          lrs=args.lrs,
+          stochastic=bool(args.stochastic), gain=args.gain, lrs=args.lrs,
           gaussian_lrs={k: getattr(base, k) for k in _GAUSSIAN_LRS},
           prune_max_radius_frac=args.prune_max_radius, refine_lr_final=args.refine_lr_final)
 
@@ -570,6 +573,11 @@ def main():
                          "product's)")
     ap.add_argument("--tau_a", type=float, default=None,
                     help="insertion threshold on P_a (Eq. 4; default: the product's)")
+    ap.add_argument("--stochastic", type=int, default=None,
+                    help="insertion: 1 = the peer's draw U < min(gain P_a, 1), 0 = P_a > tau_a "
+                         "(default: the product's)")
+    ap.add_argument("--gain", type=float, default=None,
+                    help="density of the --stochastic draw (default: the product's)")
     ap.add_argument("--capacity", type=int, default=65536)
     ap.add_argument("--fill_stride", type=int, default=5)
     ap.add_argument("--sky_depth", type=float, default=300.0)
@@ -614,6 +622,10 @@ def main():
         args.max_samples = product.insert.max_samples
     if args.tau_a is None:
         args.tau_a = product.insert.tau_a
+    if args.stochastic is None:
+        args.stochastic = int(product.insert.stochastic)
+    if args.gain is None:
+        args.gain = product.insert.gain
     gt = os.path.join(args.scene_dir, "gt", "rig.json")
     if not os.path.isfile(gt):  # one clear line, not a traceback
         ap.exit(2, f"error: {gt} not found: --scene_dir must be a scene written by "

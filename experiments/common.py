@@ -172,6 +172,8 @@ def pipeline_config(config):
             source=str(c.depth.get("source", "sweep"))),
         insert=sampling.InsertConfig(max_samples=int(c.insert.max_samples),
                                      tau_a=float(c.insert.tau_a), tau_d=float(c.insert.tau_d),
+                                     stochastic=bool(c.insert.get("stochastic", False)),
+                                     gain=float(c.insert.get("gain", 2.0)),
                                      merge=not ab.no_merging),
         optim=optim,
         scheduler=sch.SchedulerConfig(num_levels=len(c.optim.lod_factors),

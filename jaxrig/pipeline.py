@@ -185,7 +185,9 @@ class PipelineConfig:
     track: Any = None
     """``jaxrig.tracking.TrackConfig`` (None: its defaults)."""
     depth: DepthSettings = DepthSettings()
-    insert: sampling.InsertConfig = sampling.InsertConfig(max_samples=2048)
+    insert: sampling.InsertConfig = sampling.InsertConfig(max_samples=2048, stochastic=True)
+    """Insertion settings; the stochastic candidate draw, as ``configs/default.py`` (whose
+    comment has the figures against the paper's threshold)."""
     optim: opt.OptimConfig = opt.OptimConfig(lod_factors=(4, 2, 1), prune_every=50)
     scheduler: sch.SchedulerConfig = sch.SchedulerConfig()
     prune_max_radius_frac: float = 0.0
@@ -227,6 +229,9 @@ class PipelineConfig:
             raise ValueError("config.depth.source='gt' (oracle depth) needs "
                              "config.pose.source='gt': ground-truth depth is metric, tracked "
                              "poses are at the bootstrap's scale")
+        if self.insert.stochastic and not self.insert.gain > 0:
+            raise ValueError("PipelineConfig.insert.gain (config.insert.gain) must be > 0 "
+                             f"with config.insert.stochastic=True, got {self.insert.gain}")
         # checked here, before a stream, not when the refinement starts after it
         try:
             opt.refine_schedule(1, self.refine_lr_final)
@@ -1500,8 +1505,11 @@ class Pipeline:
         k = images.shape[0]
         g = self._ensure_free(g, k * c.insert.max_samples)
         self._await_compile(("insert",))
+        # The stochastic draw's key depends on the seed and the slot only, so that a
+        # resumed run inserts what an uninterrupted one does.
+        ikey = jax.random.fold_in(jax.random.PRNGKey(c.seed), slot)
         g, cnt = st.insert(g, images, cams, kf.intrinsics, renders, dres.depth,
-                           dres.confidence, dres.valid)
+                           dres.confidence, dres.valid, key=ikey)
         n_fill = 0
         if c.depth.fill_stride > 0 and slot > 0:  # keyframe 0 has no temporal stereo
             s_ = c.depth.fill_stride
@@ -1604,7 +1612,8 @@ class Pipeline:
         if self.config.depth.source != "gt":
             pre.submit(("depth",), lambda: st.depth.lower(*dargs).compile())
         pre.submit(("insert",), lambda: st.insert.lower(
-            g, images, cams, intr, rgb, dres.depth, dres.confidence, dres.valid).compile())
+            g, images, cams, intr, rgb, dres.depth, dres.confidence, dres.valid,
+            key=jax.random.PRNGKey(0)).compile())
         pre.submit(("fill",), lambda: st.fill.lower(
             g, images, cams, intr, alpha, dres.depth, dres.valid, sky).compile())
 

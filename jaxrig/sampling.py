@@ -10,7 +10,8 @@ Section 3.2 of the paper, Eq. 4–8, for one rig timestep:
   (edge-repeating) borders — the same operator as ``scipy.ndimage.gaussian_laplace``.
 * **Eq. 4** ``P_a = max(P(I) − P(Ĩ), 0)`` against the render ``Ĩ`` of the current model;
   a pixel is a candidate where ``P_a > τ_a`` (``tau_a = 0.2``), or, with
-  ``stochastic=True`` (the peer's variant), where ``U < min(2 P_a, 1)`` for ``U ~ U(0, 1)``.
+  ``stochastic=True`` (the peer's variant), where ``U < min(g P_a, 1)`` for ``U ~ U(0, 1)``
+  (``gain`` g: the peer's 2).
 * **Eq. 6** scale ``S = d / (2 √P(I) f)`` with ``d`` the distance from the camera centre
   to the new mean (not z-depth) and ``f = (fx + fy) / 2``: an isotropic Gaussian whose
   image-space standard deviation is ``1 / (2 √P)`` pixels.
@@ -80,14 +81,18 @@ class InsertConfig:
     ``P`` (Eq. 5 as above) it passes only strong edges: a view that sees close up what
     earlier keyframes saw from afar (a rig driving forward) is covered by their larger
     Gaussians, renders blurred, and still has few candidates (0.7 % of the pixels of a
-    blurred held-out view of the default scene at ``P_a > 0.2``, 7 % at 0.1).
-    ``configs/default_dense.py`` uses 0.1 and gives the figures."""
+    blurred held-out view of the default scene at ``P_a > 0.2``, 7 % at 0.1). The
+    product's configs use ``stochastic`` instead; ``configs/default_threshold.py`` is this
+    rule and gives the figures of both."""
     sigma: float = 1.0
     """Standard deviation of the LoG / blur Gaussian, pixels."""
     norm: str = "l1"
     """Norm over RGB in Eq. 5: ``"l1"`` or ``"l2"``."""
     stochastic: bool = False
-    """Peer's variant: candidate where ``U < min(2 P_a, 1)`` instead of ``P_a > tau_a``."""
+    """Peer's variant: candidate where ``U < min(gain P_a, 1)`` (``gain``: the peer's 2)
+    instead of ``P_a > tau_a``."""
+    gain: float = 2.0
+    """Density of the stochastic draw (candidates per pixel ``min(gain P_a, 1)``)."""
     max_samples: int = 4096
     """Static per-camera candidate buffer (top ``P_a``); the rest are counted as capped."""
     merge: bool = True
@@ -261,7 +266,7 @@ def _camera_samples(filtered, depth, conf, valid, intr, world_from_cam, cfg, key
     h, w = p_img.shape
     if cfg.stochastic:
         u = jax.random.uniform(key, (h, w))
-        cand = u < jnp.minimum(2.0 * p_a, 1.0)
+        cand = u < jnp.minimum(cfg.gain * p_a, 1.0)
     else:
         cand = p_a > cfg.tau_a
     cand = cand & (p_img > 0)

@@ -9,7 +9,7 @@ from experiments import common
 from jaxrig import optimize as opt
 
 
-@pytest.mark.parametrize("name", ["default", "default_gt", "default_dense", "street", "aerial",
+@pytest.mark.parametrize("name", ["default", "default_gt", "default_threshold", "street", "aerial",
                                   "tiny", "tiny_track"])
 def test_every_config_builds_a_pipeline_config(name):
     config = importlib.import_module(f"configs.{name}").get_config()
@@ -73,6 +73,15 @@ def test_insertion_and_depth_source_reach_the_pipeline_config():
     pc = common.pipeline_config(config)
     assert (pc.insert.tau_a, pc.insert.max_samples) == (config.insert.tau_a,
                                                         config.insert.max_samples)
+    assert (pc.insert.stochastic, pc.insert.gain) == (config.insert.stochastic,
+                                                      config.insert.gain)
+    config.insert.stochastic, config.insert.gain = True, 0.75
+    assert common.pipeline_config(config).insert == dataclasses.replace(
+        pc.insert, stochastic=True, gain=0.75)
+    config.insert.gain = 0.0
+    with pytest.raises(ValueError, match=r"config\.insert\.gain"):
+        common.pipeline_config(config)
+    config.insert.stochastic, config.insert.gain = False, 2.0
     assert pc.depth.source == "sweep"
     config = importlib.import_module("configs.default_gt").get_config()
     config.depth.source = "gt"
@@ -82,11 +91,12 @@ def test_insertion_and_depth_source_reach_the_pipeline_config():
         common.pipeline_config(config)
 
 
-def test_dense_variant_changes_only_the_insertion_threshold_and_capacity():
+def test_threshold_variant_changes_only_the_candidate_rule_and_capacity():
     base = common.pipeline_config(importlib.import_module("configs.default").get_config())
-    dense = common.pipeline_config(
-        importlib.import_module("configs.default_dense").get_config())
-    assert dense.insert.tau_a == 0.1 < base.insert.tau_a
-    assert dense == dataclasses.replace(
-        base, insert=dataclasses.replace(base.insert, tau_a=0.1),
-        gaussian_capacity=dense.gaussian_capacity)
+    paper = common.pipeline_config(
+        importlib.import_module("configs.default_threshold").get_config())
+    assert base.insert.stochastic and not paper.insert.stochastic
+    assert paper.insert.tau_a == 0.2  # the paper's threshold
+    assert paper == dataclasses.replace(
+        base, insert=dataclasses.replace(base.insert, stochastic=False),
+        gaussian_capacity=paper.gaussian_capacity)

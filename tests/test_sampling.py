@@ -265,10 +265,12 @@ def test_stochastic_variant_draws_about_the_expected_number():
     args = (jnp.asarray(img[None]), np.eye(4, dtype=np.float32)[None], _intr(1),
             jnp.zeros((1, H, W, 3)), np.full((1, H, W), 5.0, np.float32),
             np.ones((1, H, W), np.float32))
-    _, c = _insert(Gaussians.empty(4096), *args, config=cfg, key=jax.random.key(0))
     p = _scipy_log_prob(img, 1.0, "l1")
-    expected = np.minimum(2 * p, 1.0)[p > 0].sum()
-    sd = np.sqrt(expected)
-    assert abs(int(c.candidates[0]) - expected) < 5 * sd + 5
+    for gain in (2.0, 0.5):  # the peer's density and a sparser one
+        cfg = S.InsertConfig(stochastic=True, gain=gain)
+        _, c = _insert(Gaussians.empty(4096), *args, config=cfg, key=jax.random.key(0))
+        expected = np.minimum(gain * p, 1.0)[p > 0].sum()
+        sd = np.sqrt(expected)
+        assert abs(int(c.candidates[0]) - expected) < 5 * sd + 5
     with pytest.raises(ValueError, match="PRNG key"):
         S.insert_timestep(Gaussians.empty(16), *args, config=cfg)
