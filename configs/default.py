@@ -116,9 +116,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.optim.sh_degree = 0
     # One capacity bucket for the whole default run (172 k Gaussians): every growth
     # recompiles the training step (one compile per LOD level, ~50 s each at load 9 on 2
-    # cores). Each step also projects every slot to find the visible ones: with the
-    # threshold insertion's 93 k Gaussians, 262144 instead of 131072 made the default run
-    # 54 s longer (cold).
+    # cores). With the threshold insertion's 93 k Gaussians, 262144 instead of 131072 made
+    # the default job 54 s longer (cold, 2026-12-24), but not through the training step:
+    # with 90 k live Gaussians its time at the two capacities was within run-to-run noise
+    # (191 / 219 and 221 / 214 ms; the all-slot cull pass 4.6 / 9.7 ms of it).
     config.optim.gaussian_capacity = 262144
     # Starting (tile, Gaussian) pair capacity per camera at full resolution (LOD level
     # with factor n starts at this / n); a step that needs more is redone exactly with

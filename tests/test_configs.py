@@ -81,7 +81,6 @@ def test_insertion_and_depth_source_reach_the_pipeline_config():
     config.insert.gain = 0.0
     with pytest.raises(ValueError, match=r"config\.insert\.gain"):
         common.pipeline_config(config)
-    config.insert.stochastic, config.insert.gain = False, 2.0
     assert pc.depth.source == "sweep"
     config = importlib.import_module("configs.default_gt").get_config()
     config.depth.source = "gt"

@@ -261,7 +261,6 @@ def test_same_bucket_does_not_recompile():
 
 def test_stochastic_variant_draws_about_the_expected_number():
     img = _photo()[:, :W]
-    cfg = S.InsertConfig(stochastic=True)
     args = (jnp.asarray(img[None]), np.eye(4, dtype=np.float32)[None], _intr(1),
             jnp.zeros((1, H, W, 3)), np.full((1, H, W), 5.0, np.float32),
             np.ones((1, H, W), np.float32))
@@ -273,4 +272,4 @@ def test_stochastic_variant_draws_about_the_expected_number():
         sd = np.sqrt(expected)
         assert abs(int(c.candidates[0]) - expected) < 5 * sd + 5
     with pytest.raises(ValueError, match="PRNG key"):
-        S.insert_timestep(Gaussians.empty(16), *args, config=cfg)
+        S.insert_timestep(Gaussians.empty(16), *args, config=S.InsertConfig(stochastic=True))
