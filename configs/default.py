@@ -113,6 +113,11 @@ def get_config() -> ml_collections.ConfigDict:
     config.optim.lr = ml_collections.ConfigDict(dict(
         means=1e-4, log_scales=0.015, quats=3e-3, opacity=0.1, sh_dc=0.01, sh_rest=2.5e-4,
         pose_trans=1e-4, pose_rot=1e-4, rel_trans=1e-4, rel_rot=1e-4, exposure=5e-4))
+    # Pose-rate decay (`jaxrig.optimize.OptimConfig.pose_lr_tau` / ``rel_lr_tau``): each
+    # keyframe's central-pose rates times 1 / (1 + its steps / tau), the cam_from_central
+    # rates times 1 / (1 + step / tau); 0: constant rates.
+    config.optim.pose_lr_tau = 0.0
+    config.optim.rel_lr_tau = 0.0
     config.optim.sh_degree = 0
     # One capacity bucket for the whole default run (172 k Gaussians): every growth
     # recompiles the training step (one compile per LOD level, ~50 s each at load 9 on 2

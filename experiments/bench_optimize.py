@@ -204,10 +204,12 @@ def pose_errors(est, gt, central, rel_est, rel_gt):
     on the central cameras (`_align`) and applying it to every camera — the
     reconstruction's gauge (a common rigid / similarity offset the photometric loss
     cannot see) removed. Each: mean rotation angle (deg) and camera-centre distance
-    (cm) over all T x K cameras. ``rpe``: consecutive central keyframes' relative
-    motion error (gauge-free): mean, and RMSE (``*_rmse``, the convention of
-    `jaxrig.metrics` and evo). ``rel``: non-central cameras' cam_from_central
-    (``rel_est`` / ``rel_gt [K, 7]``) rotation angle and centre distance."""
+    (cm) over all T x K cameras, and the same over the central camera's trajectory
+    alone (``central_*``: what ``cam_from_central`` errors do not enter). ``rpe``:
+    consecutive central keyframes' relative motion error (gauge-free): mean, and RMSE
+    (``*_rmse``, the convention of `jaxrig.metrics` and evo). ``rel``: non-central
+    cameras' cam_from_central (``rel_est`` / ``rel_gt [K, 7]``) rotation angle and centre
+    distance."""
     e, g = _wfc(est), _wfc(gt)
     out = {}
     for mode in ("none", "se3", "sim3"):
@@ -216,9 +218,12 @@ def pose_errors(est, gt, central, rel_est, rel_gt):
             r, t, s = _align(e[:, central], g[:, central], mode == "sim3")
         c = s * e[..., :3, 3] @ r.T + t
         rot = r @ e[..., :3, :3]
+        dist = np.linalg.norm(c - g[..., :3, 3], axis=-1)  # [T, K]
         out[mode] = {
             "rot_deg": _mean_angle_deg(g[..., :3, :3], rot),
-            "centre_cm": float(100 * np.mean(np.linalg.norm(c - g[..., :3, 3], axis=-1))),
+            "centre_cm": float(100 * np.mean(dist)),
+            "central_rot_deg": _mean_angle_deg(g[:, central, :3, :3], rot[:, central]),
+            "central_centre_cm": float(100 * np.mean(dist[:, central])),
             "scale": float(s)}
     ec, gc = e[:, central], g[:, central]
     de = np.linalg.inv(ec[:-1]) @ ec[1:]
@@ -507,7 +512,9 @@ def run(args):
                                  "lr_pose_rot": args.lr_pose_rot,
                                  "lr_rel_rot": args.lr_rel_rot or args.lr_pose_rot,
                                  "lr_pose_trans": args.lr_pose_trans,
-                                 "lr_rel_trans": args.lr_rel_trans or args.lr_pose_trans})
+                                 "lr_rel_trans": args.lr_rel_trans or args.lr_pose_trans,
+                                 "pose_lr_tau": args.pose_lr_tau,
+                                 "rel_lr_tau": args.rel_lr_tau})
 
         def _est_poses(st):
             est = np.stack([np.asarray(opt.camera_poses(st.params, st.keyframes, slot))
@@ -597,6 +604,12 @@ def main():
                     help="pose figure: cam_from_central rotation lr (0: --lr_pose_rot)")
     ap.add_argument("--lr_rel_trans", type=float, default=0.0,
                     help="pose figure: cam_from_central translation lr (0: --lr_pose_trans)")
+    ap.add_argument("--pose_lr_tau", type=float, default=0.0,
+                    help="pose figure: each keyframe's central-pose rate times "
+                         "1 / (1 + its steps / tau) (0: constant)")
+    ap.add_argument("--rel_lr_tau", type=float, default=0.0,
+                    help="pose figure: the cam_from_central rate times "
+                         "1 / (1 + steps / tau) (0: constant)")
     ap.add_argument("--insert_gt_poses", type=int, default=0,
                     help="pose figure diagnostic: insert each keyframe's Gaussians from its "
                          "GT cameras (the optimisation still starts from the perturbed poses)")

@@ -40,7 +40,8 @@ _SEED = flags.DEFINE_integer("seed", 0, "RANSAC seed")
 _MAX_FRAMES = flags.DEFINE_integer(
     "max_frames", 0, "wait for up to this many frames when the first n_init do not determine "
     "the rig (no parallax, or a focal length's standard deviation above max_focal_std): "
-    "n_init, then n_init/2 more per attempt (0: 2 x n_init)")
+    "n_init, then n_init/2 more per attempt (0: 3 x n_init, the window the pipeline waits "
+    "for; street/helmet5 seed 1 needs 24 frames at n_init 8)")
 _CLOSE_LOOPS = flags.DEFINE_bool("close_loops", False,
                                   "link overlapping non-tree camera pairs before the joint BA")
 _REFINE = flags.DEFINE_bool("refine_observations", False, "re-locate observations on "
@@ -97,7 +98,7 @@ def main(argv):
     from jaxrig.io.tum import TumTrajectory, write_tum
 
     scene = os.path.abspath(argv[1])
-    max_frames = _MAX_FRAMES.value or 2 * _N_INIT.value
+    max_frames = _MAX_FRAMES.value or 3 * _N_INIT.value
     images, names, stamps = read_frames(scene, max(max_frames, _N_INIT.value), _STRIDE.value)
     cfg = bs.BootstrapConfig(n_init=_N_INIT.value, features=ft.FeatureConfig(
                                  _FEATURES.value, max_features=_MAX_FEATURES.value,

@@ -153,6 +153,8 @@ def pipeline_config(config):
                             prune_every=int(c.optim.prune_every),
                             optimize_poses=bool(c.optim.optimize_poses),
                             exposure=bool(c.optim.exposure),
+                            pose_lr_tau=float(c.optim.get("pose_lr_tau", 0.0)),
+                            rel_lr_tau=float(c.optim.get("rel_lr_tau", 0.0)),
                             max_intersections=int(c.optim.get("max_intersections", 0)) or None,
                             **lrs)
     return pl.PipelineConfig(

@@ -137,6 +137,13 @@ class OptimConfig:
     lr_rel_trans: float = 1e-4
     lr_rel_rot: float = 1e-4
     lr_exposure: float = 5e-4
+    pose_lr_tau: float = 0.0
+    """> 0: keyframe slot ``s``'s central-pose rates are multiplied by ``1 / (1 + n_s /
+    tau)``, ``n_s`` the steps it has had (`OptimState.keyframe_steps`), so each pose
+    settles instead of random-walking under Adam's unit-size steps (0: constant)."""
+    rel_lr_tau: float = 0.0
+    """> 0: the ``cam_from_central`` rates are multiplied by ``1 / (1 + step / tau)``
+    (``OptimState.step``; every step trains them). 0: constant."""
     optimize_poses: bool = True
     """False: central poses and relative transforms are fixed (known-pose fit)."""
     exposure: bool = False
@@ -197,7 +204,9 @@ class OptimState(eqx.Module):
     ``log_scales [N, 3]``, ``quats [N, 4]``, ``opacity_logits [N]``, ``sh_dc [N, 1, 3]``,
     ``sh_rest [N, (d+1)²−1, 3]`` (world frame) and camera fields ``central_delta [C, 6]``,
     ``rel_delta [K, 6]``, ``exposure [C, K, 3, 4]``; ``alive [N] bool``; ``opt_state``
-    (optax); ``keyframes`` (`KeyframeBuffer`); ``step [] int32``; ``config`` (static).
+    (optax); ``keyframes`` (`KeyframeBuffer`); ``step [] int32``; ``keyframe_steps [C]
+    int32`` the steps each keyframe slot has had since `add_keyframe` wrote it (for
+    `OptimConfig.pose_lr_tau`); ``config`` (static).
     """
 
     params: dict
@@ -205,6 +214,7 @@ class OptimState(eqx.Module):
     opt_state: optax.OptState
     keyframes: KeyframeBuffer
     step: Array
+    keyframe_steps: Array
     config: OptimConfig = eqx.field(static=True)
 
     def gaussians(self) -> Gaussians:
@@ -365,7 +375,8 @@ def init_state(
         "exposure": jnp.tile(ex[None, None], (c, k, 1, 1)),
     }
     opt_state = make_optimizer(config).init(params)
-    return OptimState(params, g.alive, opt_state, kf, jnp.zeros((), jnp.int32), config)
+    return OptimState(params, g.alive, opt_state, kf, jnp.zeros((), jnp.int32),
+                      jnp.zeros((c,), jnp.int32), config)
 
 
 def add_keyframe(
@@ -402,7 +413,8 @@ def add_keyframe(
     ex = jnp.concatenate([jnp.eye(3), jnp.zeros((3, 1))], axis=1).astype(jnp.float32)
     p["exposure"] = p["exposure"].at[slot].set(jnp.broadcast_to(ex, p["exposure"].shape[1:]))
     opt_state = _reset_moments(state.opt_state, {"central_delta": slot, "exposure": slot})
-    return dataclasses.replace(state, params=p, keyframes=kf, opt_state=opt_state)
+    return dataclasses.replace(state, params=p, keyframes=kf, opt_state=opt_state,
+                               keyframe_steps=state.keyframe_steps.at[slot].set(0))
 
 
 def _map_adam(opt_state, fn):
@@ -693,6 +705,13 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
     if batch.lr_scale is not None:  # the rates act after Adam: scaling them is this
         scale = jnp.asarray(batch.lr_scale, jnp.float32)
         updates = jax.tree.map(lambda u: scale * u, updates)
+    if config.pose_lr_tau > 0:  # each keyframe's pose rate decays with its own steps
+        seen = state.keyframe_steps.astype(jnp.float32)
+        updates["central_delta"] = updates["central_delta"] * (
+            1.0 / (1.0 + seen / config.pose_lr_tau))[:, None]
+    if config.rel_lr_tau > 0:  # cam_from_central is trained by every step
+        updates["rel_delta"] = updates["rel_delta"] / (
+            1.0 + state.step.astype(jnp.float32) / config.rel_lr_tau)
     params = optax.apply_updates(state.params, updates)
 
     alive = state.alive
@@ -721,7 +740,8 @@ def optimize_step(state: OptimState, batch: Batch) -> tuple[OptimState, dict]:
         "visible_overflow": jnp.sum(res.visible_overflow),
     }
     new = dataclasses.replace(
-        state, params=params, alive=alive, opt_state=opt_state, step=state.step + 1
+        state, params=params, alive=alive, opt_state=opt_state, step=state.step + 1,
+        keyframe_steps=state.keyframe_steps.at[slot].add(1),
     )
     return new, metrics
 

@@ -317,6 +317,43 @@ def test_lr_scale_multiplies_every_update_and_refine_decays_it():
                                        rtol=1e-6, atol=1e-7, err_msg=k)
 
 
+def test_pose_lr_decay_scales_each_keyframes_pose_update_by_its_own_steps():
+    """`OptimConfig.pose_lr_tau`: slot ``s``'s central-pose update is the constant-rate
+    update times ``1 / (1 + n_s / tau)``, ``n_s`` = `OptimState.keyframe_steps` (the
+    steps that slot has had); ``rel_lr_tau``: the ``cam_from_central`` update times
+    ``1 / (1 + step / tau)``. Every other parameter and the Adam moments are as with
+    constant rates; the counter counts steps per slot and `add_keyframe` resets it."""
+    g = _gaussians(n=250, capacity=CAP)
+    st = _state(g, dataclasses.replace(g, means=g.means + 0.02), config=STEP_CONFIG)
+    for s_ in (1, 0, 0):  # slot 1 keeps Adam momentum, so slot 0's step moves both
+        st, _ = STEP(st, opt.Batch(jnp.asarray(s_, jnp.int32), 1))
+    np.testing.assert_array_equal(np.asarray(st.keyframe_steps), [2, 1, 0, 0])
+    slot = jnp.asarray(0, jnp.int32)
+    full, _ = STEP(st, opt.Batch(slot, 1))
+    decayed = dataclasses.replace(
+        st, config=dataclasses.replace(STEP_CONFIG, pose_lr_tau=2.0, rel_lr_tau=6.0))
+    part, _ = STEP(decayed, opt.Batch(slot, 1))
+    pose_scale = 1.0 / (1.0 + np.array([2.0, 1.0, 0.0, 0.0]) / 2.0)
+    for k in st.params:
+        d_full = np.asarray(full.params[k]) - np.asarray(st.params[k])
+        d_part = np.asarray(part.params[k]) - np.asarray(st.params[k])
+        want = d_full
+        if k == "central_delta":
+            want = pose_scale[:, None] * d_full
+        elif k == "rel_delta":
+            want = d_full / (1.0 + 3.0 / 6.0)
+        np.testing.assert_allclose(d_part, want, rtol=1e-5, atol=1e-9, err_msg=k)
+    assert np.abs(np.asarray(full.params["central_delta"][1] - st.params["central_delta"][1])
+                  ).max() > 0  # the momentum of a slot not drawn is scaled too
+    for a, b in zip(jax.tree.leaves(part.opt_state), jax.tree.leaves(full.opt_state),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(part.keyframe_steps), [3, 1, 0, 0])
+    again = opt.add_keyframe(part, 0, np.asarray(part.keyframes.images[0]),
+                             part.keyframes.central_from_world[0])
+    np.testing.assert_array_equal(np.asarray(again.keyframe_steps), [0, 1, 0, 0])
+
+
 def test_loss_decreases_on_tiny_scene():
     g = _gaussians(n=250, capacity=CAP)
     rng = np.random.default_rng(3)
