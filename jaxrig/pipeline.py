@@ -1447,7 +1447,8 @@ class Pipeline:
         mu = {k: pad(v) if k in grow_keys else v for k, v in adam.mu.items()}
         nu = {k: pad(v) if k in grow_keys else v for k, v in adam.nu.items()}
         opt_state = (adam._replace(mu=mu, nu=nu), *rest)
-        optim = dataclasses.replace(o, params=params, keyframes=kf, opt_state=opt_state)
+        optim = dataclasses.replace(o, params=params, keyframes=kf, opt_state=opt_state,
+                                    keyframe_steps=pad(o.keyframe_steps))
         sc = state.sched
         sched = sch.SchedulerState(
             gt_x=jnp.concatenate([sc.gt_x, jnp.ones((c - c_old,) + sc.gt_x.shape[1:])]),

@@ -3,6 +3,7 @@ its outputs checked with independent readers (plyfile, pycolmap, imageio), resum
 config-mismatch refusal, and the bad inputs (missing scene, empty stream, a stream that
 ends during the bootstrap). The resume-equality and Ctrl-C runs are ``slow``."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -235,6 +236,35 @@ def test_unaligned_cameras_start_the_mapping_at_the_central_pose():
         got = np.asarray(p.state.optim.keyframes.cam_from_central)
         want = rel if align else np.tile(rel[:1], (2, 1))
         np.testing.assert_allclose(got, want, atol=1e-7)
+
+
+def test_growing_the_keyframe_buffer_grows_every_per_keyframe_array():
+    """`Pipeline._grow_keyframes` doubles every array with a keyframe-slot axis (the
+    buffer, the pose deltas, exposures, their Adam moments, the per-slot step counter
+    of the pose-rate decay, the scheduler) and keeps what the old slots hold."""
+    from jaxrig import pipeline as pl
+
+    rel = np.float32([[1, 0, 0, 0, 0, 0, 0], [0.96592583, 0, 0.25881905, 0, 0.3, 0, 0.02]])
+    intr = np.float32([[20, 20, 8, 6]] * 2)
+    cfg = pl.PipelineConfig(pose_source="track", prewarm=False, test_every=0,
+                            gaussian_capacity=256, keyframe_capacity=2)
+    p = pl.Pipeline(cfg, ["a", "b"], [(16, 12)] * 2)
+    p._init_state(pl.Rig(("a", "b"), 0, intr, rel))
+    o = p.state.optim
+    o = dataclasses.replace(o, keyframe_steps=o.keyframe_steps.at[1].set(7))
+    grown = p._grow_keyframes(dataclasses.replace(p.state, optim=o))
+    g = grown.optim
+    assert g.keyframes.capacity == 4
+    per_slot = {"images": g.keyframes.images, "valid": g.keyframes.valid,
+                "central_from_world": g.keyframes.central_from_world,
+                "keyframe_steps": g.keyframe_steps, "central_delta": g.params["central_delta"],
+                "exposure": g.params["exposure"], "kf_timestep": grown.kf_timestep,
+                "mu.central_delta": g.opt_state[0].mu["central_delta"],
+                "nu.exposure": g.opt_state[0].nu["exposure"],
+                "sched.steps": grown.sched.steps, "sched.r": grown.sched.r}
+    for name, a in per_slot.items():
+        assert a.shape[0] == 4, name
+    np.testing.assert_array_equal(np.asarray(g.keyframe_steps), [0, 7, 0, 0])
 
 
 def test_last_bootstrap_try_loosens_the_focal_gate_only_so_far(monkeypatch):
