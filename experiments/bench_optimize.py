@@ -16,6 +16,17 @@ Prints one JSON line per figure. Figures:
   resolution with uniform sampling for ``ceiling_factor`` × the on-the-fly budget.
 * ``pose_refinement``: central poses and relative transforms perturbed by 1° and 5 cm
   at start, on-the-fly with pose optimisation; mean pose error before and after.
+  Its pose rates are not the product's (``configs/default.py``: 1e-4 for rotations and
+  translations, constant): the product's tracked poses start ~0.05° off, and rotation
+  rates of 1e-3 there cost the default job 2.5 dB (28.25 -> 25.74 dB; with the decay
+  below 25.82). Here rotations 1e-3, translations 1e-4 (scene units), cam_from_central
+  translation 3e-4, and the per-keyframe decay `jaxrig.optimize.OptimConfig.pose_lr_tau`
+  = 10 / ``rel_lr_tau`` = 100. Sweep (2026-12-25, 24 timesteps unless noted;
+  Sim3-aligned centre error of all cameras, start 5.63 cm): translation 4e-4 -> 5.68
+  cm, 1e-4 -> 3.62, 5e-5 -> 4.25; cam_from_central 3e-4 -> 3.45, 1e-3 -> 3.96. At 60
+  timesteps (start 5.95 cm): 4.47 cm constant, 3.91 with the decay, 5.12 with the
+  decay at translation 4e-4. The translation signal is weak, not short of steps: the
+  Gaussians each keyframe inserts from its perturbed pose absorb most of its error.
 
 Learning rates: the Gaussians train with the product's rates (``configs/default.py``'s
 ``optim.lr``, what ``experiments.reconstruct`` uses; ``--lrs peer`` for
@@ -559,6 +570,7 @@ def run(args):
                                                [0, 50, 100]).tolist(),
               lr_pose_rot=args.lr_pose_rot, lr_pose_trans_scene_units=args.lr_pose_trans,
               lr_rel_rot=cfg.lr_rel_rot, lr_rel_trans_scene_units=cfg.lr_rel_trans,
+              pose_lr_tau=cfg.pose_lr_tau, rel_lr_tau=cfg.rel_lr_tau,
               insert_gt_poses=args.insert_gt_poses,
               scene_scale=scene_scale)
     _emit(figure="meta", uptime_str=subprocess.run(["uptime"], capture_output=True,
@@ -598,16 +610,17 @@ def main():
     ap.add_argument("--refine_lr_final", type=float, default=None,
                     help="ceiling: rates decay exponentially to this fraction over the "
                          "whole offline run (1: constant; default: the product's)")
+    # Pose-figure rates (see the module docstring for the sweep behind them).
     ap.add_argument("--lr_pose_rot", type=float, default=1e-3)
-    ap.add_argument("--lr_pose_trans", type=float, default=4e-4)
+    ap.add_argument("--lr_pose_trans", type=float, default=1e-4)
     ap.add_argument("--lr_rel_rot", type=float, default=0.0,
                     help="pose figure: cam_from_central rotation lr (0: --lr_pose_rot)")
-    ap.add_argument("--lr_rel_trans", type=float, default=0.0,
+    ap.add_argument("--lr_rel_trans", type=float, default=3e-4,
                     help="pose figure: cam_from_central translation lr (0: --lr_pose_trans)")
-    ap.add_argument("--pose_lr_tau", type=float, default=0.0,
+    ap.add_argument("--pose_lr_tau", type=float, default=10.0,
                     help="pose figure: each keyframe's central-pose rate times "
                          "1 / (1 + its steps / tau) (0: constant)")
-    ap.add_argument("--rel_lr_tau", type=float, default=0.0,
+    ap.add_argument("--rel_lr_tau", type=float, default=100.0,
                     help="pose figure: the cam_from_central rate times "
                          "1 / (1 + steps / tau) (0: constant)")
     ap.add_argument("--insert_gt_poses", type=int, default=0,
