@@ -25,8 +25,10 @@ Prints one JSON line per figure. Figures:
   Sim3-aligned centre error of all cameras, start 5.63 cm): translation 4e-4 -> 5.68
   cm, 1e-4 -> 3.62, 5e-5 -> 4.25; cam_from_central 3e-4 -> 3.45, 1e-3 -> 3.96. At 60
   timesteps (start 5.95 cm): 4.47 cm constant, 3.91 with the decay, 5.12 with the
-  decay at translation 4e-4. The translation signal is weak, not short of steps: the
-  Gaussians each keyframe inserts from its perturbed pose absorb most of its error.
+  decay at translation 4e-4; with the Gaussians inserted from the GT cameras
+  (``--insert_gt_poses 1``) 3.67. So neither more step size nor a correct map halves
+  it: over ~10 Adam steps per keyframe the photometric translation signal is weak and
+  noisy at these baselines.
 
 Learning rates: the Gaussians train with the product's rates (``configs/default.py``'s
 ``optim.lr``, what ``experiments.reconstruct`` uses; ``--lrs peer`` for
