@@ -20,7 +20,8 @@ Prints one JSON line per figure. Figures:
   translations, constant): the product's tracked poses start ~0.05° off, and rotation
   rates of 1e-3 there cost the default job 2.5 dB (28.25 -> 25.74 dB; with this
   figure's whole setting below, decay included, 25.82). Here rotations 1e-3,
-  translations 1e-4 (scene units), cam_from_central translation 3e-4, and the per-keyframe decay `jaxrig.optimize.OptimConfig.pose_lr_tau`
+  translations 1e-4 (scene units), cam_from_central translation 3e-4, and the
+  per-keyframe decay `jaxrig.optimize.OptimConfig.pose_lr_tau`
   = 10 / ``rel_lr_tau`` = 100. Sweep (2026-12-25, 24 timesteps unless noted;
   Sim3-aligned centre error of all cameras, start 5.63 cm): translation 4e-4 -> 5.68
   cm, 1e-4 -> 3.62, 5e-5 -> 4.25; cam_from_central 3e-4 -> 3.45, 1e-3 -> 3.96. At 60
