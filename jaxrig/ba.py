@@ -733,6 +733,20 @@ def _rig_problem(cams: RigCams, cam_idx, frame_idx, uv, principal, central: int,
     return free, obs
 
 
+def rig_refit_points(cams: RigCams, points, pt_idx, cam_idx, frame_idx, uv, mask,
+                     principal, central: int, config: LMConfig = LMConfig(),
+                     num_frames=None) -> Array:
+    """``[P, 3]`` points re-fitted to observations ``uv`` with the cameras held fixed (a
+    Huber LM over the points alone; every camera column is frozen). Arguments as
+    `rig_ba`; ``mask`` the observations to use (e.g. the BA's final inliers), as given:
+    one round, no median/MAD rejection."""
+    free, obs = _rig_problem(cams, cam_idx, frame_idx, uv, principal, central, num_frames)
+    cfg = dataclasses.replace(config, rounds=1, min_reject_px=float("inf"))
+    _, out, _ = schur_lm(rig_residuals, cams, points, pt_idx, obs, mask,
+                         jnp.zeros_like(free), cfg, rig_jacobians)
+    return out
+
+
 def rig_focal_std(cams: RigCams, points, pt_idx, cam_idx, frame_idx, uv, mask, principal,
                   central: int, huber: float = 1.0, num_frames=None) -> Array:
     """``[K]`` standard deviation of each camera's log-focal (≈ relative focal error) at a

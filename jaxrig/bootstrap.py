@@ -209,8 +209,12 @@ class BootstrapConfig:
         refined positions: the point-to-keypoint error over the bootstrap frames is
         0.148 -> 0.284 px median, the first tracked errors 0.30 -> 0.57 px, and that tips
         decisions that sit on a threshold (the summed-inlier keyframe rule by 0.4 of an
-        inlier). The fix to build: re-fit the points to the raw observations, cameras
-        fixed, after the joint BA. Second, helmet5 s0 is still over 1 %.
+        inlier). The points are now re-fitted to the raw observations after the joint BA,
+        cameras fixed (`jaxrig.ba.rig_refit_points`), and with it on the tracking tests
+        pass. Second, on the 24-frame scenes (with 3-view own-track points, the next
+        change) it is not a clear win: front3 s1 1.97 -> 1.12 %, helmet5 s0 0.89 ->
+        0.25 %, but helmet5 s1 ends its 24 frames one hair above the focal gate (cam3 std
+        0.303 %, 0.278 % without) and returns `Status.NEED_MORE_FRAMES`.
     """
 
     n_init: int = 8
@@ -683,6 +687,7 @@ def _pnp(key, points, uv, valid, principal, focal_grid, num_hypotheses, threshol
 
 _mini_ba = jax.jit(ba.mini_ba)
 _focal_std = jax.jit(ba.rig_focal_std, static_argnames=("central", "huber"))
+_refit_points = jax.jit(ba.rig_refit_points, static_argnames=("central", "config"))
 
 
 @functools.partial(jax.jit, static_argnames=("central", "config"))
@@ -1166,8 +1171,10 @@ def bootstrap_from_features(
     oc = np.concatenate([o[1] for o in rig_obs]).astype(np.int32)
     ot = np.concatenate([o[2] for o in rig_obs]).astype(np.int32)
     ou = np.concatenate([o[3] for o in rig_obs]).astype(np.float32)
+    ou_raw = None
     if config.refine_observations and images is not None:
         tb = time.perf_counter()
+        ou_raw = ou
         gray = {(k, t): ft._to_gray(images[k][t]).astype(np.float32)
                 for k in range(K) for t in range(T)}
         ou, refined = ft.refine_to_anchor(gray, op, oc, ot, ou)
@@ -1204,6 +1211,16 @@ def bootstrap_from_features(
                                      principal_all, central=m, num_frames=jnp.int32(T)))
         timing["focal_std"] = time.perf_counter() - tb
         diag["focal_std_rel"] = [float(x) for x in fstd]
+        if ou_raw is not None:
+            # The cameras come from the refined observations; the points go back to the raw
+            # keypoints, the positions later stages (the tracker's matching) measure.
+            tb = time.perf_counter()
+            points = _refit_points(rig_cams, points, jnp.asarray(pad(op)), jnp.asarray(pad(oc)),
+                                   jnp.asarray(pad(ot)), jnp.asarray(pad(ou_raw)), info.inlier,
+                                   principal_all, central=m, config=config.rig_ba,
+                                   num_frames=jnp.int32(T))
+            timing["refit_points"] = time.perf_counter() - tb
+            ou = ou_raw  # the reported reprojection errors are against the raw keypoints
     else:
         inl_all = np.ones(n, bool)
         fstd = None

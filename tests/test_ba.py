@@ -219,6 +219,33 @@ def test_rig_ba_recovers_two_camera_rig():
     assert float(info.rmse_px) < 0.05
 
 
+def test_rig_refit_points_moves_only_points_onto_their_observations():
+    """Cameras at the truth, points perturbed by 0.1 m: the re-fit recovers every point from
+    its exact observations (triangulation from the true cameras is the answer)."""
+    cfw, pts, c1, f1 = _rig_problem(T=4, P=60)
+    T, P = 4, pts.shape[0]
+    cam_from_central = jaxlie.SE3(jnp.stack([jaxlie.SE3.identity().wxyz_xyz, c1.wxyz_xyz]))
+    ci, fi, pi = np.meshgrid(np.arange(2), np.arange(T), np.arange(P), indexing="ij")
+    ci, fi, pi = (jnp.asarray(a.ravel(), jnp.int32) for a in (ci, fi, pi))
+    pose = ba.se3_compose(jaxlie.SE3(cam_from_central.wxyz_xyz[ci]), jaxlie.SE3(cfw.wxyz_xyz[fi]))
+    pc = ba.se3_apply(pose, pts[pi])
+    focal = jnp.array([F, f1], jnp.float32)
+    uv = focal[ci][:, None] * pc[:, :2] / pc[:, 2:3] + PP[None, :]
+    mask = (pc[:, 2] > 0) & jnp.all((uv > 0) & (uv < jnp.array([[W, H]])), -1)
+    _, pts_p = perturb(cfw, pts, pt_noise=0.1)
+    cams = ba.RigCams(jnp.log(focal), cam_from_central, cfw)
+    refit = jax.jit(functools.partial(ba.rig_refit_points, central=0,
+                                      config=ba.LMConfig(max_iters=30, rounds=1)))
+    out = np.asarray(refit(cams, pts_p, pi, ci, fi, uv, mask, PP))
+    n_obs = np.bincount(np.asarray(pi)[np.asarray(mask)], minlength=P)
+    seen, unseen = n_obs >= 2, n_obs == 0
+    assert seen.sum() > P // 2
+    assert float(jnp.abs(pts_p - pts).max()) > 0.05
+    np.testing.assert_allclose(out[seen], np.asarray(pts)[seen], atol=2e-3)
+    assert unseen.any()
+    np.testing.assert_array_equal(out[unseen], np.asarray(pts_p)[unseen])  # nothing to fit
+
+
 def test_normalize_scale_sets_mean_step():
     cfw, pts, *_ = make_problem(T=4, P=5)
     out, pts2, s = ba.normalize_scale(cfw, pts, 0.1)

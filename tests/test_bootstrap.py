@@ -251,7 +251,8 @@ def test_refine_observations_reaches_the_joint_ba(monkeypatch):
     same run without refinement, and `refine_to_anchor`'s count reaches the diagnostics."""
     feats, gt = make_rig_tracks(noise=0.0)
     images = [[np.zeros((H, W), np.uint8)] * 8 for _ in range(3)]
-    off = bs.bootstrap_from_features(feats, [(W, H)] * 3, bs.BootstrapConfig(), images=images)
+    off = bs.bootstrap_from_features(feats, [(W, H)] * 3,
+                                     bs.BootstrapConfig(refine_observations=False), images=images)
     seen = {}
 
     def fake(gray, point, cam, frame, uv, **kw):
@@ -269,3 +270,4 @@ def test_refine_observations_reaches_the_joint_ba(monkeypatch):
     assert "refined_observations" not in off.diagnostics
     f_on, f_off = np.asarray(res.state.rig.focal), np.asarray(off.state.rig.focal)
     assert np.abs(f_on / f_off - 1)[[k for k in range(3) if k != gt["mid"]]].max() > 1e-3
+
