@@ -40,6 +40,8 @@ def get_config() -> ml_collections.ConfigDict:
     config.pose.source = "track"
     config.pose.keyframe_every = 1  # "gt" mode: every n-th training timestep is a keyframe
     config.pose.n_init = 8  # bootstrap timesteps
+    # views a camera's own track needs to become a bootstrap point (BootstrapConfig)
+    config.pose.min_new_point_views = 3
     # At the bootstrap's largest window (3 n_init) and at the end of the stream its focal
     # gate loosens to this multiple; a result beyond it is not used (0: no gate there).
     config.pose.last_try_focal_factor = 3.0

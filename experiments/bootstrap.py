@@ -46,6 +46,8 @@ _CLOSE_LOOPS = flags.DEFINE_bool("close_loops", False,
                                   "link overlapping non-tree camera pairs before the joint BA")
 _REFINE = flags.DEFINE_bool("refine_observations", False, "re-locate observations on "
                             "their point's anchor patch (homography ECC) before the joint BA")
+_MIN_VIEWS = flags.DEFINE_integer("min_new_point_views", 3,
+                                  "views a camera's own new track needs to become a point")
 _MAX_FOCAL_STD = flags.DEFINE_float("max_focal_std", 0.003,
                                     "relative focal standard deviation that makes it wait "
                                     "(<= 0: never)")
@@ -107,6 +109,7 @@ def main(argv):
                              drop_unconnected=_DROP.value, seed=_SEED.value,
                              close_loops=_CLOSE_LOOPS.value,
                              refine_observations=_REFINE.value,
+                             min_new_point_views=_MIN_VIEWS.value,
                              max_focal_std=_MAX_FOCAL_STD.value if _MAX_FOCAL_STD.value > 0
                              else None)
     t0, c0 = time.perf_counter(), time.process_time()

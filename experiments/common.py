@@ -163,7 +163,9 @@ def pipeline_config(config):
         iters_per_keyframe=int(c.optim.iters_per_keyframe),
         keyframe_capacity=int(c.optim.keyframe_capacity),
         gaussian_capacity=int(c.optim.gaussian_capacity), seed=int(c.seed),
-        bootstrap=BootstrapConfig(n_init=int(c.pose.n_init), seed=int(c.seed)),
+        bootstrap=BootstrapConfig(
+            n_init=int(c.pose.n_init), seed=int(c.seed),
+            min_new_point_views=int(c.pose.get("min_new_point_views", 3))),
         last_try_focal_factor=float(c.pose.get("last_try_focal_factor", 3.0)) or None,
         track=track,
         depth=pl.DepthSettings(

@@ -46,7 +46,15 @@ so that every try reuses one executable per step):
    candidate with the lowest truncated reprojection cost over all timesteps wins.) The
    estimate is refined with the optimistix mini BA (`jaxrig.ba.mini_ba`) over all
    timesteps with the rig constraint. Registering against the shared points aligns the
-   scale.
+   scale. The camera's own tracks then extend the shared points and triangulate new ones
+   (for its children and the joint BA); a new point needs ``min_new_point_views`` = 3
+   views. A 2-view track cannot be checked: a wrong match along its epipolar line
+   (repeated texture along the motion) triangulates to a point at the wrong depth with
+   zero residual. On helmet5 seed 0 (12 frames) such points of the rear camera cam1 (two
+   views 9 frames apart, 100-490 px from where the ground-truth depth puts them) fit a
+   focal 3.2 % too long; the joint BA started at the ground truth rejects them and ends
+   at 0.6 %. With 3 views that camera's focal error is 1.05 % and its standard deviation
+   0.86 % instead of a falsely confident 0.18 %, so the bootstrap waits for more frames.
 6. A final joint rig BA (`jaxrig.ba.rig_ba`) over all focals, ``cam_from_central``,
    central poses and points (``joint_ba=True``), then the scale gauge again.
 
@@ -191,6 +199,16 @@ class BootstrapConfig:
         five steps 10 -> 7 (35.7 s of compilation) but the warm bootstrap 16.7 -> 58.8 s
         (the Schur step's dense ``[P, 7K + 6T, 3]`` coupling block and ``[n, n]`` system
         grow with the padded T, and the observation buckets with ``n * capacity / T``).
+      min_new_point_views: views a registered camera's own track needs to become a new
+        point (see step 5 of the module docstring; 2 lets unverifiable 2-view matches in).
+        Measured (`experiments.bootstrap SCENE --n_init 8`, 24-frame 320x240 scenes, max
+        focal error per scene, 2 -> 3): helmet5 s0/s1/s2 3.22/0.83/0.83 -> 0.89/0.93/0.70 %,
+        front3 s0/s1/s2 0.18/2.71/0.26 -> 0.15/1.97/0.30 %, drone2 s0/s1/s2
+        0.18/0.20/0.06 -> 0.17/0.21/0.06 %. The default job (`experiments.reconstruct`,
+        front3 60 timesteps) moves within its usual keyframe-to-keyframe spread: scene
+        seed 0 28.25 -> 27.81 dB, seed 1 26.60 -> 27.25 dB. Keeping the short tracks as
+        map points triangulated after the calibration (never in the BA) did worse there
+        (27.28 / 26.72 dB), so they are dropped.
       refine_observations: before the joint BA, move every observation of a point but its
         anchor (its first observation) onto the anchor's image content
         (`jaxrig.features.refine_to_anchor`: homography ECC of the anchor's patch;
@@ -211,10 +229,13 @@ class BootstrapConfig:
         decisions that sit on a threshold (the summed-inlier keyframe rule by 0.4 of an
         inlier). The points are now re-fitted to the raw observations after the joint BA,
         cameras fixed (`jaxrig.ba.rig_refit_points`), and with it on the tracking tests
-        pass. Second, on the 24-frame scenes (with 3-view own-track points, the next
-        change) it is not a clear win: front3 s1 1.97 -> 1.12 %, helmet5 s0 0.89 ->
-        0.25 %, but helmet5 s1 ends its 24 frames one hair above the focal gate (cam3 std
-        0.303 %, 0.278 % without) and returns `Status.NEED_MORE_FRAMES`.
+        pass. Second, on the 24-frame scenes with ``min_new_point_views`` = 3 it is not a
+        clear win: front3 s1 1.97 -> 1.12 %, helmet5 s0 0.89 -> 0.25 %, but helmet5 s1
+        ends its 24 frames one hair above the focal gate (cam3 std 0.303 %, 0.278 % without)
+        and returns `Status.NEED_MORE_FRAMES`. With the joint BA's rejection floor at 0.5 px
+        (``rig_ba.min_reject_px``, 2 px by default) front3 s1 drops to 0.40 %, but helmet5 s2
+        is then accepted at 12 frames with its rear camera 3.1 % off (std 0.21 %): the
+        tighter inlier set makes the standard deviation overconfident.
     """
 
     n_init: int = 8
@@ -244,6 +265,7 @@ class BootstrapConfig:
     seed: int = 0
     frame_capacity: int = 0
     refine_observations: bool = False
+    min_new_point_views: int = 3
 
 
 class BootstrapState(eqx.Module):
@@ -500,7 +522,8 @@ def _camera_points(fk, pid_k, cfw_k, f, w, h, points_np, config, next_pid):
       points_np: ``[P, 3]`` current points; next_pid: id of the first new point.
 
     Returns:
-      ``(new_points [P_new, 3], obs (pid [O], t [O], uv [O, 2]))``.
+      ``(new_points [P_new, 3], obs (pid [O], t [O], uv [O, 2]))``. A new point needs
+      ``config.min_new_point_views`` views.
     """
     T = len(fk)
     pairs = {(a, b): ft.match_pair(fk[a], fk[b], config.features)
@@ -516,6 +539,8 @@ def _camera_points(fk, pid_k, cfw_k, f, w, h, points_np, config, next_pid):
             pid = max(set(known), key=known.count)
             X = points_np[pid] if pid < len(points_np) else new_pts[pid - next_pid]
         else:
+            if len(tr) < config.min_new_point_views:
+                continue
             (t1, _), (t2, _) = tr[0], tr[-1]
             X = _triangulate(Km @ cfw_k[t1], Km @ cfw_k[t2], uvs[:1], uvs[-1:])[0]
             r1, r2 = X - centres[t1], X - centres[t2]

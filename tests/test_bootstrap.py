@@ -271,3 +271,63 @@ def test_refine_observations_reaches_the_joint_ba(monkeypatch):
     f_on, f_off = np.asarray(res.state.rig.focal), np.asarray(off.state.rig.focal)
     assert np.abs(f_on / f_off - 1)[[k for k in range(3) if k != gt["mid"]]].max() > 1e-3
 
+
+def _lateral_camera_tracks(seed=0):
+    """A camera looking along +z and sliding 1 m per frame along +x over three frames,
+    past points 10-20 m away: 300 true points seen in all three frames, and 60 false
+    matches seen only in frames 0 and 2, each the same keypoint descriptor at the image of
+    a point X in frame 0 and of 1.3 X (same ray of frame 0, another depth) in frame 2.
+
+    A false match built so lies on its epipolar line (repeated texture along the motion
+    direction makes such matches); two views cannot tell it from a real point. Returns
+    ``(feats [3], cam_from_world [3, 3, 4], focal, true points [300, 3], the false
+    matches' two-view points 1.3 X [60, 3])``.
+    """
+    rng = np.random.default_rng(seed)
+    f = 200.0
+    true = np.stack([rng.uniform(-5, 7, 300), rng.uniform(-5, 5, 300),
+                     rng.uniform(10, 20, 300)], -1)
+    false0 = np.stack([rng.uniform(-4, 6, 60), rng.uniform(-4, 4, 60),
+                       rng.uniform(10, 14, 60)], -1)
+    cfw = np.stack([np.c_[np.eye(3), [-float(t), 0.0, 0.0]] for t in range(3)])
+
+    def project(X, t):
+        pc = X @ cfw[t][:, :3].T + cfw[t][:, 3]
+        return f * pc[:, :2] / pc[:, 2:] + np.array([W / 2, H / 2])
+
+    d_true = rng.normal(size=(300, 128))
+    d_false = rng.normal(size=(60, 128))
+    feats = []
+    for t in range(3):
+        uv, d = [project(true, t)], [d_true]
+        if t != 1:
+            uv.append(project(false0 if t == 0 else 1.3 * false0, t))
+            d.append(d_false)
+        uv, d = np.concatenate(uv), np.concatenate(d)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        feats.append(ft.Features(uv.astype(np.float32), d.astype(np.float32), "sift", (W, H)))
+    return feats, cfw, f, true, 1.3 * false0
+
+
+@pytest.mark.parametrize("min_views", [2, 3])
+def test_own_tracks_need_min_new_point_views_to_become_points(min_views):
+    feats, cfw, f, true, false_far = _lateral_camera_tracks()
+    for t, fe in enumerate(feats):  # the false matches really are in the image
+        assert np.all((fe.uv > 0) & (fe.uv < [W, H])), t
+    cfg = bs.BootstrapConfig(min_new_point_views=min_views)
+    pid = [np.full(len(fe), -1, np.int64) for fe in feats]
+    new, (o_p, o_t, _) = bs._camera_points(feats, pid, cfw, f, W, H, np.zeros((0, 3)), cfg, 0)
+    from_false = np.array([pid[0][300 + i] >= 0 for i in range(60)])
+    from_true = np.array([pid[0][i] >= 0 for i in range(300)])
+    # Every true point is triangulated from its three views, where it is.
+    assert from_true.all()
+    np.testing.assert_allclose(new[pid[0][:300]], true, atol=1e-3)
+    if min_views == 2:
+        # The false matches pass every 2-view check (epipolar, parallax, reprojection) and
+        # become points at the wrong depth, 1.3 X.
+        assert from_false.mean() > 0.9
+        got = new[[pid[0][300 + i] for i in range(60) if from_false[i]]]
+        np.testing.assert_allclose(got, false_far[from_false], atol=1e-3)
+    else:
+        assert not from_false.any()
+        assert len(new) == 300 and len(o_p) == 900 and set(np.bincount(o_t)) == {300}
