@@ -124,8 +124,11 @@ _count = jax.jit(opt.keyframe_intersections, static_argnums=2)
 _count_view = jax.jit(count_intersections, static_argnums=(3, 4))
 
 
-def _insert(insert_fn, state, slot, images_u8, depth, max_samples, sky_depth, render_fn):
-    """Insert keyframe ``slot``'s Gaussians (swap point for the real depth module)."""
+def _insert(insert_fn, state, slot, images_u8, depth, max_samples, sky_depth, render_fn,
+            seed=0):
+    """Insert keyframe ``slot``'s Gaussians (swap point for the real depth module). The
+    stochastic draw's key is keyframe ``slot``'s under ``seed`` (seed 0 keeps the keys
+    ``PRNGKey(slot)`` of the figures measured before ``--seed`` reached it)."""
     kf = state.keyframes
     cams = opt.camera_poses(state.params, kf, slot)
     mats = jnp.stack([jnp.asarray(_mat(c)) for c in cams])
@@ -137,7 +140,8 @@ def _insert(insert_fn, state, slot, images_u8, depth, max_samples, sky_depth, re
     g, cnt = sampling.insert_with_growth(
         insert_fn, state.gaussians(), img, mats, kf.intrinsics, jnp.clip(renders, 0, 1),
         jnp.asarray(d), jnp.asarray(conf), num_cameras=img.shape[0], max_samples=max_samples,
-        key=jax.random.PRNGKey(int(slot)))
+        key=jax.random.PRNGKey(int(slot)) if seed == 0
+        else jax.random.fold_in(jax.random.PRNGKey(seed), int(slot)))
     g, nfill = _fill(g, images_u8, depth, np.asarray(cams), kf.intrinsics, alpha,
                      FILL_STRIDE, sky_depth)
     return opt.set_gaussians(state, g), int(jnp.sum(cnt.inserted)) + nfill
@@ -372,11 +376,11 @@ def run(args):
                         jnp.asarray(c_from_w[t], jnp.float32)))
                 tmp, n_new = _insert(insert_fn, dataclasses.replace(st, params=p, keyframes=kf_gt),
                                  slot, images[t], depths[t], args.max_samples, args.sky_depth,
-                                 render_fn)
+                                 render_fn, args.seed)
                 st = opt.set_gaussians(st, tmp.gaussians())
             else:
                 st, n_new = _insert(insert_fn, st, slot, images[t], depths[t],
-                                    args.max_samples, args.sky_depth, render_fn)
+                                    args.max_samples, args.sky_depth, render_fn, args.seed)
             ss = s.add(ss, slot, sch.gt_spectral_pyramid(
                 jnp.asarray(images[t], jnp.float32) / 255.0, (4, 2, 1)))
             for _ in range(args.iters):
@@ -395,7 +399,7 @@ def run(args):
         st = fresh(base)
         st = opt.add_keyframe(st, 0, images[0], c_from_w[0])
         st, _ = _insert(insert_fn, st, 0, images[0], depths[0], args.max_samples,
-                        args.sky_depth, render_fn)
+                        args.sky_depth, render_fn, args.seed)
         # The pipeline's buckets (`jaxrig.pipeline.ExactTrain`): pair headroom 1.25 and
         # each camera's visible Gaussians compacted into a `visible_bucket` (the per-slot
         # work follows what the keyframe sees, not the capacity). The step over all N
@@ -489,7 +493,7 @@ def run(args):
         for slot, t in enumerate(train_t):
             st = opt.add_keyframe(st, slot, images[t], c_from_w[t])
             st, _ = _insert(insert_fn, st, slot, images[t], depths[t], args.max_samples,
-                            args.sky_depth, render_fn)
+                            args.sky_depth, render_fn, args.seed)
         n = args.ceiling_factor * args.iters * len(train_t)
         t0 = time.time()
         chunk = args.iters * len(train_t)
