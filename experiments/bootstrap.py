@@ -44,8 +44,12 @@ _MAX_FRAMES = flags.DEFINE_integer(
     "for; street/helmet5 seed 1 needs 24 frames at n_init 8)")
 _CLOSE_LOOPS = flags.DEFINE_bool("close_loops", False,
                                   "link overlapping non-tree camera pairs before the joint BA")
-_REFINE = flags.DEFINE_bool("refine_observations", False, "re-locate observations on "
+_REFINE = flags.DEFINE_bool("refine_observations", True, "re-locate observations on "
                             "their point's anchor patch (homography ECC) before the joint BA")
+_LAST_TRY = flags.DEFINE_float(
+    "last_try_focal_factor", 3.0, "on the attempt with the last frames the focal gate is this "
+    "many times looser, as the pipeline's last try (config.pose.last_try_focal_factor); "
+    "<= 0: the same gate throughout")
 _MIN_VIEWS = flags.DEFINE_integer("min_new_point_views", 3,
                                   "views a camera's own new track needs to become a point")
 _MAX_FOCAL_STD = flags.DEFINE_float("max_focal_std", 0.003,
@@ -113,13 +117,14 @@ def main(argv):
                              max_focal_std=_MAX_FOCAL_STD.value if _MAX_FOCAL_STD.value > 0
                              else None)
     t0, c0 = time.perf_counter(), time.process_time()
-    res = bs.bootstrap_growing(images, cfg, names)
+    last_try = _LAST_TRY.value if _LAST_TRY.value > 0 else None
+    res = bs.bootstrap_growing(images, cfg, names, last_try_focal_factor=last_try)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     n_compiles, compile_s = len(compiles), sum(compiles)
     warm = cpu_warm = None
     if _WARM.value and res.status == bs.Status.OK:
         t0, c0 = time.perf_counter(), time.process_time()
-        res = bs.bootstrap_growing(images, cfg, names)
+        res = bs.bootstrap_growing(images, cfg, names, last_try_focal_factor=last_try)
         warm, cpu_warm = time.perf_counter() - t0, time.process_time() - c0
     out = {"status": res.status.value, "seconds": round(seconds, 3),
            "cpu_seconds": round(cpu, 3), "compiles": n_compiles,
@@ -131,7 +136,9 @@ def main(argv):
            "loadavg": [round(x, 2) for x in os.getloadavg()],
            "frames_tried": res.diagnostics.get("frames_tried"),
            "jit_shapes": res.diagnostics.get("jit_shapes"),
-           "focal_std_rel": [round(x, 5) for x in res.diagnostics.get("focal_std_rel", [])]}
+           "focal_std_rel": [round(x, 5) for x in res.diagnostics.get("focal_std_rel", [])],
+           # cameras accepted only by the last try's looser gate (None: none)
+           "loose_focal_gate": res.diagnostics.get("loose_focal_gate")}
     if res.status != bs.Status.OK:
         out["message"] = res.message
         print(json.dumps(out))

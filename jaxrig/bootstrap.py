@@ -89,7 +89,9 @@ minimum is off, not the solver. Its cameras' own tracks alone leave the focal at
 shift (`jaxrig.features`: corrected keypoints drift the same way) nor a large-blob effect
 (keeping only keypoints up to the median size, 2.7 px, the focals still move +0.4-1.5 %).
 `bootstrap_growing` is the waiting loop: n_init frames, then n_init / 2 more
-per attempt while frames last.
+per attempt while frames last; with ``last_try_focal_factor`` (the pipeline's 3, which
+`experiments.bootstrap` uses too) the attempt with the last frames takes the focal gate that
+many times looser and reports the cameras that needed it.
 
 Conventions: OpenCV axes, ``a_from_b``, pixel centres at +0.5 (`jaxrig.camera`),
 principal point at the image centre, no distortion, square pixels.
@@ -166,7 +168,8 @@ class BootstrapConfig:
         vmapped central BA, whose lowest truncated cost wins, as for the candidates.
       ba: LM settings of the central BA.
       rig_ba: LM settings of the joint rig BA (the focal valley of a nearly straight
-        trajectory is long and flat: it gets more iterations).
+        trajectory is long and flat: it gets more iterations; three rejection rounds with
+        a 0.5 px floor, see ``refine_observations``).
       pnp_hypotheses, pnp_threshold_px, min_pnp_inliers: batched PnP RANSAC settings.
       pnp_focal_range, pnp_focal_steps: the PnP's focal grid (`jaxrig.ransac.p4p_focal_grid`),
         log-spaced, as fractions of the image width (0.15-3.0: fields of view from about
@@ -182,6 +185,11 @@ class BootstrapConfig:
       close_loops: before the joint BA, match camera pairs that overlap (by the registered
         rig's viewing directions and fields of view) but are not parent and child in the
         tree, and link their points (closes a ring rig's loop).
+      std_reject_px: the standard deviation behind ``max_focal_std`` is taken over the
+        observations within ``max(median + mad_k MAD, std_reject_px)`` of the joint BA's
+        solution, not over its inliers: the 0.5 px floor of ``rig_ba`` drops the residual
+        tail that the Gauss-Newton noise estimate needs, and the gate then accepts focal
+        lengths the frames do not determine (helmet5 s2 at 12 frames, 3.1 % off).
       max_focal_std: the joint BA's standard deviation of a focal length (relative,
         `jaxrig.ba.rig_focal_std`) above this → `Status.NEED_MORE_FRAMES` (``None``: off).
         See the module docstring, "Waiting for more frames".
@@ -220,22 +228,25 @@ class BootstrapConfig:
         1.54/0.67 %, drone2 s0/s1/s2 0.18/0.22/0.05 -> 0.10/0.20/0.14 %. Refining only
         the cross-camera observations did less (helmet5 s0 1.70 %, front3 s2 1.02 %): a
         side camera's own tracks over 8 frames see its facades from as different angles.
-        Off by default for now, for two reasons. First, it breaks three tracking tests
-        (`tests/test_tracking.py`: the clean sequence, the missing frame and the lost
-        timestep), though their bootstrap is better (focal errors 1.77/1.10/4.76 ->
-        1.66/0.73/3.58 %). The tracker matches raw SIFT keypoints against points fitted to
-        refined positions: the point-to-keypoint error over the bootstrap frames is
-        0.148 -> 0.284 px median, the first tracked errors 0.30 -> 0.57 px, and that tips
-        decisions that sit on a threshold (the summed-inlier keyframe rule by 0.4 of an
-        inlier). The points are now re-fitted to the raw observations after the joint BA,
-        cameras fixed (`jaxrig.ba.rig_refit_points`), and with it on the tracking tests
-        pass. Second, on the 24-frame scenes with ``min_new_point_views`` = 3 it is not a
-        clear win: front3 s1 1.97 -> 1.12 %, helmet5 s0 0.89 -> 0.25 %, but helmet5 s1
-        ends its 24 frames one hair above the focal gate (cam3 std 0.303 %, 0.278 % without)
-        and returns `Status.NEED_MORE_FRAMES`. With the joint BA's rejection floor at 0.5 px
-        (``rig_ba.min_reject_px``, 2 px by default) front3 s1 drops to 0.40 %, but helmet5 s2
-        is then accepted at 12 frames with its rear camera 3.1 % off (std 0.21 %): the
-        tighter inlier set makes the standard deviation overconfident.
+        On by default, together with the joint BA's 0.5 px rejection floor and
+        ``std_reject_px``. The tracker matches raw SIFT keypoints, so after the joint BA the
+        points are re-fitted to the raw observations, cameras fixed
+        (`jaxrig.ba.rig_refit_points`): without that, three tracking tests failed (points
+        fitted to refined positions sit 0.148 -> 0.284 px median from the raw keypoints,
+        which tips the summed-inlier keyframe rule). What the refinement removes: on
+        front3 s1 (8 frames) the joint BA started at the ground truth drifts to +0.7 % on
+        one side camera, and dropping the observations whose ground-truth reprojection
+        error exceeds 0.5 px (12 %) takes every focal within 0.03 %; those observations
+        have a BA residual of median 0.49 px against 0.07 px for the rest, below the old
+        2 px rejection floor. Measured (`experiments.bootstrap SCENE --n_init 8`, 24-frame
+        320x240 scenes, max focal error, frames used; before -> after: refinement off,
+        floor 2 px -> on, floor 0.5 px, ``std_reject_px`` 2, last-try gate x3):
+        front3 s0/s1/s2 0.15/1.97/0.30 % (8/8/12) -> 0.55/0.61/0.13 % (8/12/12), helmet5
+        0.89/0.93/0.70 % (16/24/16) -> 0.28/0.46/0.34 % (16/24/20), drone2 0.17/0.21/0.06 %
+        -> 0.04/0.05/0.09 % (8); reprojection RMSE 0.29-0.35 -> 0.14-0.23 px; the warm
+        front3 s0 bootstrap 3.4 -> 8.6 s. Refinement with the 2 px floor left front3 s1 at
+        1.12 %; the 0.5 px floor with the standard deviation over its own inliers accepted
+        helmet5 s2 at 12 frames with the rear camera 3.1 % off (std 0.21 %).
     """
 
     n_init: int = 8
@@ -247,7 +258,7 @@ class BootstrapConfig:
     min_parallax_ratio: float = 2.5
     focal_candidates: tuple[float, ...] = (0.6, 0.9, 1.4)
     focal_fallback_steps: int = 14
-    rig_ba: ba.LMConfig = ba.LMConfig(max_iters=100, rounds=2, rtol=1e-9)
+    rig_ba: ba.LMConfig = ba.LMConfig(max_iters=100, rounds=3, rtol=1e-9, min_reject_px=0.5)
     ba: ba.LMConfig = ba.LMConfig(max_iters=40, rounds=2, rtol=1e-6)
     pnp_hypotheses: int = 512
     pnp_threshold_px: float = 3.0
@@ -261,10 +272,11 @@ class BootstrapConfig:
     drop_unconnected: bool = False
     close_loops: bool = False
     max_focal_std: float | None = 0.003
+    std_reject_px: float = 2.0
     target_step: float = 0.1
     seed: int = 0
     frame_capacity: int = 0
-    refine_observations: bool = False
+    refine_observations: bool = True
     min_new_point_views: int = 3
 
 
@@ -1231,8 +1243,13 @@ def bootstrap_from_features(
         inl_all = np.asarray(info.inlier)[:n]
         timing["rig_ba"] = time.perf_counter() - tb
         tb = time.perf_counter()
+        std_mask = info.inlier
+        if config.std_reject_px > config.rig_ba.min_reject_px:
+            std_mask = jnp.asarray(_loose_inliers(rig_cams, points, op, oc, ot, ou, mask, Nb,
+                                                  principal_all, config.rig_ba.mad_k,
+                                                  config.std_reject_px))
         fstd = np.asarray(_focal_std(rig_cams, points, jnp.asarray(pad(op)), jnp.asarray(pad(oc)),
-                                     jnp.asarray(pad(ot)), jnp.asarray(pad(ou)), info.inlier,
+                                     jnp.asarray(pad(ot)), jnp.asarray(pad(ou)), std_mask,
                                      principal_all, central=m, num_frames=jnp.int32(T)))
         timing["focal_std"] = time.perf_counter() - tb
         diag["focal_std_rel"] = [float(x) for x in fstd]
@@ -1293,6 +1310,29 @@ def bootstrap_from_features(
     return BootstrapResult(Status.OK, state, tree, "", diag)
 
 
+def _loose_inliers(cams, points, op, oc, ot, ou, mask, size, principal, mad_k, floor):
+    """``[size]`` bool: the observations (``mask``) whose reprojection error at the joint
+    BA's solution is within ``max(median + mad_k * MAD, floor)``, the BA's rejection rule
+    with a looser floor (``BootstrapConfig.std_reject_px``)."""
+    n = len(op)
+
+    def pad(a):
+        out = np.zeros((size,) + a.shape[1:], a.dtype)
+        out[:n] = a
+        return out
+
+    r, z = ba.rig_residuals(cams, jnp.zeros((size, 13)), points[jnp.asarray(pad(op))],
+                            {"cam": jnp.asarray(pad(oc)), "frame": jnp.asarray(pad(ot)),
+                             "uv": jnp.asarray(pad(ou)), "principal": principal})
+    e = np.linalg.norm(np.asarray(r), axis=1)
+    ok = np.asarray(mask) & (np.asarray(z) > 1e-6) & np.isfinite(e)
+    if not ok.any():
+        return ok
+    med = float(np.median(e[ok]))
+    mad = float(np.median(np.abs(e[ok] - med)))
+    return ok & (e <= max(med + mad_k * mad, floor))
+
+
 def undetermined_focals(focal_std, dropped, max_focal_std: float | None) -> list[int]:
     """Indices of the cameras (not in ``dropped``) whose relative focal standard deviation
     ``focal_std [K]`` is above ``max_focal_std`` (None: no gate, none)."""
@@ -1306,10 +1346,17 @@ def bootstrap_growing(
     config: BootstrapConfig = BootstrapConfig(),
     names: Sequence[str] | None = None,
     step: int | None = None,
+    last_try_focal_factor: float | None = None,
 ) -> BootstrapResult:
     """`bootstrap` that waits for more frames: ``config.n_init`` frames first, then
     ``step`` (default ``n_init // 2``) more each time the result is `Status.NEED_MORE_FRAMES`
     (no parallax, or a focal length the frames do not determine), until ``images`` runs out.
+
+    ``last_try_focal_factor``: on the attempt that uses the last frames, the focal gate
+    ``max_focal_std`` is this many times looser, as the pipeline's last try
+    (`jaxrig.pipeline.PipelineConfig.last_try_focal_factor`); a result that passes only
+    the looser gate says so in ``diagnostics["loose_focal_gate"]`` (the cameras and their
+    standard deviations). None: the same gate throughout.
 
     The result's state covers the frames of the successful attempt (``diagnostics
     ["num_frames"]``); with the frames exhausted the last NEED_MORE_FRAMES result is returned.
@@ -1319,7 +1366,19 @@ def bootstrap_growing(
     n = config.n_init
     tried = []
     while True:
-        res = bootstrap(images, dataclasses.replace(config, n_init=min(n, total)), names)
+        cfg = dataclasses.replace(config, n_init=min(n, total))
+        last = n >= total and last_try_focal_factor is not None and config.max_focal_std
+        if last:
+            cfg = dataclasses.replace(cfg, max_focal_std=config.max_focal_std
+                                      * last_try_focal_factor)
+        res = bootstrap(images, cfg, names)
+        if last and res.status == Status.OK:
+            std = res.diagnostics.get("focal_std_rel", ())
+            nm = _names(len(images), names)
+            dropped = {nm.index(d) for d in res.diagnostics.get("dropped", ())}
+            loose = undetermined_focals(std, dropped, config.max_focal_std)
+            if loose:
+                res.diagnostics["loose_focal_gate"] = {nm[k]: float(std[k]) for k in loose}
         tried.append(min(n, total))
         res.diagnostics["num_frames"] = min(n, total)
         res.diagnostics["frames_tried"] = list(tried)

@@ -331,3 +331,30 @@ def test_own_tracks_need_min_new_point_views_to_become_points(min_views):
     else:
         assert not from_false.any()
         assert len(new) == 300 and len(o_p) == 900 and set(np.bincount(o_t)) == {300}
+
+
+def test_growing_bootstrap_loosens_the_focal_gate_only_on_its_last_try(monkeypatch):
+    """`bootstrap_growing` with ``last_try_focal_factor``: every try but the one with the
+    last frames uses ``max_focal_std``; the last uses it x factor, and a result that passes
+    only that looser gate names its cameras in ``diagnostics["loose_focal_gate"]``."""
+    std = [0.001, 0.004]  # camera b: above 0.3 %, within 3 x 0.3 %
+    calls = []
+
+    def fake(images, config, names=None):
+        calls.append((config.n_init, config.max_focal_std))
+        ok = max(std) <= config.max_focal_std
+        return bs.BootstrapResult(bs.Status.OK if ok else bs.Status.NEED_MORE_FRAMES, None,
+                                  None, "" if ok else "wait", {"focal_std_rel": list(std)})
+
+    monkeypatch.setattr(bs, "bootstrap", fake)
+    images = [[None] * 24, [None] * 24]
+    cfg = bs.BootstrapConfig(n_init=8, max_focal_std=0.003)
+    res = bs.bootstrap_growing(images, cfg, ["a", "b"], last_try_focal_factor=3.0)
+    assert res.status == bs.Status.OK
+    assert [n for n, _ in calls] == [8, 12, 16, 20, 24]
+    np.testing.assert_allclose([g for _, g in calls], [0.003] * 4 + [0.009])
+    assert res.diagnostics["loose_focal_gate"] == {"b": 0.004}
+    calls.clear()
+    res = bs.bootstrap_growing(images, cfg, ["a", "b"])
+    assert res.status == bs.Status.NEED_MORE_FRAMES and "loose_focal_gate" not in res.diagnostics
+    assert [g for _, g in calls] == [0.003] * 5
