@@ -158,19 +158,22 @@ def test_camera_overlapping_nobody_raises_or_is_dropped():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="the tree is found through cross-time matches, but the rear camera "
-                   "only shares ground points with the front one: the DLT P6P needs "
-                   "non-coplanar points (a planar-safe minimal solver is missing)", strict=False)
 def test_rear_camera_registers_through_cross_time_matches():
     # Front and rear cameras share no point at t = 0; the rear camera sees later what the
-    # front camera saw earlier, so the tree must come from cross-time matches.
+    # front camera saw earlier, so the tree must come from cross-time matches. Over 8
+    # frames the rear camera has 35 correspondences from frame 5 on and both focals are
+    # undetermined (std 0.9 %): the bootstrap waits; over 16 it registers.
     feats, gt = make_rig_tracks(yaws=(0.0, 180.0), focals=(240.0, 220.0), n_points=4000,
-                                speed=3.0)
+                                speed=3.0, T=16)
     dist0, _ = ft.match_distance_matrix([feats[0][0], feats[1][0]])
     assert dist0[0, 1] == np.inf
-    res = bs.bootstrap_from_features(feats, [(W, H)] * 2, bs.BootstrapConfig(),
-                                     names=["front", "rear"])
-    assert res.status == bs.Status.OK
+    names = ["front", "rear"]
+    early = bs.bootstrap_from_features(feats, [(W, H)] * 2, bs.BootstrapConfig(), names=names)
+    assert early.status == bs.Status.NEED_MORE_FRAMES and early.tree.parent == (-1, 0)
+    assert "rear" in early.message
+    res = bs.bootstrap_from_features(feats, [(W, H)] * 2, bs.BootstrapConfig(n_init=16),
+                                     names=names)
+    assert res.status == bs.Status.OK, res.message
     assert res.tree.parent in ((-1, 0), (1, -1))
     f_err, r_err, c_err = evaluate(res, gt)
     assert np.all(f_err < 0.01) and np.all(r_err < 0.5) and np.all(c_err < 0.01)
