@@ -195,9 +195,10 @@ def test_mini_ba_recovers_relative_pose_and_focal():
     assert float(rmse) < 1e-2
 
 
-def test_rig_ba_recovers_two_camera_rig():
-    cfw, pts, c1, f1 = _rig_problem(T=4, P=60)
-    T, P = 4, pts.shape[0]
+def _two_camera_observations(T=4, P=60):
+    """`_rig_problem` seen by both cameras at every timestep: exact pixels of every
+    (camera, frame, point), masked to those in front and inside the image."""
+    cfw, pts, c1, f1 = _rig_problem(T=T, P=P)
     cam_from_central = jaxlie.SE3(jnp.stack([jaxlie.SE3.identity().wxyz_xyz, c1.wxyz_xyz]))
     ci, fi, pi = np.meshgrid(np.arange(2), np.arange(T), np.arange(P), indexing="ij")
     ci, fi, pi = (jnp.asarray(a.ravel(), jnp.int32) for a in (ci, fi, pi))
@@ -206,6 +207,12 @@ def test_rig_ba_recovers_two_camera_rig():
     focal = jnp.array([F, f1], jnp.float32)
     uv = focal[ci][:, None] * pc[:, :2] / pc[:, 2:3] + PP[None, :]
     mask = (pc[:, 2] > 0) & jnp.all((uv > 0) & (uv < jnp.array([[W, H]])), -1)
+    return cfw, pts, c1, f1, cam_from_central, (ci, fi, pi), focal, uv, mask
+
+
+def test_rig_ba_recovers_two_camera_rig():
+    cfw, pts, c1, f1, cam_from_central, (ci, fi, pi), focal, uv, mask = (
+        _two_camera_observations())
     cfw_p, pts_p = perturb(cfw, pts, rot=0.01, trans=0.05, pt_noise=0.1)
     c1_p = jaxlie.SE3.exp(jnp.array([0.03, 0.0, -0.02, 0.01, 0.02, 0.0])) @ c1
     cams0 = ba.RigCams(jnp.log(jnp.array([F * 1.03, f1 * 0.97])),
@@ -222,16 +229,9 @@ def test_rig_ba_recovers_two_camera_rig():
 def test_rig_refit_points_moves_only_points_onto_their_observations():
     """Cameras at the truth, points perturbed by 0.1 m: the re-fit recovers every point from
     its exact observations (triangulation from the true cameras is the answer)."""
-    cfw, pts, c1, f1 = _rig_problem(T=4, P=60)
-    T, P = 4, pts.shape[0]
-    cam_from_central = jaxlie.SE3(jnp.stack([jaxlie.SE3.identity().wxyz_xyz, c1.wxyz_xyz]))
-    ci, fi, pi = np.meshgrid(np.arange(2), np.arange(T), np.arange(P), indexing="ij")
-    ci, fi, pi = (jnp.asarray(a.ravel(), jnp.int32) for a in (ci, fi, pi))
-    pose = ba.se3_compose(jaxlie.SE3(cam_from_central.wxyz_xyz[ci]), jaxlie.SE3(cfw.wxyz_xyz[fi]))
-    pc = ba.se3_apply(pose, pts[pi])
-    focal = jnp.array([F, f1], jnp.float32)
-    uv = focal[ci][:, None] * pc[:, :2] / pc[:, 2:3] + PP[None, :]
-    mask = (pc[:, 2] > 0) & jnp.all((uv > 0) & (uv < jnp.array([[W, H]])), -1)
+    cfw, pts, c1, f1, cam_from_central, (ci, fi, pi), focal, uv, mask = (
+        _two_camera_observations())
+    P = pts.shape[0]
     _, pts_p = perturb(cfw, pts, pt_noise=0.1)
     cams = ba.RigCams(jnp.log(focal), cam_from_central, cfw)
     refit = jax.jit(functools.partial(ba.rig_refit_points, central=0,
