@@ -747,6 +747,15 @@ def rig_refit_points(cams: RigCams, points, pt_idx, cam_idx, frame_idx, uv, mask
     return out
 
 
+def rig_inliers(cams: RigCams, points, pt_idx, cam_idx, frame_idx, uv, mask, principal,
+                central: int, config: LMConfig = LMConfig(), num_frames=None) -> Array:
+    """``[O]`` bool: the observations (``mask``) the joint rig BA's rejection rule keeps at
+    this solution (within ``max(median + mad_k MAD, min_reject_px)``; arguments as
+    `rig_ba`)."""
+    free, obs = _rig_problem(cams, cam_idx, frame_idx, uv, principal, central, num_frames)
+    return _reject_mask(rig_residuals, cams, points, pt_idx, obs, mask, free.shape[0], config)
+
+
 def rig_focal_std(cams: RigCams, points, pt_idx, cam_idx, frame_idx, uv, mask, principal,
                   central: int, huber: float = 1.0, num_frames=None) -> Array:
     """``[K]`` standard deviation of each camera's log-focal (≈ relative focal error) at a

@@ -725,6 +725,7 @@ def _pnp(key, points, uv, valid, principal, focal_grid, num_hypotheses, threshol
 _mini_ba = jax.jit(ba.mini_ba)
 _focal_std = jax.jit(ba.rig_focal_std, static_argnames=("central", "huber"))
 _refit_points = jax.jit(ba.rig_refit_points, static_argnames=("central", "config"))
+_rig_inliers = jax.jit(ba.rig_inliers, static_argnames=("central", "config"))
 
 
 @functools.partial(jax.jit, static_argnames=("central", "config"))
@@ -1245,9 +1246,13 @@ def bootstrap_from_features(
         tb = time.perf_counter()
         std_mask = info.inlier
         if config.std_reject_px > config.rig_ba.min_reject_px:
-            std_mask = jnp.asarray(_loose_inliers(rig_cams, points, op, oc, ot, ou, mask, Nb,
-                                                  principal_all, config.rig_ba.mad_k,
-                                                  config.std_reject_px))
+            # the BA's rejection rule at its solution, with the looser floor
+            std_mask = _rig_inliers(
+                rig_cams, points, jnp.asarray(pad(op)), jnp.asarray(pad(oc)),
+                jnp.asarray(pad(ot)), jnp.asarray(pad(ou)), jnp.asarray(mask), principal_all,
+                central=m, config=dataclasses.replace(config.rig_ba,
+                                                      min_reject_px=config.std_reject_px),
+                num_frames=jnp.int32(T))
         fstd = np.asarray(_focal_std(rig_cams, points, jnp.asarray(pad(op)), jnp.asarray(pad(oc)),
                                      jnp.asarray(pad(ot)), jnp.asarray(pad(ou)), std_mask,
                                      principal_all, central=m, num_frames=jnp.int32(T)))
@@ -1310,35 +1315,21 @@ def bootstrap_from_features(
     return BootstrapResult(Status.OK, state, tree, "", diag)
 
 
-def _loose_inliers(cams, points, op, oc, ot, ou, mask, size, principal, mad_k, floor):
-    """``[size]`` bool: the observations (``mask``) whose reprojection error at the joint
-    BA's solution is within ``max(median + mad_k * MAD, floor)``, the BA's rejection rule
-    with a looser floor (``BootstrapConfig.std_reject_px``)."""
-    n = len(op)
-
-    def pad(a):
-        out = np.zeros((size,) + a.shape[1:], a.dtype)
-        out[:n] = a
-        return out
-
-    r, z = ba.rig_residuals(cams, jnp.zeros((size, 13)), points[jnp.asarray(pad(op))],
-                            {"cam": jnp.asarray(pad(oc)), "frame": jnp.asarray(pad(ot)),
-                             "uv": jnp.asarray(pad(ou)), "principal": principal})
-    e = np.linalg.norm(np.asarray(r), axis=1)
-    ok = np.asarray(mask) & (np.asarray(z) > 1e-6) & np.isfinite(e)
-    if not ok.any():
-        return ok
-    med = float(np.median(e[ok]))
-    mad = float(np.median(np.abs(e[ok] - med)))
-    return ok & (e <= max(med + mad_k * mad, floor))
-
-
 def undetermined_focals(focal_std, dropped, max_focal_std: float | None) -> list[int]:
     """Indices of the cameras (not in ``dropped``) whose relative focal standard deviation
     ``focal_std [K]`` is above ``max_focal_std`` (None: no gate, none)."""
     if max_focal_std is None:
         return []
     return [k for k, sd in enumerate(focal_std) if k not in dropped and sd > max_focal_std]
+
+
+def undetermined_cameras(res: BootstrapResult, names: Sequence[str],
+                         max_focal_std: float | None) -> list[int]:
+    """`undetermined_focals` of a result: its ``focal_std_rel`` against ``max_focal_std``,
+    the cameras it dropped (``diagnostics["dropped"]``, by name in ``names``) left out."""
+    dropped = {list(names).index(d) for d in res.diagnostics.get("dropped", ())}
+    return undetermined_focals(res.diagnostics.get("focal_std_rel", ()), dropped,
+                               max_focal_std)
 
 
 def bootstrap_growing(
@@ -1367,16 +1358,16 @@ def bootstrap_growing(
     tried = []
     while True:
         cfg = dataclasses.replace(config, n_init=min(n, total))
-        last = n >= total and last_try_focal_factor is not None and config.max_focal_std
+        last = (n >= total and last_try_focal_factor is not None
+                and config.max_focal_std is not None)
         if last:
             cfg = dataclasses.replace(cfg, max_focal_std=config.max_focal_std
                                       * last_try_focal_factor)
         res = bootstrap(images, cfg, names)
         if last and res.status == Status.OK:
-            std = res.diagnostics.get("focal_std_rel", ())
             nm = _names(len(images), names)
-            dropped = {nm.index(d) for d in res.diagnostics.get("dropped", ())}
-            loose = undetermined_focals(std, dropped, config.max_focal_std)
+            std = res.diagnostics.get("focal_std_rel", ())
+            loose = undetermined_cameras(res, nm, config.max_focal_std)
             if loose:
                 res.diagnostics["loose_focal_gate"] = {nm[k]: float(std[k]) for k in loose}
         tried.append(min(n, total))

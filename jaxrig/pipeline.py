@@ -1252,9 +1252,8 @@ class Pipeline:
             return False
         if last_try and gate is not None:
             std = res.diagnostics.get("focal_std_rel", ())
-            dropped = {self.names.index(n) for n in res.diagnostics.get("dropped", ())}
             loose = [f"{self.names[k]} {100 * std[k]:.2f} %"
-                     for k in bs.undetermined_focals(std, dropped, gate)]
+                     for k in bs.undetermined_cameras(res, self.names, gate)]
             if loose:
                 warnings.warn(f"bootstrap after {len(frames)} timesteps with focal lengths "
                               f"less determined than max_focal_std = {100 * gate:.2f} % "

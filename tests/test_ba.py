@@ -246,6 +246,31 @@ def test_rig_refit_points_moves_only_points_onto_their_observations():
     np.testing.assert_array_equal(out[unseen], np.asarray(pts_p)[unseen])  # nothing to fit
 
 
+def test_rig_inliers_is_the_median_mad_rule_in_numpy():
+    """`rig_inliers` against the rule written out in NumPy (reprojection error within
+    max(median + k MAD, floor)), with 40 observations moved 1-6 px and a floor between."""
+    cfw, pts, c1, f1, cam_from_central, (ci, fi, pi), focal, uv, mask = (
+        _two_camera_observations())
+    rng = np.random.default_rng(3)
+    idx = rng.choice(np.nonzero(np.asarray(mask))[0], 40, replace=False)
+    uv_np = np.asarray(uv).copy()
+    uv_np[idx] += rng.uniform(1.0, 6.0, (40, 1)) * rng.normal(size=(40, 2)) / np.sqrt(2)
+    cams = ba.RigCams(jnp.log(focal), cam_from_central, cfw)
+    cfg = ba.LMConfig(min_reject_px=2.0)
+    got = np.asarray(jax.jit(functools.partial(ba.rig_inliers, central=0, config=cfg))(
+        cams, pts, pi, ci, fi, jnp.asarray(uv_np), mask, PP))
+    pose = ba.se3_compose(jaxlie.SE3(cam_from_central.wxyz_xyz[ci]), jaxlie.SE3(cfw.wxyz_xyz[fi]))
+    pc = np.asarray(ba.se3_apply(pose, pts[pi]), np.float64)
+    proj = np.asarray(focal)[np.asarray(ci)][:, None] * pc[:, :2] / pc[:, 2:3] + np.asarray(PP)
+    e = np.linalg.norm(proj - uv_np, axis=1)
+    ok = np.asarray(mask)
+    med = np.median(e[ok])
+    thr = max(med + cfg.mad_k * np.median(np.abs(e[ok] - med)), cfg.min_reject_px)
+    want = ok & (e <= thr)
+    assert 0 < (ok & ~want).sum() < 40  # the floor keeps some moved ones, drops others
+    np.testing.assert_array_equal(got, want)
+
+
 def test_normalize_scale_sets_mean_step():
     cfw, pts, *_ = make_problem(T=4, P=5)
     out, pts2, s = ba.normalize_scale(cfw, pts, 0.1)
