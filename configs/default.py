@@ -120,6 +120,11 @@ def get_config() -> ml_collections.ConfigDict:
     # rates times 1 / (1 + step / tau); 0: constant rates.
     config.optim.pose_lr_tau = 0.0
     config.optim.rel_lr_tau = 0.0
+    # Gauss-Newton photometric refinement of central poses (`jaxrig.pose_gn`): after each
+    # keyframe's steps, this many Levenberg-Marquardt iterations on the new keyframe's
+    # central pose and on `pose_gn_extra` earlier ones, Gaussians fixed. 0: off.
+    config.optim.pose_gn_iters = 0
+    config.optim.pose_gn_extra = 2
     config.optim.sh_degree = 0
     # One capacity bucket for the whole default run (172 k Gaussians): every growth
     # recompiles the training step (one compile per LOD level, ~50 s each at load 9 on 2

@@ -30,6 +30,16 @@ Prints one JSON line per figure. Figures:
   (``--insert_gt_poses 1``) 3.67. So neither more step size nor a correct map halves
   it: over ~10 Adam steps per keyframe the photometric translation signal is weak and
   noisy at these baselines.
+  ``--gn_iters N`` adds `jaxrig.pose_gn`: after each keyframe's steps, N
+  Levenberg-Marquardt iterations on the photometric residual (Gaussians fixed) refine
+  the new keyframe's central pose and ``--gn_extra`` earlier ones; ``--gn_rel 1`` also
+  ``cam_from_central``. 24 timesteps (start: all cameras 5.63 cm, central 4.40 cm,
+  cam_from_central 5.00 cm; Sim3-aligned centres), Adam alone -> ``--gn_iters 3``:
+  all cameras 3.82 -> 3.24 cm, central 2.87 -> 1.47 cm, cam_from_central 3.54 -> 4.00
+  cm; with ``--gn_extra 2`` 3.01 / 1.48 / 3.62 cm; with ``--gn_rel 1`` (no extra)
+  cam_from_central grew to 6.82 cm, and a joint cam_from_central step over 4
+  keyframes at a time (tried, removed) to 13.2 cm: each camera's newest Gaussians agree
+  with its current cam_from_central, so the photometric residual cannot correct it.
 
 Learning rates: the Gaussians train with the product's rates (``configs/default.py``'s
 ``optim.lr``, what ``experiments.reconstruct`` uses; ``--lrs peer`` for
@@ -63,7 +73,7 @@ from PIL import Image
 from experiments.common import pipeline_config, setup_jax
 from jaxrig import metrics as jm
 from jaxrig import optimize as opt
-from jaxrig import sampling
+from jaxrig import pose_gn, sampling
 from jaxrig import scheduler as sch
 from jaxrig.gaussians import Gaussians
 from jaxrig.render import count_intersections, render_rig
@@ -351,6 +361,12 @@ def run(args):
         return opt.init_state(g, cap_kf, (k, h, w), jnp.asarray(rel_), jnp.asarray(intr),
                               central, config)
 
+    gn_config = None
+    if args.gn_iters > 0:
+        gn_config = pose_gn.GNConfig(iters=args.gn_iters, rel=bool(args.gn_rel),
+                                     rel_prior=args.gn_rel_prior)
+    gn_log = []
+
     def stream(config, scheduling, seed, perturb=None):
         s = sch.frequency_scheduler(sch.SchedulerConfig(
             num_levels=3, scheduling=scheduling, steps_per_level=args.steps_per_level,
@@ -360,6 +376,8 @@ def run(args):
         st = fresh(config, perturb)
         ss = s.init(cap_kf)
         caps = {}
+        gn_state = pose_gn.init_gn_state(k)
+        rng_gn = np.random.default_rng(seed)
         key = jax.random.PRNGKey(seed)
         t0 = time.time()
         nsteps = 0
@@ -390,6 +408,13 @@ def run(args):
                 st, m = opt.capacity_step(step, st, kf, lvl, caps)
                 ss = upd(ss, kf, lvl, m["render_x"])
                 nsteps += 1
+            if perturb is not None and gn_config is not None:
+                gn_slots = [slot] + [int(x) for x in rng_gn.choice(
+                    slot, size=min(args.gn_extra, slot), replace=False)] if slot else [slot]
+                for s_ in gn_slots:
+                    st, gn_state, gi = pose_gn.refine_pose(
+                        st, gn_state, s_, args.gn_level, gn_config, caps)
+                    gn_log.append(gi)
             print(f"keyframe {slot} t={t} steps={nsteps} {time.time() - t0:.0f}s new={n_new} "
                   f"psnr={float(m['psnr']):.2f} level={lvl}", file=sys.stderr, flush=True)
         return st, ss, nsteps, time.time() - t0
@@ -579,6 +604,12 @@ def run(args):
               lr_rel_rot=cfg.lr_rel_rot, lr_rel_trans_scene_units=cfg.lr_rel_trans,
               pose_lr_tau=cfg.pose_lr_tau, rel_lr_tau=cfg.rel_lr_tau,
               insert_gt_poses=args.insert_gt_poses,
+              gn=None if gn_config is None else {
+                  **dataclasses.asdict(gn_config), "extra": args.gn_extra,
+                  "level": args.gn_level, "calls": len(gn_log),
+                  "accepted": int(sum(g["accepted"] for g in gn_log)),
+                  "cost_ratio_median": float(np.median(
+                      [g["cost_after"] / max(g["cost_before"], 1e-12) for g in gn_log]))},
               scene_scale=scene_scale)
     _emit(figure="meta", uptime_str=subprocess.run(["uptime"], capture_output=True,
                                                    text=True).stdout.strip(),
@@ -644,6 +675,15 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scheduling", default="both", choices=("both", "on", "off"),
                     help="on_the_fly figure: which scheduler settings to run")
+    ap.add_argument("--gn_iters", type=int, default=0,
+                    help="pose figure: Gauss-Newton iterations (jaxrig.pose_gn) on each new "
+                         "keyframe after its steps (0: off, Adam only)")
+    ap.add_argument("--gn_extra", type=int, default=0,
+                    help="pose figure: also refine this many earlier keyframes each time")
+    ap.add_argument("--gn_level", type=int, default=2)
+    ap.add_argument("--gn_rel", type=int, default=0,
+                    help="pose figure: Gauss-Newton also on cam_from_central (GNConfig.rel)")
+    ap.add_argument("--gn_rel_prior", type=float, default=1.0)
     ap.add_argument("--figures", default="timing,onthefly,ceiling,pose")
     args = ap.parse_args()
     product = product_config()

@@ -132,7 +132,7 @@ def pipeline_config(config):
     """``config`` (ml_collections) → `jaxrig.pipeline.PipelineConfig`."""
     from jaxrig import optimize as opt
     from jaxrig import pipeline as pl
-    from jaxrig import sampling
+    from jaxrig import pose_gn, sampling
     from jaxrig import scheduler as sch
     from jaxrig.bootstrap import BootstrapConfig
 
@@ -190,6 +190,9 @@ def pipeline_config(config):
         align_cameras=not bool(ab.no_camera_align),
         max_visible=int(c.optim.get("max_visible", 0)),
         iters_per_frame=int(c.optim.get("iters_per_frame", 0)),
+        pose_gn=(pose_gn.GNConfig(iters=int(c.optim.pose_gn_iters), rel=False)
+                 if int(c.optim.get("pose_gn_iters", 0)) > 0 else None),
+        pose_gn_extra=int(c.optim.get("pose_gn_extra", 2)),
         prewarm=bool(c.optim.get("prewarm", True)),
         jit_map_fraction=float((c.get("runtime") or {}).get("jit_map_fraction", 0.5)),
     )

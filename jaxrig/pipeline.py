@@ -201,6 +201,13 @@ class PipelineConfig:
     then follows the stream's length, not the tracker's keyframe rule. 0: none."""
     prewarm: bool = True
     """Compile training-step shapes ahead of need in a background thread (`Prewarm`)."""
+    pose_gn: Any = None
+    """``jaxrig.pose_gn.GNConfig`` (central poses only: ``rel=False``): after each
+    keyframe's steps, Levenberg–Marquardt on the photometric residual refines the new
+    keyframe's central pose and those of ``pose_gn_extra`` earlier keyframes (drawn from
+    the seed and the slot, so a resumed run refines the same ones), at full resolution,
+    Gaussians fixed. None: off (Adam alone moves the poses)."""
+    pose_gn_extra: int = 2
     refine_iters: int = 0
     """Offline refinement steps after the stream (0 = pure on-the-fly)."""
     refine_lr_final: float = 0.01
@@ -232,6 +239,10 @@ class PipelineConfig:
         if self.insert.stochastic and not self.insert.gain > 0:
             raise ValueError("PipelineConfig.insert.gain (config.insert.gain) must be > 0 "
                              f"with config.insert.stochastic=True, got {self.insert.gain}")
+        if self.pose_gn is not None and self.pose_gn.rel:
+            raise ValueError("PipelineConfig.pose_gn (config.optim.pose_gn_*) refines central "
+                             "poses only: rel=True keeps a prior on cam_from_central that "
+                             "checkpoints do not hold")
         # checked here, before a stream, not when the refinement starts after it
         try:
             opt.refine_schedule(1, self.refine_lr_final)
@@ -1533,6 +1544,12 @@ class Pipeline:
         optim, sched, key, m, levels = self._optimize(optim, sched, state.key,
                                                       c.iters_per_keyframe)
         ms["optimization"] = 1e3 * (time.perf_counter() - t0)
+        gn_ms = None
+        if c.pose_gn is not None and c.optim.optimize_poses:
+            t0 = time.perf_counter()
+            optim = self._refine_poses(optim, slot)
+            gn_ms = 1e3 * (time.perf_counter() - t0)
+            ms["optimization"] += gn_ms  # a part of the optimisation stage
         ms["scheduling"] = sched_ms
         alive = int(jnp.sum(optim.alive))
         state = dataclasses.replace(
@@ -1548,11 +1565,31 @@ class Pipeline:
                    "overflow": int(m["overflow"]) if m else 0,
                    "capacity": int(optim.alive.shape[0]),
                    "level_last": levels[-1] if levels else None,
+                   "pose_gn_ms": None if gn_ms is None else round(gn_ms, 1),
                    # (tile, Gaussian) buckets per LOD level after this keyframe: a change
                    # is one more compile of the training step
                    "pair_capacity": buckets["pairs"],
                    "visible_capacity": buckets["visible"]}
         return state, ms, metrics
+
+    def _refine_poses(self, optim, slot: int):
+        """`PipelineConfig.pose_gn` on keyframe ``slot`` and ``pose_gn_extra`` earlier ones
+        (full resolution; the training step's pair buckets, grown in place)."""
+        from jaxrig import pose_gn
+
+        c = self.config
+        slots = [slot]
+        if slot > 0 and c.pose_gn_extra > 0:
+            rng = np.random.default_rng([c.seed, slot])
+            slots += [int(x) for x in rng.choice(slot, size=min(c.pose_gn_extra, slot),
+                                                  replace=False)]
+        gn = pose_gn.init_gn_state(optim.keyframes.num_cameras)  # unused with rel=False
+        level = len(c.optim.lod_factors) - 1
+        for s_ in slots:
+            optim, gn, _ = pose_gn.refine_pose(optim, gn, s_, level, c.pose_gn,
+                                               self.steps.train.capacities,
+                                               self.steps.train.visible)
+        return optim
 
     def _await_compile(self, key) -> None:
         """Wait for a compile `_prewarm_mapping` queued under ``key`` (none: return)."""

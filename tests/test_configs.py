@@ -99,3 +99,17 @@ def test_threshold_variant_changes_only_the_candidate_rule_and_capacity():
     assert paper == dataclasses.replace(
         base, insert=dataclasses.replace(base.insert, stochastic=False),
         gaussian_capacity=paper.gaussian_capacity)
+
+
+def test_gauss_newton_pose_refinement_reaches_the_pipeline_config():
+    from jaxrig import pipeline as pl
+    from jaxrig import pose_gn
+
+    config = importlib.import_module("configs.default").get_config()
+    assert common.pipeline_config(config).pose_gn is None  # off by default
+    config.optim.pose_gn_iters, config.optim.pose_gn_extra = 2, 5
+    pc = common.pipeline_config(config)
+    assert pc.pose_gn == pose_gn.GNConfig(iters=2, rel=False) and pc.pose_gn_extra == 5
+    with pytest.raises(ValueError, match=r"pose_gn.*central poses only"):
+        dataclasses.replace(pc, pose_gn=pose_gn.GNConfig(rel=True))
+    assert isinstance(pc, pl.PipelineConfig)

@@ -612,3 +612,15 @@ def test_oracle_depth_is_the_scenes_ground_truth(tiny_run, cache):
         pl.PipelineConfig(pose_source="track", depth=pl.DepthSettings(source="gt"))
     with pytest.raises(ValueError, match="'sweep' or 'gt'"):
         pl.PipelineConfig(depth=pl.DepthSettings(source="mvs"))
+
+
+def test_gauss_newton_pose_refinement_runs_in_the_pipeline(cache, tmp_path):
+    """`config.optim.pose_gn_iters` refines every keyframe's central pose after its steps
+    (oracle poses here, so it only has to run and be logged)."""
+    proc = _run(f"--config.data.cache_dir={cache}", f"--workdir={tmp_path / 'w'}",
+                "--config.optim.pose_gn_iters=1", "--config.optim.pose_gn_extra=1",
+                "--config.export.video=False", "--config.export.colmap=False")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [json.loads(ln) for ln in (tmp_path / "w" / "log.jsonl").read_text().splitlines()]
+    kf = [r for r in rows if "keyframe" in r and "pose_gn_ms" in r]
+    assert kf and all(r["pose_gn_ms"] > 0 for r in kf)
