@@ -40,6 +40,12 @@ Prints one JSON line per figure. Figures:
   cam_from_central grew to 6.82 cm, and a joint cam_from_central step over 4
   keyframes at a time (tried, removed) to 13.2 cm: each camera's newest Gaussians agree
   with its current cam_from_central, so the photometric residual cannot correct it.
+  At 60 timesteps (start 5.95 / 4.71 / 5.00 cm) ``--gn_iters 3 --gn_extra 2`` gave
+  3.83 / 2.86 / 3.16 cm against Adam's 3.91 / 2.99 / 3.12: consecutive keyframes agree
+  better (RPE 3.60 -> 2.80 cm) but the trajectory drifts as a whole (central centres
+  6.1 cm off before alignment), as each keyframe is aligned to a map built from the
+  earlier ones. One ``refine_pose`` (3 iterations, full resolution) takes 1.6 s warm on
+  2 cores (the ``pose_gn_time`` figure).
 
 Learning rates: the Gaussians train with the product's rates (``configs/default.py``'s
 ``optim.lr``, what ``experiments.reconstruct`` uses; ``--lrs peer`` for
@@ -476,6 +482,19 @@ def run(args):
               ms_per_step_all_slots=1e3 * min(reps_all) / 10,
               load_1min=os.getloadavg()[0],
               seconds_min=min(reps), seconds_all=reps, first_call_s=compile_s)
+        # one `pose_gn.refine_pose` of the keyframe (3 LM iterations, full resolution,
+        # the step's buckets), warm: the cost of --gn_iters 3 per refined keyframe
+        gcfg = pose_gn.GNConfig(iters=3)
+        gn0 = pose_gn.init_gn_state(k)
+        pose_gn.refine_pose(st1, gn0, 0, 2, gcfg, caps, vis)
+        reps = []
+        for _ in range(3):
+            t0 = time.time()
+            pose_gn.refine_pose(st1, gn0, 0, 2, gcfg, caps, vis)
+            reps.append(time.time() - t0)
+        _emit(figure="pose_gn_time", what="refine_pose, 3 LM iterations (4 evaluations of "
+              "3 base + 18 perturbed views), 1 keyframe x 3 cams, 320x240",
+              ms_min=1e3 * min(reps), seconds_all=reps, load_1min=os.getloadavg()[0])
         s = sch.frequency_scheduler()
         ss = s.add(s.init(cap_kf), 0, jnp.ones(4))
         upd = jax.jit(s.update)
