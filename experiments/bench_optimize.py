@@ -415,9 +415,7 @@ def run(args):
                 ss = upd(ss, kf, lvl, m["render_x"])
                 nsteps += 1
             if perturb is not None and gn_config is not None:
-                gn_slots = [slot] + [int(x) for x in rng_gn.choice(
-                    slot, size=min(args.gn_extra, slot), replace=False)] if slot else [slot]
-                for s_ in gn_slots:
+                for s_ in pose_gn.refinement_slots(slot, args.gn_extra, rng_gn):
                     st, gn_state, gi = pose_gn.refine_pose(
                         st, gn_state, s_, args.gn_level, gn_config, caps)
                     gn_log.append(gi)

@@ -103,6 +103,7 @@ __all__ = [
     "refine",
     "refine_schedule",
     "render_keyframe",
+    "render_views",
     "set_gaussians",
 ]
 
@@ -530,12 +531,41 @@ def render_keyframe(
     Returns ``(rgb [K, h, w, 3] with exposure applied, RenderResult with leading [K])``,
     ``h, w = H // n, W // n`` for ``n = config.lod_factors[level]``.
     """
+    poses = camera_poses(params, keyframes, slot)
+    return render_views(params, alive, keyframes, slot, level, config, poses, None, poses,
+                        max_intersections, max_visible)
+
+
+def render_views(
+    params: dict,
+    alive: Array,
+    keyframes: KeyframeBuffer,
+    slot,
+    level: int,
+    config: OptimConfig,
+    cam_from_world: Array,
+    cam_index: Array | None,
+    bake_poses: Array,
+    max_intersections: int | None = None,
+    max_visible: int | None = None,
+):
+    """Render ``V`` views of keyframe ``slot`` at LOD ``level`` in one pooled `render_rig`
+    call: view ``v`` is camera ``cam_index[v]`` (its intrinsics and exposure) at pose
+    ``cam_from_world[v] [7]``; ``cam_index=None``: the K cameras in order (no gathers).
+    View-dependent colours are baked per camera at ``bake_poses [K, 7]`` (centres behind
+    a stop_gradient, see the module docstring).
+    `render_keyframe` is the K views at their current poses; `jaxrig.pose_gn` renders
+    perturbed copies of them. Returns ``(rgb [V, h, w, 3], RenderResult [V])``.
+    """
     n = int(config.lod_factors[level])
     w_full, h_full = keyframes.image_size
     w, h = w_full // n, h_full // n
     g = _gaussians(params, alive)
-    poses = camera_poses(params, keyframes, slot)
-    intr = keyframes.intrinsics / n
+
+    def per_view(x):  # per-camera array -> per view
+        return x if cam_index is None else x[cam_index]
+
+    intr = per_view(keyframes.intrinsics) / n
     bg = jnp.asarray(config.background, jnp.float32)
     sizes = {"tile_size": config.tile_size}
     if max_intersections is not None:
@@ -547,14 +577,15 @@ def render_keyframe(
     sh = None
     if g.sh_degree > 0:
         # Per camera in a Python loop (K is static): see `render_rig` on vmap.
-        sh = jnp.stack([_bake_sh(g, poses[k]) for k in range(poses.shape[0])])  # [K, N, 1, 3]
+        sh = per_view(jnp.stack([_bake_sh(g, bake_poses[k])
+                                 for k in range(bake_poses.shape[0])]))  # [V, N, 1, 3]
         g = eqx.tree_at(lambda x: x.sh, g, g.sh[:, :1])
-    res = render_rig(g, jaxlie.SE3(poses), intr, w, h, bg, antialiased=config.antialiased,
-                     sh=sh, **sizes)
+    res = render_rig(g, jaxlie.SE3(cam_from_world), intr, w, h, bg,
+                     antialiased=config.antialiased, sh=sh, **sizes)
     rgb = res.rgb
     if config.exposure:
-        ex = params["exposure"][slot]  # [K, 3, 4]
-        rgb = jnp.einsum("kij,kyxj->kyxi", ex[:, :, :3], rgb) + ex[:, None, None, :, 3]
+        ex = per_view(params["exposure"][slot])  # [V, 3, 4]
+        rgb = jnp.einsum("vij,vyxj->vyxi", ex[:, :, :3], rgb) + ex[:, None, None, :, 3]
     return rgb, res
 
 

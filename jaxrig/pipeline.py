@@ -1578,17 +1578,15 @@ class Pipeline:
         from jaxrig import pose_gn
 
         c = self.config
-        slots = [slot]
-        if slot > 0 and c.pose_gn_extra > 0:
-            rng = np.random.default_rng([c.seed, slot])
-            slots += [int(x) for x in rng.choice(slot, size=min(c.pose_gn_extra, slot),
-                                                  replace=False)]
+        slots = pose_gn.refinement_slots(slot, c.pose_gn_extra,
+                                         np.random.default_rng([c.seed, slot]))
         gn = pose_gn.init_gn_state(optim.keyframes.num_cameras)  # unused with rel=False
         level = len(c.optim.lod_factors) - 1
         for s_ in slots:
             optim, gn, _ = pose_gn.refine_pose(optim, gn, s_, level, c.pose_gn,
                                                self.steps.train.capacities,
-                                               self.steps.train.visible)
+                                               self.steps.train.visible,
+                                               self.steps.train.headroom)
         return optim
 
     def _await_compile(self, key) -> None:

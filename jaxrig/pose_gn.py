@@ -35,7 +35,7 @@ step is kept only if the robust cost falls (else λ grows ×10 and it is retried
 host loop is `refine_pose`.
 
 Frames: OpenCV camera axes. Shapes are static per (keyframe capacity, Gaussian
-capacity, LOD level, pair capacity): one compile each.
+capacity, LOD level, pair and visible buckets): one compile each.
 """
 
 from __future__ import annotations
@@ -46,23 +46,20 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jaxlie
 import numpy as np
 from jax import Array
 
 from jaxrig.optimize import (
+    Batch,
     OptimState,
-    _bake_sh,
-    _count_jit,
-    _gaussians,
     _gt_at_level,
-    _visible_jit,
     camera_poses,
-    intersection_bucket,
+    capacity_step,
+    render_views,
 )
-from jaxrig.render import render_rig, visible_bucket
 
-__all__ = ["GNConfig", "GNState", "init_gn_state", "normal_equations", "refine_pose"]
+__all__ = ["GNConfig", "GNState", "init_gn_state", "normal_equations", "refine_pose",
+           "refinement_slots"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,94 +108,58 @@ def _steps(config: GNConfig, scene_scale: float) -> Array:
     return jnp.array([t, t, t, r, r, r], jnp.float32)
 
 
-def _render_views(state: OptimState, slot, level: int, central_delta: Array,
-                  rel_delta: Array, cam_index: Array, max_intersections: int | None,
-                  max_visible: int | None = None):
-    """Render ``V`` views of keyframe ``slot``: view ``v`` is camera ``cam_index[v]`` with
-    ``central_delta[v] [6]`` and ``rel_delta[v] [K, 6]``. Returns ``[V, h, w, 3]``."""
-    cfg = state.config
-    kf = state.keyframes
-    n = int(cfg.lod_factors[level])
-    w_full, h_full = kf.image_size
-    w, h = w_full // n, h_full // n
-    g = _gaussians(state.params, state.alive)
-
-    def pose_of(cd, rd, k):
-        p = {**state.params, "central_delta": state.params["central_delta"].at[slot].set(cd),
-             "rel_delta": rd}
-        return camera_poses(p, kf, slot)[k]
-
-    poses = jax.vmap(pose_of)(central_delta, rel_delta, cam_index)  # [V, 7]
-    intr = kf.intrinsics[cam_index] / n
-    sizes = {"tile_size": cfg.tile_size}
-    if max_intersections is not None:
-        sizes["max_intersections"] = int(max_intersections)
-    if max_visible is not None:
-        sizes["max_visible"] = int(max_visible)
-    sh = None
-    if g.sh_degree > 0:  # colours baked once per camera at the current pose
-        base = camera_poses(state.params, kf, slot)
-        baked = jnp.stack([_bake_sh(g, base[k]) for k in range(kf.num_cameras)])
-        sh = baked[cam_index]
-        g = eqx.tree_at(lambda x: x.sh, g, g.sh[:, :1])
-    bg = jnp.asarray(cfg.background, jnp.float32)
-    res = render_rig(g, jaxlie.SE3(poses), intr, w, h, bg, antialiased=cfg.antialiased,
-                     sh=sh, **sizes)
-    rgb = res.rgb
-    if cfg.exposure:
-        ex = state.params["exposure"][slot][cam_index]  # [V, 3, 4]
-        rgb = jnp.einsum("vij,vyxj->vyxi", ex[:, :, :3], rgb) + ex[:, None, None, :, 3]
-    return rgb, res
-
-
-def _free_cameras(k: int, central: Array, rel: bool) -> Array:
-    """``[K] bool``: cameras whose ``ρ`` is refined (none without ``rel``)."""
-    if not rel:
-        return jnp.zeros((k,), bool)
-    return jnp.arange(k) != central
-
-
-@functools.partial(jax.jit, static_argnames=("level", "config", "max_intersections",
-                                           "max_visible"))
-def normal_equations(state: OptimState, slot, level: int, config: GNConfig,
-                     max_intersections: int | None = None, max_visible: int | None = None):
-    """Robust cost, ``JᵀWJ`` and ``JᵀWr`` of keyframe ``slot`` at LOD ``level``.
+@functools.partial(jax.jit, static_argnames=("config",))
+def normal_equations(state: OptimState, batch: Batch, config: GNConfig):
+    """Robust cost, ``JᵀWJ`` and ``JᵀWr`` of keyframe ``batch.keyframe`` at LOD
+    ``batch.level``, rendered with the batch's per-view pair and visible-Gaussian
+    capacities (`jaxrig.optimize.Batch`; ``lr_scale`` is not used).
 
     Parameters ordered ``[δ (6), ρ_0 (6), …, ρ_{K−1} (6)]`` (``6 + 6K``; the central
     camera's ``ρ`` rows are zero, as are all ``ρ`` rows without ``config.rel``).
-    Returns ``(cost [], H [P, P], g [P], overflow [], visible_overflow [])``.
-    ``max_intersections`` / ``max_visible``: per-view pair and visible-Gaussian
-    capacities (`jaxrig.render.render_rig`; size them as for the training step).
+    Returns ``((cost [], H [P, P], g [P]), metrics)`` with the render's ``overflow``,
+    ``visible_overflow``, ``num_intersections`` and ``num_visible`` (most of one view),
+    the metrics `jaxrig.optimize.capacity_step` sizes and redoes a step by.
     """
     kf = state.keyframes
     k = kf.num_cameras
+    slot, level = batch.keyframe, batch.level
     n = int(state.config.lod_factors[level])
     h = _steps(config, state.config.scene_scale)
     cd0 = state.params["central_delta"][slot]
-    rd0 = jnp.where((jnp.arange(k) == kf.central)[:, None], 0.0, state.params["rel_delta"])
+    free = (jnp.arange(k) != kf.central)[:, None]
+    rd0 = jnp.where(free, state.params["rel_delta"], 0.0)
     eye = jnp.eye(6, dtype=jnp.float32) * h[None, :]
     cams = jnp.arange(k)
-    # views: K base, 6K central-perturbed (camera-major), 6K rel-perturbed (camera k's own)
-    rel_pert = jnp.zeros((k, 6, k, 6), jnp.float32)
-    rel_pert = rel_pert.at[cams, :, cams, :].set(jnp.broadcast_to(eye, (k, 6, 6)))
+    # views: K base, 6K central-perturbed (camera-major), with rel 6K rel-perturbed (each
+    # camera's own rho)
     cd = [jnp.broadcast_to(cd0, (k, 6)),
           jnp.broadcast_to(cd0, (k, 6, 6)).reshape(-1, 6) + jnp.tile(eye, (k, 1))]
     rd = [jnp.broadcast_to(rd0, (k, k, 6)), jnp.broadcast_to(rd0, (6 * k, k, 6))]
     idx = [cams, jnp.repeat(cams, 6)]
     if config.rel:
+        rel_pert = jnp.zeros((k, 6, k, 6), jnp.float32)
+        rel_pert = rel_pert.at[cams, :, cams, :].set(jnp.broadcast_to(eye, (k, 6, 6)))
         cd.append(jnp.broadcast_to(cd0, (6 * k, 6)))
         rd.append(rd0[None] + rel_pert.reshape(6 * k, k, 6))
         idx.append(jnp.repeat(cams, 6))
-    rgb, res = _render_views(state, slot, level, jnp.concatenate(cd), jnp.concatenate(rd),
-                             jnp.concatenate(idx), max_intersections, max_visible)
+
+    def pose_of(c, r, i):
+        p = {**state.params, "central_delta": state.params["central_delta"].at[slot].set(c),
+             "rel_delta": r}
+        return camera_poses(p, kf, slot)[i]
+
+    idx = jnp.concatenate(idx)
+    poses = jax.vmap(pose_of)(jnp.concatenate(cd), jnp.concatenate(rd), idx)  # [V, 7]
+    # colours baked once per camera at its current pose: the differences see geometry only
+    rgb, res = render_views(state.params, state.alive, kf, slot, level, state.config, poses,
+                            idx, camera_poses(state.params, kf, slot),
+                            batch.max_intersections, batch.max_visible)
     gt = _gt_at_level(kf, slot, n)  # [K, h, w, 3]
     base = rgb[:k]
     r = base - gt
     hs = h[None, :, None, None, None]
-    zero = jnp.zeros((k, 6, *gt.shape[1:]), jnp.float32)
-    jc = (rgb[k:7 * k].reshape(zero.shape) - base[:, None]) / hs
-    jr = (rgb[7 * k:].reshape(zero.shape) - base[:, None]) / hs if config.rel else zero
-    jr = jnp.where(_free_cameras(k, kf.central, config.rel)[:, None, None, None, None], jr, 0.0)
+    shape = (k, 6, *gt.shape[1:])
+    jc = (rgb[k:7 * k].reshape(shape) - base[:, None]) / hs
 
     sigma = 1.4826 * jnp.median(jnp.abs(r)) + 1e-6
     thr = config.huber * sigma
@@ -209,42 +170,43 @@ def normal_equations(state: OptimState, slot, level: int, config: GNConfig,
     def dot(x, y):  # sum over cameras' pixels: [K, 6, ...] x [K, 6, ...] -> [K, 6, 6]
         return jnp.einsum("kahwc,kbhwc->kab", x * wgt[:, None], y)
 
-    hcc = jnp.sum(dot(jc, jc), axis=0)
-    hcr = dot(jc, jr)  # [K, 6, 6]
-    hrr = dot(jr, jr)  # [K, 6, 6]
-    gc = jnp.einsum("kahwc,khwc->a", jc, wgt * r)
-    gr = jnp.einsum("kahwc,khwc->ka", jr, wgt * r)
     p = 6 + 6 * k
-    hmat = jnp.zeros((p, p), jnp.float32).at[:6, :6].set(hcc)
-    for i in range(k):
-        s = slice(6 + 6 * i, 12 + 6 * i)
-        hmat = hmat.at[:6, s].set(hcr[i]).at[s, :6].set(hcr[i].T).at[s, s].set(hrr[i])
-    grad = jnp.concatenate([gc, gr.reshape(-1)])
-    return cost, hmat, grad, jnp.sum(res.overflow), jnp.sum(res.visible_overflow)
+    hmat = jnp.zeros((p, p), jnp.float32).at[:6, :6].set(jnp.sum(dot(jc, jc), axis=0))
+    grad = jnp.zeros((p,), jnp.float32).at[:6].set(
+        jnp.einsum("kahwc,khwc->a", jc, wgt * r))
+    if config.rel:
+        jr = (rgb[7 * k:].reshape(shape) - base[:, None]) / hs
+        jr = jnp.where(free[:, :, None, None, None], jr, 0.0)
+        hcr = dot(jc, jr)  # [K, 6, 6]
+        hrr = dot(jr, jr)  # [K, 6, 6]
+        for i in range(k):
+            s = slice(6 + 6 * i, 12 + 6 * i)
+            hmat = hmat.at[:6, s].set(hcr[i]).at[s, :6].set(hcr[i].T).at[s, s].set(hrr[i])
+        grad = grad.at[6:].set(jnp.einsum("kahwc,khwc->ka", jr, wgt * r).reshape(-1))
+    metrics = {"overflow": jnp.sum(res.overflow),
+               "visible_overflow": jnp.sum(res.visible_overflow),
+               "num_intersections": jnp.max(res.num_intersections),
+               "num_visible": jnp.max(res.num_visible)}
+    return (cost, hmat, grad), metrics
 
 
 def _normal_equations_exact(state: OptimState, slot: int, level: int, config: GNConfig,
-                            capacities: dict, visible: dict | None):
-    """`normal_equations` with the per-level pair bucket in ``capacities`` (level →
-    per-camera (tile, Gaussian) capacity, updated in place, e.g. the training step's
-    dict) and, with ``visible``, the per-level visible-Gaussian bucket the same way: a
-    level without one is sized from the keyframe's projection, and an evaluation that
-    overflows is redone with a larger bucket, so every evaluation is exact."""
-    s_ = jnp.asarray(slot, jnp.int32)
-    if level not in capacities:
-        capacities[level] = intersection_bucket(_count_jit(state, s_, level))
-    if visible is not None and level not in visible:
-        visible[level] = visible_bucket(_visible_jit(state, s_, level))
-    while True:
-        mv = None if visible is None else visible[level]
-        c, h, g, over, v_over = normal_equations(state, s_, level, config, capacities[level],
-                                                 mv)
-        if int(v_over):
-            visible[level] = visible_bucket(2 * mv)
-            continue
-        if int(over) == 0:
-            return float(c), np.asarray(h, np.float64), np.asarray(g, np.float64)
-        capacities[level] = intersection_bucket(2 * capacities[level])
+                            capacities: dict, visible: dict | None, headroom: float):
+    """`normal_equations` through `jaxrig.optimize.capacity_step`: the per-level pair
+    bucket in ``capacities`` and (with ``visible``) the visible-Gaussian bucket, sized
+    and grown in place by the training step's rule (pass its dicts to share them), and
+    an evaluation that overflows is redone, so every evaluation is exact."""
+    (c, h, g), _ = capacity_step(functools.partial(normal_equations, config=config), state,
+                                 slot, level, capacities, headroom, visible=visible)
+    return float(c), np.asarray(h, np.float64), np.asarray(g, np.float64)
+
+
+def refinement_slots(slot: int, extra: int, rng: np.random.Generator) -> list[int]:
+    """The keyframes to refine after keyframe ``slot``'s steps: ``slot`` and ``extra``
+    distinct earlier slots drawn by ``rng`` (fewer when there are fewer)."""
+    if slot == 0 or extra <= 0:
+        return [slot]
+    return [slot] + [int(x) for x in rng.choice(slot, size=min(extra, slot), replace=False)]
 
 
 def _solve(hmat: Array, grad: Array, damping: float, prior: np.ndarray, free: np.ndarray):
@@ -280,14 +242,17 @@ def _with_step(state: OptimState, slot: int, x: np.ndarray) -> OptimState:
 
 
 def refine_pose(state: OptimState, gn: GNState, slot: int, level: int, config: GNConfig,
-                capacities: dict | None = None, visible: dict | None = None):
+                capacities: dict | None = None, visible: dict | None = None,
+                headroom: float = 2.0):
     """Levenberg–Marquardt on keyframe ``slot``'s ``δ`` (and ``ρ`` with ``config.rel``),
     Gaussians fixed. Returns ``(state, gn, info)``: the state with the refined deltas
     (nothing else changes), the prior with this keyframe's ``ρ`` information added and a
     dict ``{cost_before, cost_after, accepted, damping}``. ``capacities``: level → pair
     bucket, as `jaxrig.optimize.capacity_step`'s (pass the training step's dict to share
     its buckets; grown in place on overflow); ``visible``: level → visible-Gaussian
-    bucket the same way (None: every slot is projected and sorted in every view)."""
+    bucket the same way (None: every slot is projected and sorted in every view);
+    ``headroom``: `capacity_step`'s pair headroom (the training step's, when sharing its
+    buckets)."""
     capacities = {} if capacities is None else capacities
     k = state.keyframes.num_cameras
     central = int(state.keyframes.central)
@@ -308,7 +273,7 @@ def refine_pose(state: OptimState, gn: GNState, slot: int, level: int, config: G
 
     def evaluate(x):
         c, hm, g = _normal_equations_exact(_with_step(state, slot, x), slot, level, config,
-                                           capacities, visible)
+                                           capacities, visible, headroom)
         # the prior's pull back to where the other keyframes left rho
         dr = x[6:] - rel_start
         g[6:] += prior[6:, 6:] @ dr

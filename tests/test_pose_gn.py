@@ -40,8 +40,8 @@ def test_normal_equations_gradient_matches_autodiff_of_the_robust_cost():
     rel[0] = [0.01, -0.02, 0.0, 0.003, 0.0, -0.002]
     st = _perturbed(st, 1, [0.02, 0.01, -0.03, 0.004, -0.003, 0.002], rel)
     cfg = pose_gn.GNConfig(rel=True)
-    cost, hmat, grad, over, v_over = pose_gn.normal_equations(st, jnp.int32(1), 1, cfg)
-    assert int(over) == 0 and int(v_over) == 0
+    (cost, hmat, grad), m = pose_gn.normal_equations(st, opt.Batch(jnp.int32(1), 1), cfg)
+    assert int(m["overflow"]) == 0 and int(m["visible_overflow"]) == 0
     auto = jax.grad(_huber_cost)(st.params, st, 1, 1, cfg.huber)
     want_c = np.asarray(auto["central_delta"][1])
     want_r = np.array(auto["rel_delta"])
